@@ -1,0 +1,128 @@
+"""Simulate the indentation of a batch of embryos and read the force off the top pole.
+
+``simulate(params [B, 7], speed [B], deformation [S] or [B, S], mesh)`` returns the
+indentation force at the requested deformations, ``[B, S]`` in µN (``mN = µN / 1000``).
+Every individual has its own parameters and its own pipette speed; they share the mesh and
+the time step. The deformation at the indentation point is ``d = speed · t``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+
+from torchcell.forces import ModelConfig, indentation_force, internal_force
+from torchcell.integrate import METHODS, OK, guard, initial_state
+from torchcell.mesh import Mesh
+from torchcell.params import check_params
+
+DEFAULT_DT = 2.5e-3  # s: 1,800 steps for the 4.5 s of a 450 µm curve at 100 µm/s
+
+
+@dataclass(frozen=True)
+class SimResult:
+    """``force [B, S]`` (µN) at the requested deformations (NaN where the individual failed),
+    ``status [B]`` (0 ok; see :data:`torchcell.integrate.STATUS_NAMES`), ``steps`` taken,
+    ``dt`` (s), and, if asked, ``positions [B, T, P, 3]`` (µm) at ``position_times [T]`` (s).
+    """
+
+    force: torch.Tensor
+    status: torch.Tensor
+    steps: int
+    dt: float
+    positions: torch.Tensor | None = None
+    position_times: torch.Tensor | None = None
+
+
+def _as_batch(value, batch: int, name: str, like: torch.Tensor) -> torch.Tensor:
+    t = torch.as_tensor(value, dtype=like.dtype, device=like.device)
+    if t.ndim == 0:
+        t = t.expand(batch)
+    if t.shape != (batch,):
+        raise ValueError(f"simulate: {name} must be a scalar or [{batch}]; got {tuple(t.shape)}")
+    return t
+
+
+def simulate(
+    params: torch.Tensor,
+    speed,
+    deformation,
+    mesh: Mesh,
+    config: ModelConfig = ModelConfig(),
+    method: str = "semi_implicit",
+    dt: float = DEFAULT_DT,
+    position_times: Sequence[float] | None = None,
+    **step_options,
+) -> SimResult:
+    """Drive the top pole of every individual down to its largest requested deformation.
+
+    ``params [B, 7]`` (genes of :mod:`torchcell.params`), ``speed`` scalar or ``[B]`` (µm/s),
+    ``deformation [S]`` or ``[B, S]`` (µm, ≥ 0), ``method`` one of ``"semi_implicit"``
+    (default) or ``"rk4"``, ``dt`` the time step (s). ``step_options`` go to the step
+    function (e.g. ``tol``, ``max_iter`` of the semi-implicit solver). The force at each
+    requested deformation is interpolated linearly in time between steps.
+    """
+    check_params(params)
+    if method not in METHODS:
+        raise ValueError(f"simulate: method must be one of {sorted(METHODS)}; got {method!r}")
+    if not dt > 0:
+        raise ValueError(f"simulate: dt must be > 0 s; got {dt}")
+    params = params.to(device=mesh.x0.device, dtype=mesh.x0.dtype)
+    batch = params.shape[0]
+    speed = _as_batch(speed, batch, "speed", mesh.x0)
+    if not bool((speed > 0).all()):
+        raise ValueError(f"simulate: speed must be > 0 µm/s; got {speed.tolist()}")
+    d = torch.as_tensor(deformation, dtype=mesh.x0.dtype, device=mesh.x0.device)
+    d = d.expand(batch, -1) if d.ndim == 1 else d
+    if d.ndim != 2 or d.shape[0] != batch:
+        raise ValueError(f"simulate: deformation must be [S] or [{batch}, S]; got {tuple(d.shape)}")
+    if not bool(torch.isfinite(d).all()) or bool((d < 0).any()):
+        raise ValueError("simulate: deformation must be finite and >= 0 µm")
+
+    sample_t = d / speed[:, None]
+    duration = float(sample_t.max())
+    steps = max(1, math.ceil(duration / dt - 1e-9))
+    step_fn = METHODS[method]
+    record = sorted(position_times) if position_times is not None else []
+    record_steps = {min(steps, round(t / dt)): i for i, t in enumerate(record)}
+    frames: list[torch.Tensor | None] = [None] * len(record)
+
+    state = initial_state(mesh, speed)
+    history = []
+    for n in range(steps + 1):
+        if n in record_steps:
+            frames[record_steps[n]] = state.x
+        if n == steps:
+            f_end = internal_force(state.x, state.v, params, mesh, config)
+            history.append(indentation_force(f_end, mesh))
+            break
+        new, f = step_fn(state, params, speed, mesh, config, dt, **step_options)
+        history.append(f)
+        state = guard(state, new, mesh)
+    force_t = torch.stack(history, 1)  # [B, steps + 1], at t = n dt
+    force = _interpolate_in_time(force_t, sample_t, dt)
+    force = torch.where((state.status == OK)[:, None], force, torch.full_like(force, math.nan))
+    positions = None
+    if record:
+        positions = torch.stack([f if f is not None else state.x for f in frames], 1)
+    return SimResult(
+        force=force,
+        status=state.status,
+        steps=steps,
+        dt=dt,
+        positions=positions,
+        position_times=torch.tensor(record) if record else None,
+    )
+
+
+def _interpolate_in_time(series: torch.Tensor, t: torch.Tensor, dt: float) -> torch.Tensor:
+    """Linear interpolation of ``series [B, T]`` sampled at ``n dt`` to times ``t [B, S]``."""
+    pos = (t / dt).clamp(0, series.shape[1] - 1)
+    lo = pos.floor().long().clamp(max=series.shape[1] - 2)
+    w = pos - lo
+    a = torch.gather(series, 1, lo)
+    b = torch.gather(series, 1, lo + 1)
+    return a + w * (b - a)
