@@ -12,11 +12,23 @@ import pytest
 
 from torchcell.data import (
     COLUMNS,
+    IndentationSeries,
+    PreprocessWarning,
     assign_row,
+    common_grid,
+    detect_penetration,
+    detect_touch_point,
     format_indentation_csv,
     load_indentation_csv,
     load_indentation_series,
+    mean_curve,
+    moving_average,
+    moving_median,
     parse_thesis_appendix,
+    preprocess,
+    resample,
+    summarize,
+    trim_to_touch,
 )
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -218,3 +230,397 @@ def test_assign_row_uses_time_stamps_then_steps_and_flags_ambiguity():
     # Two embryos alike in every respect: ambiguous.
     with pytest.raises(ValueError, match="ambiguous"):
         assign_row([10.0], [100.0], [5.0, 5.0], [50.0, 50.0], rate, step)
+
+
+# --- the loader ----------------------------------------------------------------------------
+
+
+def _write(tmp_path, text: str, name: str = "user.csv") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def _good_rows(n: int = 6, embryo: int = 1, speed: str = "100") -> list[str]:
+    return [f"{speed},{embryo},{10 * i},{1.0 * i:.4f},{0.01 * i:.5f}" for i in range(n)]
+
+
+HEADER = ",".join(COLUMNS)
+
+
+def test_loader_round_trips_the_bundled_csv(frame):
+    assert format_indentation_csv(frame) == CSV.read_text(encoding="utf-8")
+    assert frame.attrs["source"] == str(CSV)
+
+
+def test_loader_accepts_any_column_order_blank_lines_and_interleaved_series(tmp_path):
+    rows = []
+    for a, b in zip(_good_rows(6, 1), _good_rows(6, 2), strict=True):
+        rows += [a, b]
+    reordered = [",".join(np.array(r.split(","))[[4, 0, 1, 2, 3]]) for r in rows]
+    text = "force_mN,speed_um_s,embryo,time_ms,deformation_um\n" + "\n".join(reordered[:5])
+    path = _write(tmp_path, text + "\n\n" + "\n".join(reordered[5:]) + "\n")
+    series = load_indentation_series(path)
+    assert [(s.speed_um_s, s.embryo, s.n_samples) for s in series] == [(100, 1, 6), (100, 2, 6)]
+    assert series[1].force_mN == pytest.approx(0.01 * np.arange(6))
+    # units at the boundary: ms -> s, mN -> µN
+    assert series[0].time_s == pytest.approx(0.01 * np.arange(6))
+    assert series[0].force_uN == pytest.approx(10.0 * np.arange(6))
+
+
+@pytest.mark.parametrize(
+    ("lines", "pattern"),
+    [
+        (["speed_um_s,embryo,time_ms,deformation_um"], r"line 1 \(header\): missing .*force_mN"),
+        ([HEADER + ",note"], r"line 1 \(header\): unexpected column\(s\) \['note'\]"),
+        ([HEADER.replace("embryo", "time_ms")], r"line 1 \(header\): missing .*embryo.*dupl"),
+        ([HEADER, "100,1,0,0.0,0.0,7"], r"line 2 \(data row 1\): expected 5 fields, found 6"),
+        (
+            [HEADER, *_good_rows(2), "100,1,20,2.0,abc"],
+            r"line 4 \(data row 3\): column force_mN: expected a number, found 'abc'",
+        ),
+        (
+            [HEADER, *_good_rows(2), "100,1,20,nan,0.1"],
+            r"line 4 \(data row 3\): column deformation_um: expected a finite number, found 'nan'",
+        ),
+        (
+            [HEADER, "100,1,inf,0.0,0.1"],
+            r"line 2 \(data row 1\): column time_ms: expected a finite number, found 'inf'",
+        ),
+        (
+            [HEADER, "100,1,0,0.0,"],
+            r"line 2 \(data row 1\): column force_mN: expected a number, found ''",
+        ),
+        (
+            [HEADER, "-100,1,0,0.0,0.0"],
+            r"line 2 \(data row 1\): column speed_um_s: expected a positive speed, found '-100'",
+        ),
+        (
+            [HEADER, "100,1.5,0,0.0,0.0"],
+            r"line 2 \(data row 1\): column embryo: expected an integer id, found '1.5'",
+        ),
+        (
+            [HEADER, *_good_rows(3), "100,1,10,5.0,0.5"],
+            r"line 5 \(data row 4\): .*duplicate sample 10 ms of embryo 1 .*first seen on line 3",
+        ),
+        (
+            [HEADER, *_good_rows(3), "100,1,30,1.5,0.5"],
+            r"line 5 \(data row 4\): column deformation_um: expected values increasing within "
+            r"embryo 1 at 100 µm/s; found 1.5 µm after 2 µm \(line 4\)",
+        ),
+        (
+            [HEADER, *_good_rows(3), "100,1,15,5.0,0.5"],
+            r"line 5 \(data row 4\): column time_ms: expected values increasing",
+        ),
+        (
+            [HEADER, *_good_rows(6, 1), *_good_rows(4, 2)],
+            r"line 8 \(data row 7\): embryo 2 at 100 µm/s has 4 samples \(lines 8–11\); "
+            r"expected at least min_samples=5",
+        ),
+        ([HEADER], r"no data rows"),
+        ([], r"empty file"),
+    ],
+)
+def test_loader_errors_name_file_line_and_column(tmp_path, lines, pattern):
+    path = _write(tmp_path, "\n".join(lines) + ("\n" if lines else ""), name="bad-input.csv")
+    with pytest.raises(ValueError, match=pattern) as info:
+        load_indentation_csv(path)
+    assert str(path) in str(info.value)
+
+
+def test_loader_min_samples_is_a_parameter(tmp_path):
+    path = _write(tmp_path, "\n".join([HEADER, *_good_rows(3)]) + "\n")
+    with pytest.raises(ValueError, match="min_samples=5"):
+        load_indentation_csv(path)
+    assert len(load_indentation_csv(path, min_samples=3)) == 3
+
+
+# --- pre-processing ------------------------------------------------------------------------
+
+
+def test_moving_average_known_values_and_edges():
+    assert moving_average([0, 0, 3, 0, 0], 3) == pytest.approx([0, 1, 1, 1, 0])
+    # the window shrinks symmetrically: ends unchanged, second sample a 3-point mean
+    assert moving_average([6, 0, 0, 0, 0, 0, 6], 5) == pytest.approx([6, 2, 1.2, 0, 1.2, 2, 6])
+    x = 2.0 + 0.5 * np.arange(11)
+    assert moving_average(x, 7) == pytest.approx(x)  # linear data reproduced, edges included
+    assert moving_average(x, 1) == pytest.approx(x)
+    assert moving_average([1.0, 5.0], 9) == pytest.approx([1.0, 5.0])
+
+
+def test_moving_average_reduces_white_noise_variance_by_the_window():
+    noise = np.random.default_rng(0).normal(size=20_000)
+    smoothed = moving_average(noise, 5)[10:-10]
+    assert np.var(smoothed) == pytest.approx(1 / 5, rel=0.05)
+
+
+@pytest.mark.parametrize("window", [0, 2, 4, -1, 2.5])
+def test_moving_average_rejects_bad_windows(window):
+    with pytest.raises(ValueError, match="odd integer >= 1"):
+        moving_average(np.arange(5.0), window)
+
+
+def test_moving_median_removes_a_single_spike_and_keeps_a_kink():
+    x = np.array([0, 0, 0, 0, 1, 2, 3, 4, 5.0])
+    assert moving_median(x, 5) == pytest.approx(x)
+    spiky = np.array([1, 2, 9, 4, 5, -7, 7.0])
+    assert moving_median(spiky, 3) == pytest.approx([1, 2, 4, 5, 4, 5, 7])
+
+
+def _ramp_after_flat(t0: float, noise: float = 0.0, seed: int = 0):
+    t = np.arange(0.0, 3000.0, 10.0)  # ms
+    f = np.where(t > t0, 0.002 * (t - t0), 0.0)  # mN
+    f = f + np.random.default_rng(seed).normal(scale=noise, size=t.size)
+    return t, f
+
+
+def test_touch_point_of_a_flat_then_ramp_series_noise_free():
+    t, f = _ramp_after_flat(800.0)
+    assert detect_touch_point(t, f) == 800.0
+    # off the sample grid: the line through the ramp's start finds it between samples
+    t, f = _ramp_after_flat(804.0)
+    assert detect_touch_point(t, f) == pytest.approx(804.0, abs=0.1)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_touch_point_of_a_noisy_flat_then_ramp_series(seed):
+    # noise 0.01 mN on a ramp of 0.02 mN per 10 ms sample
+    t, f = _ramp_after_flat(1205.0, noise=0.01, seed=seed)
+    assert detect_touch_point(t, f) == pytest.approx(1205.0, abs=5.0)  # half a sample
+
+
+def test_touch_point_at_a_nonzero_contact_level():
+    t, f = _ramp_after_flat(500.0)
+    assert detect_touch_point(t, f + 0.05, level=0.05) == 500.0
+
+
+def test_touch_point_rejects_a_force_that_never_rises():
+    with pytest.raises(ValueError, match="never rises"):
+        detect_touch_point(np.arange(10.0), -np.ones(10))
+
+
+def test_trim_to_touch_starts_time_and_deformation_at_the_touch():
+    t, f = _ramp_after_flat(800.0)
+    s = IndentationSeries(100.0, 1, t, 0.1 * t + 3.0, f)
+    out = trim_to_touch(s, detect_touch_point(t, f))
+    assert out.n_samples == s.n_samples - 80
+    assert out.time_ms[0] == 0.0 and out.deformation_um[0] == 0.0
+    assert out.deformation_um == pytest.approx(0.1 * out.time_ms)
+    assert out.force_mN == pytest.approx(0.002 * out.time_ms)
+
+
+def test_touch_point_changes_nothing_on_the_appendix_tables(series):
+    for s in series:
+        touch = detect_touch_point(s.time_ms, s.force_mN)
+        assert touch == s.time_ms[0] == 0.0, s
+        out = trim_to_touch(s, touch)
+        assert np.array_equal(out.time_ms, s.time_ms)
+        assert np.array_equal(out.deformation_um, s.deformation_um)
+        assert np.array_equal(out.force_mN, s.force_mN)
+
+
+def _ramp_then_collapse(n_ramp: int = 50, n_after: int = 12):
+    d = 8.0 * np.arange(n_ramp + n_after)  # µm
+    f = np.where(np.arange(d.size) < n_ramp, 0.0025 * d, 0.1)  # mN; peak 0.0025 * 392 = 0.98
+    return d, f
+
+
+def test_penetration_of_a_ramp_then_collapse():
+    d, f = _ramp_then_collapse()
+    p = detect_penetration(d, f)
+    assert (p.index, p.collapse_index, p.peak_index) == (49, 50, 49)
+    assert p.depth_um == 392.0
+    assert p.force_mN == pytest.approx(0.98)
+
+
+@pytest.mark.parametrize(
+    ("where", "value"),
+    [
+        (30, 2.5),  # a single high spike in the rising curve
+        (30, 0.0),  # a single low sample in the rising curve
+        (48, 1.6),  # a single high spike just before the collapse
+        (48, -0.2),  # a single low sample just before the collapse
+    ],
+)
+def test_penetration_ignores_a_single_spike_before_the_collapse(where, value):
+    d, f = _ramp_then_collapse()
+    f[where] = value
+    p = detect_penetration(d, f)
+    assert (p.index, p.collapse_index) == (49, 50)
+    assert p.depth_um == 392.0
+    assert p.force_mN == pytest.approx(0.98)
+
+
+def test_penetration_needs_a_sustained_drop_from_a_real_peak():
+    d, f = _ramp_then_collapse()
+    f[35:37] = 0.0  # a two-sample dip: shorter than hold=3
+    assert detect_penetration(d, f).collapse_index == 50
+    assert detect_penetration(d, f, hold=2).collapse_index == 35  # hold is the knob
+    # a dip early on, in the toe, is below min_peak_fraction of the peak: not a collapse
+    d, f = _ramp_then_collapse()
+    f[3:8] = 0.0
+    assert detect_penetration(d, f).collapse_index == 50
+    # no collapse at all
+    d = 8.0 * np.arange(40)
+    assert detect_penetration(d, 0.0025 * d) is None
+
+
+def test_penetration_found_on_all_twenty_appendix_curves(series):
+    assert len(series) == 20
+    for s in series:
+        p = detect_penetration(s.deformation_um, s.force_mN)
+        assert p is not None, s
+        # the thesis: around 1 mN; the literature 0.737 mN
+        assert 0.85 < p.force_mN < 1.3, (s, p)
+        assert 300.0 < p.depth_um < 520.0, (s, p)
+        f = s.force_mN
+        assert p.index < p.collapse_index < s.n_samples
+        # the collapse: every later sample holds well below the peak (thesis: penetration,
+        # after which the force collapses); before it the curve was loaded
+        assert np.all(f[p.collapse_index : p.collapse_index + 3] < 0.5 * p.force_mN)
+        assert f[p.index] > 0.75 * p.force_mN
+        assert np.median(f[p.collapse_index :]) < 0.4 * p.force_mN
+
+
+def test_penetration_depths_of_hand_checked_curves(series):
+    by_key = {s.key: s for s in series}
+    # (speed, embryo): depth of the last loaded sample read off the thesis table
+    expected = {(100, 1): 318.9783, (100, 2): 512.1446, (100, 6): 378.8372, (120, 6): 430.56}
+    for key, depth in expected.items():
+        s = by_key[key]
+        assert detect_penetration(s.deformation_um, s.force_mN).depth_um == depth
+
+
+def test_resample_is_exact_for_linear_data_and_refuses_to_extrapolate():
+    d = np.array([0.0, 1.0, 3.0, 7.0])
+    f = 2.0 * d + 1.0
+    grid = np.linspace(0.0, 7.0, 15)
+    assert resample(d, f, grid) == pytest.approx(2.0 * grid + 1.0)
+    with pytest.raises(ValueError, match="outside"):
+        resample(d, f, [8.0])
+    with pytest.raises(ValueError, match="increase strictly"):
+        resample([0.0, 1.0, 1.0], [0.0, 1.0, 2.0], [0.5])
+
+
+def test_common_grid_spans_what_every_series_covers():
+    a, b = np.array([0.0, 5.0, 10.0, 30.0]), np.array([2.0, 8.0, 20.0])
+    assert common_grid([a, b], n_points=5) == pytest.approx([2, 6.5, 11, 15.5, 20])
+    assert common_grid([a, b], step=5.0) == pytest.approx([2, 7, 12, 17])
+    assert common_grid([a, b], step=3.0) == pytest.approx([2, 5, 8, 11, 14, 17, 20])
+    with pytest.raises(ValueError, match="exactly one"):
+        common_grid([a, b])
+    with pytest.raises(ValueError, match="share no deformation range"):
+        common_grid([a, np.array([40.0, 50.0])], n_points=3)
+
+
+def test_mean_curve_of_two_linear_series():
+    d = np.linspace(0.0, 100.0, 21)
+    s1 = IndentationSeries(100.0, 1, d * 10, d, 0.002 * d)
+    s2 = IndentationSeries(100.0, 2, d * 10, d, 0.004 * d)
+    grid = common_grid([s1, s2], n_points=11)
+    mean, sd = mean_curve([s1, s2], grid)
+    assert mean == pytest.approx(0.003 * grid)
+    assert sd == pytest.approx(0.002 * grid / np.sqrt(2))  # sample sd of two values
+    with pytest.raises(ValueError, match="more than ddof"):
+        mean_curve([s1], grid)
+
+
+def test_preprocess_pipeline_on_a_series_with_a_pre_contact_segment():
+    t, f = _ramp_after_flat(800.0)
+    f[t > 2000.0] = 0.05  # penetration after 2000 ms (peak 2.4 mN)
+    s = IndentationSeries(100.0, 3, t, 0.1 * t, f)
+    with pytest.warns(PreprocessWarning, match=r"embryo 3: 80 before the touch point, 99 after"):
+        (p,) = preprocess([s])
+    assert p.n_before_touch == 80 and p.n_after_penetration == 99
+    assert p.n_kept == s.n_samples - 80 - 99 == p.penetration.index + 1
+    assert p.cut.force_mN[-1] == pytest.approx(2.4)
+    assert p.penetration.depth_um == pytest.approx(120.0)  # 0.1 µm/ms * 1200 ms of contact
+    assert p.series.force_mN == pytest.approx(moving_average(p.cut.force_mN, 5))
+
+
+def test_preprocess_warns_per_embryo_and_thesis_counts(series):
+    with pytest.warns(PreprocessWarning) as record:
+        items = preprocess(series)
+    text = str(record[0].message)
+    assert all(f"embryo {e}:" in text for e in range(1, 11))
+    assert all(p.n_before_touch == 0 for p in items)
+    kept = {v: sum(p.n_kept for p in items if p.raw.speed_um_s == v) for v in (100.0, 120.0)}
+    # The thesis (5.5.1) keeps 583 and 418 points: its counts from touch to penetration.
+    assert kept == {100.0: 583, 120.0: 418}
+
+
+def test_summarize_counts_and_means(frame):
+    summary = summarize(frame)
+    per_speed = summary.per_speed.set_index("speed_um_s")
+    assert per_speed.loc[100.0, "samples"] == 712 and per_speed.loc[120.0, "samples"] == 520
+    assert per_speed.loc[100.0, "kept"] == 583 and per_speed.loc[120.0, "kept"] == 418
+    forces = summary.per_embryo.groupby("speed_um_s").penetration_force_mN
+    assert per_speed.force_mean_mN.to_numpy() == pytest.approx(forces.mean().to_numpy())
+    assert per_speed.force_sd_mN.to_numpy() == pytest.approx(forces.std().to_numpy())
+    assert (per_speed.force_mean_mN > 0.737).all()  # above the literature's blastula mean
+    text = str(summary)
+    assert "0.737 mN" in text and "Kim et al. 2004" in text
+    rows = [line.split() for line in text.splitlines()]
+    assert sum(1 for r in rows if r and r[0] in ("100", "120")) == 20 + 2  # embryos + speeds
+
+
+def test_preprocess_settings_are_exposed_and_matter(frame):
+    with pytest.raises(TypeError, match="unknown setting"):
+        summarize(frame, plateau=0.9)
+    strict = summarize(frame, plateau_fraction=0.9)
+    assert strict.settings["plateau_fraction"] == 0.9
+    # a stricter plateau cuts the last, noisier loaded samples of some embryos
+    assert strict.per_speed.kept.tolist() == [579, 413]
+
+
+# --- the experiment scripts ----------------------------------------------------------------
+
+
+def _script(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@needs_thesis
+def test_derive_dataset_writes_refuses_and_forces(tmp_path, capsys):
+    derive = _script("derive_dataset")
+    out = tmp_path / "sub" / "x.csv"
+    argv = ["--thesis", str(THESIS), "--out", str(out)]
+    assert derive.main(argv) == 0
+    assert out.read_text(encoding="utf-8") == CSV.read_text(encoding="utf-8")
+    assert derive.main(argv) == 0 and "unchanged" in capsys.readouterr().out
+    out.write_text("someone else's file\n", encoding="utf-8")
+    assert derive.main(argv) == 1
+    assert out.read_text(encoding="utf-8") == "someone else's file\n"
+    assert derive.main([*argv, "--force"]) == 0
+    assert out.read_text(encoding="utf-8") == CSV.read_text(encoding="utf-8")
+
+
+def test_derive_dataset_names_a_missing_thesis(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        _script("derive_dataset").main(["--thesis", str(tmp_path / "nope.txt")])
+    assert "thesis text not found" in capsys.readouterr().err
+
+
+def test_summarize_data_prints_the_table(capsys):
+    assert _script("summarize_data").main([]) == 0
+    out = capsys.readouterr().out
+    assert "583" in out and "418" in out and "Kim et al. 2004" in out
+
+
+def test_plot_data_writes_pngs_and_keeps_foreign_files(tmp_path):
+    plot = _script("plot_data")
+    out = tmp_path / "plots"
+    assert plot.main(["--out", str(out)]) == 0
+    names = ["indentation_100um_s.png", "indentation_120um_s.png", "mean_curves.png"]
+    assert all((out / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in names)
+    assert plot.main(["--out", str(out)]) == 0  # its own files: overwritten
+    other = tmp_path / "other"
+    other.mkdir()
+    (other / "mean_curves.png").write_text("mine")
+    assert plot.main(["--out", str(other)]) == 1
+    assert (other / "mean_curves.png").read_text() == "mine"

@@ -18,6 +18,7 @@ from torchcell.data.preprocess import (
     moving_average,
     moving_median,
     preprocess,
+    preprocess_settings,
     resample,
     trim_to_touch,
 )
@@ -53,6 +54,7 @@ __all__ = [
     "moving_median",
     "parse_thesis_appendix",
     "preprocess",
+    "preprocess_settings",
     "resample",
     "summarize",
     "to_series",

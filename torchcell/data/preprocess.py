@@ -14,6 +14,7 @@ ends, the first and last samples are kept as they are, and nothing is shifted in
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import warnings
 from collections.abc import Sequence
 
@@ -70,25 +71,42 @@ def moving_median(x, window: int) -> np.ndarray:
     return np.array([np.median(x[i - w : i + w + 1]) for i, w in enumerate(h)])
 
 
-def detect_touch_point(time, force, *, level: float = 0.0, window: int = 5) -> float:
+def _hinge_fit(t: np.ndarray, r: np.ndarray, lo: float, hi: float, n_grid: int) -> float:
+    """The ``t0`` in ``[lo, hi]`` minimising ``sum (r - a max(0, t - t0))^2`` (best ``a``)."""
+    t0 = np.linspace(lo, hi, n_grid)
+    u = np.maximum(0.0, t[None, :] - t0[:, None])  # [candidate, sample]
+    uu = (u * u).sum(axis=1)
+    ru = (u * r[None, :]).sum(axis=1)
+    sse = np.where(uu > 0, -(ru**2) / np.where(uu > 0, uu, 1.0), 0.0)  # minus const sum r^2
+    return float(t0[int(np.argmin(sse))])
+
+
+def detect_touch_point(
+    time, force, *, level: float = 0.0, window: int = 5, fit_fraction: float = 0.3
+) -> float:
     """The time the micropipette touches the membrane (thesis 4.5).
 
-    The touch point is where the force leaves zero for good: the start of the stretch over
-    which the force rises to its maximum. With ``fs`` the running median of ``force``
-    (``window`` samples; it ignores noise and single spikes but keeps a ramp's kink in
-    place), the last sample before the maximum with ``fs <= level`` is the last one before
-    contact, and the touch time is where ``fs`` crosses ``level``, by linear interpolation
-    between that sample and the next. Its resolution is one sample where the pre-contact
-    force reads exactly ``level``.
+    The thesis finds "the zero point by linear interpolation at the beginning of the area
+    that the slope of the force-time chart remains positive". Here:
 
-    A series whose smoothed force is above ``level`` from its first sample on (the appendix
-    tables, which start at the touch point) gives ``time[0]``.
+    1. ``fs``, the running median of ``force`` over ``window`` samples, ignores noise and
+       single spikes but keeps a ramp's kink in place. The stretch over which the force
+       rises to its maximum starts after the last sample before the maximum with
+       ``fs <= level``.
+    2. If there is no such sample, or it is the first sample and reads ``level`` exactly,
+       the series starts at its touch point (the appendix tables do): ``time[0]``.
+    3. Otherwise the touch time is where a line through the start of the ramp reaches
+       ``level``: a hinge ``level + a max(0, t - t0)`` is fitted by least squares to the
+       samples up to where ``fs`` first reaches ``fit_fraction`` of the way from ``level``
+       to its maximum, and ``t0`` is returned (searched between the first sample and that
+       point, to a hundredth of the median sample interval).
 
     Args:
         time: ``[sample]`` time (ms), increasing.
         force: ``[sample]`` force (mN).
         level: the contact force level (mN); 0 for a sensor with its DC offset removed.
         window: running-median window (odd).
+        fit_fraction: how far up the ramp the hinge fit reaches (0 < fit_fraction <= 1).
 
     Returns:
         The touch time (ms).
@@ -103,16 +121,22 @@ def detect_touch_point(time, force, *, level: float = 0.0, window: int = 5) -> f
             f"detect_touch_point: time and force must be [sample] arrays of one length >= 2; "
             f"got {time.shape} and {force.shape}"
         )
+    if not 0 < fit_fraction <= 1:
+        raise ValueError(f"detect_touch_point: need 0 < fit_fraction <= 1, got {fit_fraction}")
     fs = moving_median(force, window)
     peak = int(np.argmax(fs))
     if fs[peak] <= level:
         raise ValueError(f"detect_touch_point: force never rises above level={level} mN")
     below = np.flatnonzero(fs[: peak + 1] <= level)
-    if below.size == 0:
+    if below.size == 0 or (below[-1] == 0 and force[0] == level):
         return float(time[0])
     j = int(below[-1])
-    frac = (level - fs[j]) / (fs[j + 1] - fs[j])
-    return float(time[j] + frac * (time[j + 1] - time[j]))
+    target = level + fit_fraction * (fs[peak] - level)
+    k = j + 1 + int(np.argmax(fs[j + 1 : peak + 1] >= target))
+    k = min(max(k, j + 2), time.size - 1)  # at least two samples past the last one below
+    step = float(np.median(np.diff(time[: k + 1])))
+    n_grid = int(np.ceil((time[k] - time[0]) / step * 100)) + 1
+    return _hinge_fit(time[: k + 1], force[: k + 1] - level, time[0], time[k], n_grid)
 
 
 def trim_to_touch(series: IndentationSeries, touch_time_ms: float) -> IndentationSeries:
@@ -154,7 +178,7 @@ def detect_penetration(
     deformation,
     force,
     *,
-    smooth: int = 3,
+    median_window: int = 3,
     drop_fraction: float = 0.5,
     hold: int = 3,
     plateau_fraction: float = 0.8,
@@ -162,7 +186,7 @@ def detect_penetration(
 ) -> Penetration | None:
     """The penetration point: where the force collapses after its maximum.
 
-    With ``fs`` the running median of ``force`` over ``smooth`` samples (a single spike, up
+    With ``fs`` the running median of ``force`` over ``median_window`` samples (a single spike, up
     or down, does not move it), the collapse is the first sample ``c`` from which the raw
     force stays below ``(1 - drop_fraction)`` times the running maximum of ``fs`` for
     ``hold`` samples, that maximum being at least ``min_peak_fraction`` of the largest
@@ -174,7 +198,7 @@ def detect_penetration(
     Args:
         deformation: ``[sample]`` deformation (µm).
         force: ``[sample]`` force (mN).
-        smooth: running-median window (odd; 1 = no smoothing).
+        median_window: running-median window (odd; 1 = no smoothing).
         drop_fraction: the fraction of the peak the force must lose at the collapse.
         hold: for how many samples the drop must last.
         plateau_fraction: samples before the collapse with smoothed force at least this
@@ -196,7 +220,7 @@ def detect_penetration(
             "detect_penetration: need 0 < drop_fraction < 1, 0 < plateau_fraction <= 1, "
             f"hold >= 1; got {drop_fraction}, {plateau_fraction}, {hold}"
         )
-    fs = moving_median(f, smooth)
+    fs = moving_median(f, median_window)
     run_max = np.maximum.accumulate(fs)
     gate = min_peak_fraction * fs.max()
     collapse = None
@@ -207,7 +231,7 @@ def detect_penetration(
             break
     if collapse is None:
         return None
-    g = moving_median(f[:collapse], smooth)
+    g = moving_median(f[:collapse], median_window)
     peak_index = int(np.argmax(g))
     loaded = np.flatnonzero(g >= plateau_fraction * g[peak_index])
     index = int(loaded[-1])
@@ -325,11 +349,27 @@ class Preprocessed:
         return self.series.n_samples
 
 
+def preprocess_settings(**kwargs) -> dict[str, object]:
+    """The settings :func:`preprocess` would use given ``kwargs``: its defaults (and
+    :func:`detect_penetration`'s), updated with ``kwargs``. Unknown names raise."""
+    settings = {}
+    for fn in (preprocess, detect_penetration):
+        for name, param in inspect.signature(fn).parameters.items():
+            if param.default is not inspect.Parameter.empty and param.kind is param.KEYWORD_ONLY:
+                settings[name] = param.default
+    settings.pop("warn")
+    unknown = sorted(set(kwargs) - set(settings))
+    if unknown:
+        raise TypeError(f"preprocess: unknown setting(s) {unknown}; known: {sorted(settings)}")
+    return settings | kwargs
+
+
 def preprocess(
     series: Sequence[IndentationSeries],
     *,
     touch_level: float = 0.0,
     touch_window: int = 5,
+    touch_fit_fraction: float = 0.3,
     smooth_window: int = 5,
     warn: bool = True,
     **penetration_kwargs,
@@ -338,7 +378,8 @@ def preprocess(
 
     Args:
         series: the series to process.
-        touch_level, touch_window: :func:`detect_touch_point`'s ``level`` and ``window``.
+        touch_level, touch_window, touch_fit_fraction: :func:`detect_touch_point`'s
+            ``level``, ``window`` and ``fit_fraction``.
         smooth_window: :func:`moving_average` window for the cut force.
         warn: issue a :class:`PreprocessWarning` listing, per series, what was removed.
         **penetration_kwargs: passed to :func:`detect_penetration`.
@@ -349,7 +390,13 @@ def preprocess(
     """
     out, notes = [], []
     for s in series:
-        touch = detect_touch_point(s.time_ms, s.force_mN, level=touch_level, window=touch_window)
+        touch = detect_touch_point(
+            s.time_ms,
+            s.force_mN,
+            level=touch_level,
+            window=touch_window,
+            fit_fraction=touch_fit_fraction,
+        )
         trimmed = trim_to_touch(s, touch)
         pen = detect_penetration(trimmed.deformation_um, trimmed.force_mN, **penetration_kwargs)
         cut = trimmed if pen is None else trimmed.take(slice(0, pen.index + 1))

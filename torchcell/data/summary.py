@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+import textwrap
 from collections.abc import Sequence
 
 import numpy as np
 import pandas as pd
 
 from torchcell.data.io import to_series
-from torchcell.data.preprocess import Preprocessed, preprocess
+from torchcell.data.preprocess import Preprocessed, preprocess, preprocess_settings
 from torchcell.data.series import IndentationSeries
 
 KIM_2004_PENETRATION_FORCE_MN = 0.737
@@ -29,11 +30,13 @@ class DataSummary:
         force_mean_mN, force_sd_mN, depth_mean_um, depth_sd_um, found`` (sd over
         embryos, ddof 1; ``found``: series with a penetration).
     source: where the data came from, if known.
+    settings: the pre-processing settings used (``None`` if given pre-processed data).
     """
 
     per_embryo: pd.DataFrame
     per_speed: pd.DataFrame
     source: str | None = None
+    settings: dict | None = None
 
     def __str__(self) -> str:
         return format_summary(self)
@@ -52,7 +55,9 @@ def summarize(
     """
     source = data.attrs.get("source") if isinstance(data, pd.DataFrame) else None
     items = list(to_series(data) if isinstance(data, pd.DataFrame) else data)
+    settings = None
     if items and not isinstance(items[0], Preprocessed):
+        settings = preprocess_settings(**preprocess_kwargs)
         items = preprocess(items, warn=False, **preprocess_kwargs)
     rows = []
     for p in items:
@@ -85,7 +90,7 @@ def summarize(
         )
         .reset_index()
     )
-    return DataSummary(per_embryo=per_embryo, per_speed=per_speed, source=source)
+    return DataSummary(per_embryo, per_speed, source=source, settings=settings)
 
 
 def _fmt(x: float, spec: str) -> str:
@@ -98,6 +103,9 @@ def format_summary(summary: DataSummary) -> str:
     if summary.source:
         out.append(f"Indentation data: {summary.source}")
     out.append("Pre-processing: touch point -> cut at penetration -> moving average")
+    if summary.settings:
+        settings = ", ".join(f"{k}={v}" for k, v in summary.settings.items())
+        out.append(textwrap.fill(settings, width=92, initial_indent="  ", subsequent_indent="  "))
     out.append("")
     out.append(
         f"{'speed':>7} {'embryo':>6} {'samples':>7} {'before':>6} {'after':>5} {'kept':>5}"
