@@ -377,6 +377,7 @@ def _ramp_after_flat(t0: float, noise: float = 0.0, seed: int = 0):
 def test_touch_point_of_a_flat_then_ramp_series_noise_free():
     t, f = _ramp_after_flat(800.0)
     assert detect_touch_point(t, f) == 800.0
+    assert detect_touch_point(t + 1e9, f) == pytest.approx(1e9 + 800.0)  # a clock offset
     # off the sample grid: the line through the ramp's start finds it between samples
     t, f = _ramp_after_flat(804.0)
     assert detect_touch_point(t, f) == pytest.approx(804.0, abs=0.1)

@@ -68,17 +68,40 @@ def moving_median(x, window: int) -> np.ndarray:
     window = _check_window(window, "moving_median")
     x = _vector(x, "moving_median")
     h = _half_widths(x.size, window)
-    return np.array([np.median(x[i - w : i + w + 1]) for i, w in enumerate(h)])
+    out = np.empty_like(x)
+    full = h == window // 2
+    if x.size >= window:
+        out[full] = np.median(np.lib.stride_tricks.sliding_window_view(x, window), axis=1)
+    for i in np.flatnonzero(~full):  # the shrinking ends
+        out[i] = np.median(x[i - h[i] : i + h[i] + 1])
+    return out
 
 
-def _hinge_fit(t: np.ndarray, r: np.ndarray, lo: float, hi: float, n_grid: int) -> float:
-    """The ``t0`` in ``[lo, hi]`` minimising ``sum (r - a max(0, t - t0))^2`` (best ``a``)."""
-    t0 = np.linspace(lo, hi, n_grid)
+def _hinge_sse(t: np.ndarray, r: np.ndarray, t0: np.ndarray) -> np.ndarray:
+    """``[candidate]`` least-squares misfit of ``r ≈ a max(0, t - t0)`` (best ``a``), up to a
+    constant."""
     u = np.maximum(0.0, t[None, :] - t0[:, None])  # [candidate, sample]
     uu = (u * u).sum(axis=1)
     ru = (u * r[None, :]).sum(axis=1)
-    sse = np.where(uu > 0, -(ru**2) / np.where(uu > 0, uu, 1.0), 0.0)  # minus const sum r^2
-    return float(t0[int(np.argmin(sse))])
+    return np.where(uu > 0, -(ru**2) / np.where(uu > 0, uu, 1.0), 0.0)
+
+
+def _hinge_fit(t: np.ndarray, r: np.ndarray, n_fine: int = 201) -> float:
+    """The hinge point ``t0`` of ``r ≈ a max(0, t - t0)``: best sample time, then refined on
+    a fine grid over the two intervals beside it."""
+
+    # At the sample times, from suffix sums (O(n)): for t0 = t[i] the hinge covers m > i.
+    def suffix(x):
+        return np.concatenate([np.cumsum(x[::-1])[::-1][1:], [0.0]])
+
+    x = t - t[0]  # the hinge is shift-invariant; small numbers keep the sums exact
+    s1, sx, sxx, sr, srx = (suffix(v) for v in (np.ones_like(x), x, x * x, r, r * x))
+    uu = sxx - 2 * x * sx + x * x * s1
+    ru = srx - x * sr
+    coarse = np.where(uu > 0, -(ru**2) / np.where(uu > 0, uu, 1.0), 0.0)
+    i = int(np.argmin(coarse[:-1]))
+    fine = np.linspace(t[max(i - 1, 0)], t[min(i + 1, t.size - 1)], n_fine)
+    return float(fine[int(np.argmin(_hinge_sse(t, r, fine)))])
 
 
 def detect_touch_point(
@@ -97,9 +120,10 @@ def detect_touch_point(
        the series starts at its touch point (the appendix tables do): ``time[0]``.
     3. Otherwise the touch time is where a line through the start of the ramp reaches
        ``level``: a hinge ``level + a max(0, t - t0)`` is fitted by least squares to the
-       samples up to where ``fs`` first reaches ``fit_fraction`` of the way from ``level``
-       to its maximum, and ``t0`` is returned (searched between the first sample and that
-       point, to a hundredth of the median sample interval).
+       samples from ``j - (k - j)`` to ``k``, where ``j`` is that last sample at the level
+       and ``k`` the first where ``fs`` reaches ``fit_fraction`` of the way from ``level``
+       to its maximum; ``t0`` is returned (the best sample time, refined to 1/100 of the
+       sample interval around it).
 
     Args:
         time: ``[sample]`` time (ms), increasing.
@@ -134,9 +158,8 @@ def detect_touch_point(
     target = level + fit_fraction * (fs[peak] - level)
     k = j + 1 + int(np.argmax(fs[j + 1 : peak + 1] >= target))
     k = min(max(k, j + 2), time.size - 1)  # at least two samples past the last one below
-    step = float(np.median(np.diff(time[: k + 1])))
-    n_grid = int(np.ceil((time[k] - time[0]) / step * 100)) + 1
-    return _hinge_fit(time[: k + 1], force[: k + 1] - level, time[0], time[k], n_grid)
+    lo = max(0, j - (k - j))  # as far back as the fit reaches forward
+    return _hinge_fit(time[lo : k + 1], force[lo : k + 1] - level)
 
 
 def trim_to_touch(series: IndentationSeries, touch_time_ms: float) -> IndentationSeries:
