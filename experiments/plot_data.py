@@ -1,6 +1,6 @@
 """Plot the indentation curves: raw force vs deformation, penetration points, smoothed cuts.
 
-    python experiments/plot_data.py --out DIR [--data CSV] [--force]
+    python experiments/plot_data.py --out DIR [--data CSV] [--force] [--dpi N]
 
 Writes, under DIR (created if needed):
   indentation_<speed>um_s.png  one per speed: 2 x 5 panels, one per embryo
@@ -109,6 +109,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="output directory")
     parser.add_argument("--data", type=Path, default=DEFAULT_DATA, help="CSV (default: bundled)")
     parser.add_argument("--force", action="store_true", help="overwrite files not written here")
+    parser.add_argument("--dpi", type=int, default=110, help="PNG resolution (default 110)")
     args = parser.parse_args(argv)
     if not args.data.is_file():
         parser.error(f"no such file: {args.data}")
@@ -136,7 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     manifest.write_text("\n".join(sorted(ours | set(names))) + "\n")
     figures = [_plot_speed(v, s) for s, v in by_speed.items()] + [_plot_means(by_speed)]
     for name, fig in zip(names, figures, strict=True):
-        fig.savefig(args.out / name, dpi=110)
+        fig.savefig(args.out / name, dpi=args.dpi)
         plt.close(fig)
         print(f"wrote {args.out / name}")
     return 0

@@ -616,12 +616,12 @@ def test_summarize_data_prints_the_table(capsys):
 def test_plot_data_writes_pngs_and_keeps_foreign_files(tmp_path):
     plot = _script("plot_data")
     out = tmp_path / "plots"
-    assert plot.main(["--out", str(out)]) == 0
+    assert plot.main(["--out", str(out), "--dpi", "20"]) == 0
     names = ["indentation_100um_s.png", "indentation_120um_s.png", "mean_curves.png"]
     assert all((out / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for n in names)
-    assert plot.main(["--out", str(out)]) == 0  # its own files: overwritten
+    assert plot.main(["--out", str(out), "--dpi", "20"]) == 0  # its own files: overwritten
     other = tmp_path / "other"
     other.mkdir()
     (other / "mean_curves.png").write_text("mine")
-    assert plot.main(["--out", str(other)]) == 1
+    assert plot.main(["--out", str(other), "--dpi", "20"]) == 1
     assert (other / "mean_curves.png").read_text() == "mine"
