@@ -49,14 +49,15 @@ EXPLODE_FACTOR = 10.0  # a particle farther than this many radii from its start 
 class State:
     """One instant of a batch: ``x, v [B, P, 3]``, time ``t`` (s), ``status [B]`` (int).
 
-    ``warm [B, 2, P, 3]`` carries the semi-implicit solver's last solutions (warm start).
+    ``warm`` carries what a step function keeps for the next step: the full model's last CG
+    solutions ``[B, 2, P, 3]`` (warm start), the axisymmetric model's Jacobians and their age.
     """
 
     x: torch.Tensor
     v: torch.Tensor
     t: float
     status: torch.Tensor
-    warm: torch.Tensor | None = None
+    warm: object = None
 
 
 def initial_state(mesh: Mesh, speed: torch.Tensor) -> State:
@@ -289,20 +290,23 @@ semi_implicit_step.order = 1
 METHODS = {"rk4": rk4_step, "semi_implicit": semi_implicit_step}
 
 
-def guard(old: State, new: State, mesh: Mesh) -> State:
+def guard(old: State, new: State, x0: torch.Tensor, radius: float) -> State:
     """Mark individuals that went non-finite or exploded, and freeze them at ``old``.
 
+    ``x0`` is the rest state (any shape after the batch dimension, e.g. ``[P, 3]``); an
+    individual has exploded when a coordinate moved more than ``EXPLODE_FACTOR`` radii.
     A frozen individual keeps its last good state and its status stays non-zero; the rest
     of the batch is untouched.
     """
-    finite = torch.isfinite(new.x).all(-1).all(-1) & torch.isfinite(new.v).all(-1).all(-1)
-    far = (new.x - mesh.x0).norm(dim=-1).amax(-1) > EXPLODE_FACTOR * mesh.radius
+    flat_x, flat_v = new.x.flatten(1), new.v.flatten(1)
+    finite = torch.isfinite(flat_x).all(1) & torch.isfinite(flat_v).all(1)
+    far = (flat_x - x0.flatten()).abs().amax(1) > EXPLODE_FACTOR * radius
     status = old.status.clone()
     status = torch.where((status == OK) & ~finite, torch.full_like(status, NONFINITE), status)
     status = torch.where((status == OK) & far, torch.full_like(status, EXPLODED), status)
-    bad = (status != OK)[:, None, None]
+    bad = (status != OK).reshape(-1, *([1] * (new.x.ndim - 1)))
     warm = new.warm
-    if warm is not None:
+    if isinstance(warm, torch.Tensor):
         warm = torch.where(bad[:, None], torch.zeros_like(warm), warm)
     return State(
         x=torch.where(bad, old.x, new.x),

@@ -32,9 +32,14 @@ class Mesh:
     """Topology and rest geometry, shared by every individual of a batch.
 
     Shapes: ``x0 [P, 3]`` (P = N + 1 particles, centre last), ``links [E, 2]``,
-    ``rest [E]``, ``kind [E]``, ``triangles [T, 3]`` (outward-oriented), ``quad [N, 4]``
+    ``rest [E]``, ``kind [E]``, ``triangles [T, 3]`` (outward-oriented) with weights
+    ``triangle_weight [T]``, ``quad [N, 4]``
     (left, right, up, down neighbours used for the thesis's normals; -1 at the poles),
     and the rest volumes ``v0_polyhedral``, ``v0_disks``. Lengths in µm.
+
+    Each quad between two rings is covered by both of its triangulations at weight 1/2: the
+    enclosed volume is the same either way, but a single diagonal would make the volume's
+    gradient (the pressure force) chiral, twisting the cell about its axis.
     """
 
     n_rings: int
@@ -46,6 +51,7 @@ class Mesh:
     rest: torch.Tensor
     kind: torch.Tensor
     triangles: torch.Tensor
+    triangle_weight: torch.Tensor
     quad: torch.Tensor
     v0_polyhedral: float = float("nan")
     v0_disks: float = float("nan")
@@ -89,6 +95,7 @@ class Mesh:
             self.rest.to(**fl),
             self.kind.to(**ix),
             self.triangles.to(**ix),
+            self.triangle_weight.to(**fl),
             self.quad.to(**ix),
             self.v0_polyhedral,
             self.v0_disks,
@@ -144,6 +151,7 @@ def build_mesh(
     links: list[tuple[int, int]] = []
     kinds: list[int] = []
     triangles: list[tuple[int, int, int]] = []
+    weights: list[float] = []
     quad = torch.full((n_membrane, 4), -1, dtype=torch.long)
     for s in range(n):
         links.append((top, ring(1, s)))
@@ -151,6 +159,7 @@ def build_mesh(
         # Caps, oriented so that (b - a) x (c - a) points outwards.
         triangles.append((top, ring(1, s), ring(1, s + 1)))
         triangles.append((bottom, ring(n_rings, s + 1), ring(n_rings, s)))
+        weights += [1.0, 1.0]
     for r in range(1, n_rings + 1):
         for s in range(n):
             links.append((ring(r, s), ring(r, s + 1)))
@@ -158,8 +167,9 @@ def build_mesh(
                 links.append((ring(r, s), ring(r + 1, s)))
                 a, b = ring(r, s), ring(r, s + 1)
                 c, d = ring(r + 1, s), ring(r + 1, s + 1)
-                triangles.append((a, c, d))
-                triangles.append((a, d, b))
+                # Both diagonals of the quad, each triangle at weight 1/2 (see Mesh).
+                triangles += [(a, c, d), (a, d, b), (a, c, b), (c, d, b)]
+                weights += [0.5] * 4
             up = top if r == 1 else ring(r - 1, s)
             down = bottom if r == n_rings else ring(r + 1, s)
             quad[ring(r, s)] = torch.tensor([ring(r, s - 1), ring(r, s + 1), up, down])
@@ -180,6 +190,7 @@ def build_mesh(
         rest=rest,
         kind=torch.tensor(kinds, dtype=torch.long),
         triangles=torch.tensor(triangles, dtype=torch.long),
+        triangle_weight=torch.tensor(weights, dtype=torch.float64),
         quad=quad,
     )
     # Rest volumes, computed once in float64 and shared by every state of every individual.
@@ -220,17 +231,17 @@ def polyhedral_volume(x: torch.Tensor, mesh: Mesh) -> torch.Tensor:
     """
     t = mesh.triangles
     a, b, c = x[:, t[:, 0]], x[:, t[:, 1]], x[:, t[:, 2]]
-    return (a * torch.linalg.cross(b, c)).sum((-1, -2)) / 6.0
+    return ((a * torch.linalg.cross(b, c)).sum(-1) * mesh.triangle_weight).sum(-1) / 6.0
 
 
 def volume_gradient(x: torch.Tensor, mesh: Mesh) -> torch.Tensor:
     """``∂V/∂x_p [B, P, 3]`` of :func:`polyhedral_volume` (zero on the centre particle)."""
-    t = mesh.triangles
+    t, w = mesh.triangles, mesh.triangle_weight[:, None]
     a, b, c = x[:, t[:, 0]], x[:, t[:, 1]], x[:, t[:, 2]]
     out = torch.zeros_like(x)
-    out.index_add_(1, t[:, 0], torch.linalg.cross(b, c))
-    out.index_add_(1, t[:, 1], torch.linalg.cross(c, a))
-    out.index_add_(1, t[:, 2], torch.linalg.cross(a, b))
+    out.index_add_(1, t[:, 0], w * torch.linalg.cross(b, c))
+    out.index_add_(1, t[:, 1], w * torch.linalg.cross(c, a))
+    out.index_add_(1, t[:, 2], w * torch.linalg.cross(a, b))
     return out / 6.0
 
 

@@ -14,12 +14,15 @@ from dataclasses import dataclass
 
 import torch
 
+from torchcell import axisym, integrate
 from torchcell.forces import ModelConfig, indentation_force, internal_force
-from torchcell.integrate import METHODS, OK, guard, initial_state
+from torchcell.integrate import OK, guard
 from torchcell.mesh import Mesh
 from torchcell.params import check_params
 
 DEFAULT_DT = 2.5e-3  # s: 1,800 steps for the 4.5 s of a 450 µm curve at 100 µm/s
+MODELS = ("axisymmetric", "full")
+METHODS = ("semi_implicit", "rk4")
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,7 @@ def simulate(
     config: ModelConfig = ModelConfig(),
     method: str = "semi_implicit",
     dt: float = DEFAULT_DT,
+    model: str = "axisymmetric",
     position_times: Sequence[float] | None = None,
     **step_options,
 ) -> SimResult:
@@ -61,13 +65,17 @@ def simulate(
 
     ``params [B, 7]`` (genes of :mod:`torchcell.params`), ``speed`` scalar or ``[B]`` (µm/s),
     ``deformation [S]`` or ``[B, S]`` (µm, ≥ 0), ``method`` one of ``"semi_implicit"``
-    (default) or ``"rk4"``, ``dt`` the time step (s). ``step_options`` go to the step
-    function (e.g. ``tol``, ``max_iter`` of the semi-implicit solver). The force at each
-    requested deformation is interpolated linearly in time between steps.
+    (default) or ``"rk4"``, ``dt`` the time step (s). ``model`` picks the state the same
+    particle system is stepped in: ``"axisymmetric"`` (default; exact for this centred load,
+    see :mod:`torchcell.axisym`) or ``"full"`` (every particle in 3-D). ``step_options`` go
+    to the step function (e.g. ``tol``, ``max_iter`` of the full model's CG solver). The
+    force at each requested deformation is interpolated linearly in time between steps.
     """
     check_params(params)
     if method not in METHODS:
-        raise ValueError(f"simulate: method must be one of {sorted(METHODS)}; got {method!r}")
+        raise ValueError(f"simulate: method must be one of {METHODS}; got {method!r}")
+    if model not in MODELS:
+        raise ValueError(f"simulate: model must be one of {MODELS}; got {model!r}")
     if not dt > 0:
         raise ValueError(f"simulate: dt must be > 0 s; got {dt}")
     params = params.to(device=mesh.x0.device, dtype=mesh.x0.dtype)
@@ -85,35 +93,53 @@ def simulate(
     sample_t = d / speed[:, None]
     duration = float(sample_t.max())
     steps = max(1, math.ceil(duration / dt - 1e-9))
-    step_fn = METHODS[method]
+    if model == "full":
+        space, rest = mesh, mesh.x0
+        state = integrate.initial_state(mesh, speed)
+        step_fn = integrate.METHODS[method]
+
+        def top_force(st):
+            return indentation_force(internal_force(st.x, st.v, params, mesh, config), mesh)
+
+        def positions(st):
+            return st.x
+    else:
+        space = axisym.axisym_geometry(mesh, config)
+        rest = axisym.rest_state(space, 1)[0]
+        state = axisym.initial_state(space, speed)
+        step_fn = axisym.METHODS[method]
+
+        def top_force(st):
+            return axisym.generalized_force(st.x, st.v, params, space, config)[:, space.ztop]
+
+        def positions(st):
+            return axisym.expand(st.x, mesh)
+
     record = sorted(position_times) if position_times is not None else []
     record_steps = {min(steps, round(t / dt)): i for i, t in enumerate(record)}
     frames: list[torch.Tensor | None] = [None] * len(record)
 
-    state = initial_state(mesh, speed)
     history = []
     for n in range(steps + 1):
         if n in record_steps:
-            frames[record_steps[n]] = state.x
+            frames[record_steps[n]] = positions(state)
         if n == steps:
-            f_end = internal_force(state.x, state.v, params, mesh, config)
-            history.append(indentation_force(f_end, mesh))
+            history.append(top_force(state))
             break
-        new, f = step_fn(state, params, speed, mesh, config, dt, **step_options)
+        new, f = step_fn(state, params, speed, space, config, dt, **step_options)
         history.append(f)
-        state = guard(state, new, mesh)
+        state = guard(state, new, rest, mesh.radius)
     force_t = torch.stack(history, 1)  # [B, steps + 1], at t = n dt
     force = _interpolate_in_time(force_t, sample_t, dt)
     force = torch.where((state.status == OK)[:, None], force, torch.full_like(force, math.nan))
-    positions = None
     if record:
-        positions = torch.stack([f if f is not None else state.x for f in frames], 1)
+        frames = [f if f is not None else positions(state) for f in frames]
     return SimResult(
         force=force,
         status=state.status,
         steps=steps,
         dt=dt,
-        positions=positions,
+        positions=torch.stack(frames, 1) if record else None,
         position_times=torch.tensor(record) if record else None,
     )
 

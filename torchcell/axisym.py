@@ -1,0 +1,370 @@
+"""The same particle model, written in its axisymmetric coordinates: the fast path.
+
+The thesis's load case is symmetric under the mesh's rotations about the z axis: the sphere,
+the pipette pushing the top pole straight down, the bottom pole fixed, the floor. The
+equations of motion preserve that symmetry, so at every instant ring ``r``'s particles are
+one particle ``(ρ_r, 0, z_r)`` rotated by ``2π s / n_per_ring`` — and the centre particle
+stays on the axis. The state of the full ``[B, P, 3]`` system is then exactly
+
+    q = (ρ_1 … ρ_R, z_1 … z_R, z_centre, z_top)   [B, 2R + 2]
+
+and the force on ring ``r``'s representative particle is the full model's force on it,
+evaluated in closed form from the symmetry (its y component vanishes). Nothing is
+approximated: :func:`expand` rebuilds every particle's position, and the tests check the
+forces and trajectories against the full 3-D model (:mod:`torchcell.forces`).
+
+Why: a step then costs one small dense solve per individual ([B, 2R+2, 2R+2]) with the
+*exact* Jacobian (``torch.func``), instead of a conjugate-gradient solve over all 3·P
+degrees of freedom — two orders of magnitude less work, independent of ``n_per_ring``.
+Its limit: it is valid only for axisymmetric loads and states; an off-axis pipette or a
+symmetry-breaking (buckling) response needs the full model.
+
+Index layout of ``q``: ``RHO = [0, R)``, ``Z = [R, 2R)``, ``ZC = 2R``, ``ZTOP = 2R + 1``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import torch
+
+from torchcell.forces import ModelConfig
+from torchcell.integrate import State
+from torchcell.mesh import Mesh
+from torchcell.params import B1, B2, K1, K2, KAPPA, M, M_C
+
+
+@dataclass(frozen=True)
+class Axisym:
+    """Rest geometry of a mesh in axisymmetric coordinates (float tensors on one device).
+
+    ``rho0, z0 [R]`` ring radii and heights; ``meridian_rest [R+1]`` rest lengths of the
+    links between consecutive levels (top pole, rings, bottom pole); ``hoop_rest [R]`` of
+    the links along each ring; ``shape`` the ratio of a ring polygon's area to ``ρ²``.
+    """
+
+    n_rings: int
+    n_per_ring: int
+    radius: float
+    centre: bool
+    rho0: torch.Tensor
+    z0: torch.Tensor
+    meridian_rest: torch.Tensor
+    hoop_rest: torch.Tensor
+    half_angle_sin: float
+    shape: float
+    area: float
+    v0: float
+
+    @property
+    def n_dof(self) -> int:
+        return 2 * self.n_rings + 2
+
+    @property
+    def zc(self) -> int:
+        return 2 * self.n_rings
+
+    @property
+    def ztop(self) -> int:
+        return 2 * self.n_rings + 1
+
+
+def axisym_geometry(mesh: Mesh, config: ModelConfig) -> Axisym:
+    """The :class:`Axisym` of ``mesh`` (its dtype and device)."""
+    r, n = mesh.n_rings, mesh.n_per_ring
+    ring0 = mesh.x0[1 : 1 + r * n : n]  # slot 0 of every ring, [R, 3]
+    rho0, z0 = ring0[:, 0], ring0[:, 2]
+    zeros = torch.zeros(1, dtype=rho0.dtype, device=rho0.device)
+    lev_rho = torch.cat([zeros, rho0, zeros])
+    lev_z = torch.cat([mesh.x0[mesh.top, 2:], z0, mesh.x0[mesh.bottom, 2:]])
+    meridian_rest = torch.hypot(lev_rho[1:] - lev_rho[:-1], lev_z[1:] - lev_z[:-1])
+    half = math.sin(math.pi / n)
+    shape = 0.5 * n * math.sin(2 * math.pi / n) if config.volume == "polyhedral" else math.pi
+    v0 = mesh.v0_polyhedral if config.volume == "polyhedral" else mesh.v0_disks
+    return Axisym(
+        n_rings=r,
+        n_per_ring=n,
+        radius=mesh.radius,
+        centre=mesh.centre,
+        rho0=rho0,
+        z0=z0,
+        meridian_rest=meridian_rest,
+        hoop_rest=2.0 * rho0 * half,
+        half_angle_sin=half,
+        shape=shape,
+        area=mesh.area,
+        v0=v0,
+    )
+
+
+def rest_state(geo: Axisym, batch: int) -> torch.Tensor:
+    """``q [B, 2R+2]`` of the undeformed sphere."""
+    q = torch.cat(
+        [geo.rho0, geo.z0, geo.rho0.new_tensor([0.0, geo.radius])],
+    )
+    return q.expand(batch, -1).clone()
+
+
+def levels(q: torch.Tensor, geo: Axisym) -> tuple[torch.Tensor, torch.Tensor]:
+    """Radii and heights ``[B, R+2]`` of the levels top pole, rings 1…R, bottom pole."""
+    r = geo.n_rings
+    zero = torch.zeros_like(q[:, :1])
+    rho = torch.cat([zero, q[:, :r], zero], 1)
+    z = torch.cat([q[:, geo.ztop : geo.ztop + 1], q[:, r : 2 * r], zero - geo.radius], 1)
+    return rho, z
+
+
+def volume(q: torch.Tensor, geo: Axisym) -> torch.Tensor:
+    """Enclosed volume ``[B]``: the stack of ring-polygon frusta (exact for the mesh)."""
+    rho, z = levels(q, geo)
+    a, b = rho[:, :-1], rho[:, 1:]
+    return (geo.shape / 3.0 * (z[:, :-1] - z[:, 1:]) * (a * a + a * b + b * b)).sum(1)
+
+
+def generalized_force(
+    q: torch.Tensor, qd: torch.Tensor, params: torch.Tensor, geo: Axisym, config: ModelConfig
+) -> torch.Tensor:
+    """The full model's force on each representative particle, ``[B, 2R+2]`` (µN).
+
+    Entries: radial and vertical force on one particle of each ring, the vertical force on
+    the centre particle, and the vertical internal force on the top pole (the indentation
+    force, eq. 3.31).
+    """
+    r, n = geo.n_rings, geo.n_per_ring
+    k1, k2 = params[:, K1, None], params[:, K2, None]
+    b1, b2 = params[:, B1, None], params[:, B2, None]
+    rho, z = levels(q, geo)
+    rho_d, z_d = levels(qd, geo)
+    z_d = z_d.clone()
+    z_d[:, -1] = 0.0  # the fixed bottom pole
+    zc, zc_d = q[:, geo.zc : geo.zc + 1], qd[:, geo.zc : geo.zc + 1]
+
+    # Meridian springs between consecutive levels: force on the upper level of each band.
+    d_rho, d_z = rho[:, 1:] - rho[:, :-1], z[:, 1:] - z[:, :-1]
+    length = torch.hypot(d_rho, d_z)
+    tension = k1 * (length - geo.meridian_rest) / length
+    band_rho, band_z = tension * d_rho, tension * d_z  # [B, R+1]
+    f_rho = band_rho[:, 1:] - band_rho[:, :-1]  # rings: band below minus band above
+    f_z = band_z[:, 1:] - band_z[:, :-1]
+    top_z = n * band_z[:, 0]
+
+    # Hoop springs to the two ring neighbours: their sum points to the axis.
+    hoop = 2.0 * geo.half_angle_sin * q[:, :r]
+    f_rho = f_rho - 2.0 * geo.half_angle_sin * k1 * (hoop - geo.hoop_rest)
+
+    # Isotropic membrane damping.
+    f_rho = f_rho - b1 * qd[:, :r]
+    f_z = f_z - b1 * qd[:, r : 2 * r]
+    top_z = top_z - b1[:, 0] * qd[:, geo.ztop]
+
+    # Centre springs and Kelvin–Voigt dashpots, from every level to the centre particle.
+    centre_z = torch.zeros_like(top_z)
+    if geo.centre:
+        c_rho, c_z = -rho, zc - z
+        c_len = torch.hypot(c_rho, c_z)
+        u_rho, u_z = c_rho / c_len, c_z / c_len
+        rel = u_rho * (-rho_d) + u_z * (zc_d - z_d)
+        mag = k2 * (c_len - geo.radius) + b2 * rel
+        fc_rho, fc_z = mag * u_rho, mag * u_z  # on each level's particle, [B, R+2]
+        f_rho = f_rho + fc_rho[:, 1:-1]
+        f_z = f_z + fc_z[:, 1:-1]
+        top_z = top_z + fc_z[:, 0]
+        multiplicity = fc_z.new_ones(r + 2)
+        multiplicity[1:-1] = n
+        centre_z = -(fc_z * multiplicity).sum(1)
+
+    # Hydraulic pressure.
+    dp = -(volume(q, geo) - geo.v0) / (params[:, KAPPA] * geo.v0)
+    g_rho, g_z, g_top = _pressure_direction(rho, z, geo, config)
+    f_rho = f_rho + dp[:, None] * g_rho
+    f_z = f_z + dp[:, None] * g_z
+    top_z = top_z + dp * g_top
+    return torch.cat([f_rho, f_z, centre_z[:, None], top_z[:, None]], 1)
+
+
+def _pressure_direction(rho, z, geo: Axisym, config: ModelConfig):
+    """Per-particle pressure vector ``g`` on ring particles (ρ, z) and the top pole (z)."""
+    n = geo.n_per_ring
+    if config.pressure == "gradient":
+        # ∂V/∂(ρ_i, z_i) of the frustum stack, per particle (a ring holds n particles).
+        a, b = rho[:, :-1], rho[:, 1:]
+        dz = z[:, :-1] - z[:, 1:]
+        quad = a * a + a * b + b * b
+        s = geo.shape / 3.0
+        dv_dz = s * (torch.cat([quad, torch.zeros_like(quad[:, :1])], 1)
+                     - torch.cat([torch.zeros_like(quad[:, :1]), quad], 1))
+        dv_drho_upper = s * dz * (2 * a + b)  # band i's derivative wrt its upper radius
+        dv_drho_lower = s * dz * (2 * b + a)
+        dv_drho = dv_drho_upper[:, 1:] + dv_drho_lower[:, :-1]  # rings 1..R
+        return dv_drho / n, dv_dz[:, 1:-1] / n, dv_dz[:, 0]
+    # The thesis's ΔP · A · n_p with the four-neighbour normal (3.20).
+    up_rho, down_rho = rho[:, :-2], rho[:, 2:]
+    up_z, down_z = z[:, :-2], z[:, 2:]
+    nr, nz = up_z - down_z, -(up_rho - down_rho)
+    norm = torch.hypot(nr, nz).clamp_min(1e-30)
+    nr, nz = nr / norm, nz / norm
+    n_membrane = geo.n_rings * n + 2
+    centroid = (z[:, 0] + z[:, -1] + n * z[:, 1:-1].sum(1)) / n_membrane
+    outward = torch.sign(nr * rho[:, 1:-1] + nz * (z[:, 1:-1] - centroid[:, None]))
+    outward = torch.where(outward == 0, torch.ones_like(outward), outward)
+    top = torch.sign(z[:, 0] - centroid)
+    return geo.area * nr * outward, geo.area * nz * outward, geo.area * top
+
+
+def expand(q: torch.Tensor, mesh: Mesh) -> torch.Tensor:
+    """Every particle's position ``[B, P, 3]`` (the full model's layout) from ``q``."""
+    r, n = mesh.n_rings, mesh.n_per_ring
+    phi = torch.arange(n, dtype=q.dtype, device=q.device) * (2 * math.pi / n)
+    rho, z = q[:, :r, None], q[:, r : 2 * r, None]
+    rings = torch.stack(
+        [rho * torch.cos(phi), rho * torch.sin(phi), z.expand(-1, -1, n)], -1
+    ).reshape(q.shape[0], r * n, 3)
+    zeros = torch.zeros_like(q[:, :1])
+    top = torch.cat([zeros, zeros, q[:, -1:]], 1)[:, None]
+    bottom = torch.cat([zeros, zeros, zeros - mesh.radius], 1)[:, None]
+    centre = torch.cat([zeros, zeros, q[:, 2 * r : 2 * r + 1]], 1)[:, None]
+    return torch.cat([top, rings, bottom, centre], 1)
+
+
+def reduce(x: torch.Tensor, mesh: Mesh) -> torch.Tensor:
+    """``q`` from full positions ``x [B, P, 3]`` (slot 0 of each ring; exact if symmetric)."""
+    r, n = mesh.n_rings, mesh.n_per_ring
+    ring0 = x[:, 1 : 1 + r * n : n]
+    return torch.cat(
+        [ring0[..., 0], ring0[..., 2], x[:, mesh.centre_index, 2:], x[:, mesh.top, 2:]], 1
+    )
+
+
+def initial_state(geo: Axisym, speed: torch.Tensor) -> State:
+    """The sphere at rest, the top pole moving at ``−speed ẑ``; ``speed [B]`` (µm/s)."""
+    q = rest_state(geo, speed.shape[0]).to(speed.dtype)
+    q, qd = enforce_boundary(q, torch.zeros_like(q), 0.0, speed, geo, ModelConfig(floor=False))
+    return State(x=q, v=qd, t=0.0, status=torch.zeros_like(speed, dtype=torch.long))
+
+
+def enforce_boundary(q, qd, t: float, speed, geo: Axisym, config: ModelConfig):
+    """The boundary conditions of :func:`torchcell.integrate.enforce_boundary`, in ``q``.
+
+    Top pole on its path ``z = R − speed·t`` at ``−speed``; the bottom pole is not a degree
+    of freedom (fixed); ring particles below the floor ``z = −R`` are put back on it and lose
+    their downward velocity.
+    """
+    q, qd = q.clone(), qd.clone()
+    q[:, geo.ztop] = geo.radius - speed * t
+    qd[:, geo.ztop] = -speed
+    if config.floor:
+        z, zd = q[:, geo.n_rings : geo.zc], qd[:, geo.n_rings : geo.zc]
+        below = z < -geo.radius
+        q[:, geo.n_rings : geo.zc] = torch.where(below, torch.full_like(z, -geo.radius), z)
+        qd[:, geo.n_rings : geo.zc] = torch.where(below, zd.clamp_min(0.0), zd)
+    return q, qd
+
+
+def dof_mask(q: torch.Tensor, force: torch.Tensor, geo: Axisym, config: ModelConfig):
+    """``[B, 2R+2]``: 1 for the coordinates the dynamics move this step.
+
+    Excludes the driven top pole and the heights of rings resting on the floor and pushed
+    into it (the rule of :func:`torchcell.integrate.floor_contact`).
+    """
+    mask = torch.ones_like(q)
+    mask[:, geo.ztop] = 0.0
+    if config.floor:
+        rings = slice(geo.n_rings, geo.zc)
+        contact = (q[:, rings] <= -geo.radius * (1.0 - 1e-6)) & (force[:, rings] <= 0)
+        mask[:, rings] = (~contact).to(q.dtype)
+    return mask
+
+
+def coordinate_mass(params: torch.Tensor, geo: Axisym) -> torch.Tensor:
+    """``[B, 2R+2]``: the mass behind each coordinate (``m``, or ``m_c`` for the centre)."""
+    mass = params[:, M, None].expand(-1, geo.n_dof).clone()
+    mass[:, geo.zc] = params[:, M_C]
+    return mass
+
+
+def rk4_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: float):
+    """Classic RK4 on ``(q, q̇)`` (order 4); the reference integrator."""
+
+    def accel(q, qd):
+        f = generalized_force(q, qd, params, geo, config)
+        return f, f / mass * dof_mask(q, f, geo, config)
+
+    mass = coordinate_mass(params, geo)
+    q, qd = state.x, state.v
+    force, a1 = accel(q, qd)
+    v2 = qd + 0.5 * h * a1
+    _, a2 = accel(q + 0.5 * h * qd, v2)
+    v3 = qd + 0.5 * h * a2
+    _, a3 = accel(q + 0.5 * h * v2, v3)
+    v4 = qd + h * a3
+    _, a4 = accel(q + h * v3, v4)
+    q_new = q + h / 6.0 * (qd + 2 * v2 + 2 * v3 + v4)
+    qd_new = qd + h / 6.0 * (a1 + 2 * a2 + 2 * a3 + a4)
+    q_new, qd_new = enforce_boundary(q_new, qd_new, state.t + h, speed, geo, config)
+    return replace(state, x=q_new, v=qd_new, t=state.t + h), force[:, geo.ztop]
+
+
+rk4_step.order = 4
+
+
+def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
+    """``F``, ``∂F/∂q`` and ``∂F/∂q̇`` ``[B, D, D]`` by forward-mode autodiff (exact)."""
+    b, d = q.shape
+    eye = torch.eye(d, dtype=q.dtype, device=q.device)
+    zero = torch.zeros(d, d, dtype=q.dtype, device=q.device)
+    # 2D tangent directions per individual, stacked along the batch: [2D·B, D].
+    tq = torch.cat([eye, zero]).repeat_interleave(b, 0)
+    tv = torch.cat([zero, eye]).repeat_interleave(b, 0)
+
+    def f(qq, vv):
+        return generalized_force(qq, vv, params.repeat(2 * d, 1), geo, config)
+
+    force, jvp = torch.func.jvp(f, (q.repeat(2 * d, 1), qd.repeat(2 * d, 1)), (tq, tv))
+    cols = jvp.reshape(2 * d, b, d).permute(1, 2, 0)  # [B, D(row), 2D(col)]
+    return force[:b], cols[..., :d], cols[..., d:]
+
+
+def semi_implicit_step(
+    state: State,
+    params,
+    speed,
+    geo: Axisym,
+    config: ModelConfig,
+    h: float,
+    jacobian_every: int = 8,
+):
+    """Linearly implicit Euler (a Rosenbrock–W method), order 1.
+
+    ``(M − h D − h² K) Δq̇ = h (F + h K q̇)``, ``q̇' = q̇ + Δq̇``, ``q' = q + h q̇'`` with
+    ``K = ∂F/∂q`` and ``D = ∂F/∂q̇`` evaluated exactly (:func:`jacobians`) every
+    ``jacobian_every`` steps and reused in between (the order of a W-method does not depend
+    on the Jacobian's age; the matrix changes slowly under a steady drive). The driven top
+    pole and floor contacts are held (masked rows and columns).
+    """
+    q, qd = state.x, state.v
+    cached = state.warm
+    if cached is None or cached[2] >= jacobian_every:
+        force, jq, jv = jacobians(q, qd, params, geo, config)
+        age = 0
+    else:
+        jq, jv, age = cached
+        force = generalized_force(q, qd, params, geo, config)
+    mask = dof_mask(q, force, geo, config)
+    mass = coordinate_mass(params, geo)
+    a = torch.diag_embed(mass) - h * jv - (h * h) * jq
+    rhs = h * (force + h * (jq @ qd[..., None])[..., 0])
+    keep = mask[:, :, None] * mask[:, None, :]
+    a = a * keep + torch.diag_embed(1.0 - mask)
+    dqd = torch.linalg.solve(a, (rhs * mask)[..., None])[..., 0]
+    qd_new = qd + dqd * mask
+    q_new = q + h * qd_new
+    q_new, qd_new = enforce_boundary(q_new, qd_new, state.t + h, speed, geo, config)
+    new = replace(state, x=q_new, v=qd_new, t=state.t + h, warm=(jq, jv, age + 1))
+    return new, force[:, geo.ztop]
+
+
+semi_implicit_step.order = 1
+
+METHODS = {"rk4": rk4_step, "semi_implicit": semi_implicit_step}
+
