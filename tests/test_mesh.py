@@ -249,13 +249,17 @@ def test_disk_volume_tracks_a_vertical_squeeze(mesh48):
     )
 
 
-def test_mesh_casts_to_float32_keeping_float64_rest_volumes():
+def test_float32_mesh_rest_volume_is_that_of_its_rounded_rest_positions():
     mesh = build_mesh(4, 8, dtype=torch.float32)
     assert mesh.x0.dtype == torch.float32 and mesh.rest.dtype == torch.float32
     assert mesh.links.dtype == torch.long
+    # V0 is the float64 volume of the float32-rounded rest positions, so V(x0) - V0 = 0 ...
+    m64 = mesh.to(dtype=torch.float64)
     assert mesh.v0_polyhedral == pytest.approx(
-        polyhedron_volume_closed_form(4, 8, 350.0), rel=1e-12
+        float(polyhedral_volume(m64.x0[None], m64)[0]), rel=1e-14
     )
+    # ... and it differs from the exact polyhedron only by that rounding.
+    assert mesh.v0_polyhedral == pytest.approx(polyhedron_volume_closed_form(4, 8, 350.0), rel=1e-6)
 
 
 @pytest.mark.parametrize(

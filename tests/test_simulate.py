@@ -126,28 +126,15 @@ def test_simulate_rejects_bad_inputs_naming_the_problem(mesh48, kwargs, match):
         simulate(call.pop("params"), call.pop("speed"), call.pop("deformation"), mesh48, **call)
 
 
-# --- library bugs, pinned ------------------------------------------------------------------
+# --- behaviours once broken, and one known float32 limit ---
 
 
-@pytest.mark.xfail(
-    reason="simulate keys recorded frames by step index; two position_times that round to the "
-    "same step overwrite each other and the lost frame is silently filled with the final state",
-    raises=AssertionError,
-    strict=True,
-)
 def test_position_times_on_the_same_step_record_the_same_frame(mesh48):
     p = _typical()[None]
     r = simulate(p, 100.0, [20.0], mesh48, position_times=[0.1, 0.1001], **FULL)
     assert torch.equal(r.positions[0, 0], r.positions[0, 1])
 
 
-@pytest.mark.xfail(
-    reason="the rest volume V0 is kept as a float64 number while V is summed in the mesh dtype; "
-    "in float32 V(x0) − V0 ≈ 1e-7 V0, so the rest cell feels ΔP ≈ −1e-7/κ (−44 µN on the top "
-    "pole of the 4x8 mesh at κ = 1e-4)",
-    raises=AssertionError,
-    strict=True,
-)
 def test_a_float32_cell_at_rest_feels_no_pressure():
     mesh = build_mesh(4, 8, dtype=torch.float32)
     p = _typical(kappa=1e-4).float()[None]
@@ -158,9 +145,10 @@ def test_a_float32_cell_at_rest_feels_no_pressure():
 
 
 @pytest.mark.xfail(
-    reason="float32 pressure at stiff compressibility: V − V0 is a difference of two ~1.5e8 µm³ "
-    "numbers, so its float32 rounding (~10 µm³) times 1/(κV0) shifts the force by ~10 % of "
-    "peak at κ = 1e-2 µm²/µN, inside the GA's bounds",
+    reason="float32 pressure at stiff compressibility: V − V0 is now formed in float64, but the "
+    "positions themselves are float32 (rounding ~3e-5 µm at R = 350 µm); at κ = 1e-2 µm²/µN the "
+    "rounded volume still shifts the force by several % of peak. Storing displacements from the "
+    "rest state instead of positions would fix it; until then use float64 for stiff κ",
     raises=AssertionError,
     strict=True,
 )

@@ -1,7 +1,7 @@
 """torchcell: batched particle-system mechanics of cell microinjection.
 
-Units inside the library: micrometres (µm), seconds (s), micronewtons (µN), and so
-micrograms (µg) for mass (µN = µg·µm/s²). Data files keep the thesis's units (mN, ms) and
+Units inside the library: micrometres (µm), seconds (s), micronewtons (µN); mass then comes
+in µN·s²/µm, which is exactly 1 kg (see :mod:`torchcell.params`). Data files keep the thesis's units (mN, ms) and
 are converted at the boundary (:mod:`torchcell.data`).
 """
 

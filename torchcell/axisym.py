@@ -32,7 +32,7 @@ import torch
 from torchcell.forces import ModelConfig
 from torchcell.integrate import State
 from torchcell.mesh import Mesh
-from torchcell.params import B1, B2, K1, K2, KAPPA, M, M_C
+from torchcell.params import B1, B2, K1, K2, KAPPA, M_C, M
 
 
 @dataclass(frozen=True)
@@ -81,8 +81,7 @@ def axisym_geometry(mesh: Mesh, config: ModelConfig) -> Axisym:
     meridian_rest = torch.hypot(lev_rho[1:] - lev_rho[:-1], lev_z[1:] - lev_z[:-1])
     half = math.sin(math.pi / n)
     shape = 0.5 * n * math.sin(2 * math.pi / n) if config.volume == "polyhedral" else math.pi
-    v0 = mesh.v0_polyhedral if config.volume == "polyhedral" else mesh.v0_disks
-    return Axisym(
+    geo = Axisym(
         n_rings=r,
         n_per_ring=n,
         radius=mesh.radius,
@@ -94,8 +93,11 @@ def axisym_geometry(mesh: Mesh, config: ModelConfig) -> Axisym:
         half_angle_sin=half,
         shape=shape,
         area=mesh.area,
-        v0=v0,
+        v0=math.nan,
     )
+    # The rest volume of the rest state as stored (float32 rounding included), in float64,
+    # so that V − V0 is exactly zero at rest in every dtype.
+    return replace(geo, v0=float(volume(rest_state(geo, 1).double(), geo)[0]))
 
 
 def rest_state(geo: Axisym, batch: int) -> torch.Tensor:
@@ -175,7 +177,8 @@ def generalized_force(
         centre_z = -(fc_z * multiplicity).sum(1)
 
     # Hydraulic pressure.
-    dp = -(volume(q, geo) - geo.v0) / (params[:, KAPPA] * geo.v0)
+    # V − V0 is a small difference of large numbers: form it in float64 whatever the dtype.
+    dp = -(volume(q.double(), geo) - geo.v0).to(q.dtype) / (params[:, KAPPA] * geo.v0)
     g_rho, g_z, g_top = _pressure_direction(rho, z, geo, config)
     f_rho = f_rho + dp[:, None] * g_rho
     f_z = f_z + dp[:, None] * g_z
@@ -192,8 +195,10 @@ def _pressure_direction(rho, z, geo: Axisym, config: ModelConfig):
         dz = z[:, :-1] - z[:, 1:]
         quad = a * a + a * b + b * b
         s = geo.shape / 3.0
-        dv_dz = s * (torch.cat([quad, torch.zeros_like(quad[:, :1])], 1)
-                     - torch.cat([torch.zeros_like(quad[:, :1]), quad], 1))
+        dv_dz = s * (
+            torch.cat([quad, torch.zeros_like(quad[:, :1])], 1)
+            - torch.cat([torch.zeros_like(quad[:, :1]), quad], 1)
+        )
         dv_drho_upper = s * dz * (2 * a + b)  # band i's derivative wrt its upper radius
         dv_drho_lower = s * dz * (2 * b + a)
         dv_drho = dv_drho_upper[:, 1:] + dv_drho_lower[:, :-1]  # rings 1..R
@@ -367,4 +372,3 @@ def semi_implicit_step(
 semi_implicit_step.order = 1
 
 METHODS = {"rk4": rk4_step, "semi_implicit": semi_implicit_step}
-

@@ -28,7 +28,9 @@ class ModelConfig:
     - ``pressure``: ``"gradient"`` (default) applies ``ΔP ∂V/∂x_p``, the exact work-conjugate
       of the mesh volume, so pressure has an energy ``(V − V0)² / (2κV0)``; ``"normal"`` is the
       thesis's ``ΔP · A · n_p`` with the equal-area share ``A = 4πR²/N`` and the four-neighbour
-      normal (not the gradient of an energy). Both agree to leading order on a smooth mesh.
+      normal (not the gradient of an energy). Their total work agrees as the mesh refines,
+      but particle by particle they differ by 30–40 % on the lat/long mesh: near the poles a
+      particle owns far less area than the equal share.
     - ``volume``: ``"polyhedral"`` (default; exact for the mesh) or the thesis's ``"disks"``
       (frusta between ring levels). ``"gradient"`` pressure needs ``"polyhedral"``.
     - ``floor``: keep every particle at or above the floor ``z = −R``.
@@ -121,14 +123,17 @@ def pressure_change(
     x: torch.Tensor, params: torch.Tensor, mesh: Mesh, config: ModelConfig
 ) -> torch.Tensor:
     """``ΔP = −(V − V0) / (κ V0)`` (eq. 3.5), ``[B]``, in µN/µm²."""
+    # V − V0 is a small difference of large numbers: form it in float64 whatever the dtype.
     v0 = rest_volume(mesh, config)
-    return -(volume(x, mesh, config) - v0) / (params[:, KAPPA] * v0)
+    dv = (volume(x.double(), mesh.to(dtype=torch.float64), config) - v0).to(x.dtype)
+    return -dv / (params[:, KAPPA] * v0)
 
 
 def pressure_energy(x: torch.Tensor, params: torch.Tensor, mesh: Mesh) -> torch.Tensor:
     """``(V − V0)² / (2 κ V0)`` for the polyhedral volume, ``[B]``: the energy of ``"gradient"``."""
     v0 = mesh.v0_polyhedral
-    return (polyhedral_volume(x, mesh) - v0) ** 2 / (2.0 * params[:, KAPPA] * v0)
+    dv = (polyhedral_volume(x.double(), mesh.to(dtype=torch.float64)) - v0).to(x.dtype)
+    return dv**2 / (2.0 * params[:, KAPPA] * v0)
 
 
 def thesis_normals(x: torch.Tensor, mesh: Mesh) -> torch.Tensor:

@@ -85,7 +85,7 @@ class Mesh:
         """The same mesh with its tensors on ``device`` and floats in ``dtype``."""
         fl = {"device": device, "dtype": dtype}
         ix = {"device": device}
-        return Mesh(
+        mesh = Mesh(
             self.n_rings,
             self.n_per_ring,
             self.radius,
@@ -100,6 +100,7 @@ class Mesh:
             self.v0_polyhedral,
             self.v0_disks,
         )
+        return _with_rest_volumes(mesh)
 
 
 def parse_mesh_spec(text: str) -> tuple[int, int]:
@@ -193,14 +194,19 @@ def build_mesh(
         triangle_weight=torch.tensor(weights, dtype=torch.float64),
         quad=quad,
     )
-    # Rest volumes, computed once in float64 and shared by every state of every individual.
-    x0 = mesh.x0[None]
-    mesh = replace(
-        mesh,
-        v0_polyhedral=float(polyhedral_volume(x0, mesh)[0]),
-        v0_disks=float(disk_volume(x0, mesh)[0]),
-    )
     return mesh.to(device=device, dtype=dtype)
+
+
+def _with_rest_volumes(mesh: Mesh) -> Mesh:
+    """The mesh with its rest volumes: those of ``x0`` *as stored* (after any rounding to
+    float32), computed in float64, so that ``V(x0) − V0`` is zero in every dtype."""
+    x0 = mesh.x0.double()[None]
+    m64 = replace(mesh, x0=x0[0], triangle_weight=mesh.triangle_weight.double())
+    return replace(
+        mesh,
+        v0_polyhedral=float(polyhedral_volume(x0, m64)[0]),
+        v0_disks=float(disk_volume(x0, m64)[0]),
+    )
 
 
 def polyhedron_volume_closed_form(n_rings: int, n_per_ring: int, radius: float) -> float:

@@ -116,13 +116,15 @@ def simulate(
             return axisym.expand(st.x, mesh)
 
     record = sorted(position_times) if position_times is not None else []
-    record_steps = {min(steps, round(t / dt)): i for i, t in enumerate(record)}
+    record_steps: dict[int, list[int]] = {}
+    for i, t in enumerate(record):
+        record_steps.setdefault(min(steps, round(t / dt)), []).append(i)
     frames: list[torch.Tensor | None] = [None] * len(record)
 
     history = []
     for n in range(steps + 1):
-        if n in record_steps:
-            frames[record_steps[n]] = positions(state)
+        for i in record_steps.get(n, []):
+            frames[i] = positions(state)
         if n == steps:
             history.append(top_force(state))
             break
@@ -132,8 +134,6 @@ def simulate(
     force_t = torch.stack(history, 1)  # [B, steps + 1], at t = n dt
     force = _interpolate_in_time(force_t, sample_t, dt)
     force = torch.where((state.status == OK)[:, None], force, torch.full_like(force, math.nan))
-    if record:
-        frames = [f if f is not None else positions(state) for f in frames]
     return SimResult(
         force=force,
         status=state.status,
