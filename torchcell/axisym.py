@@ -337,14 +337,16 @@ def semi_implicit_step(
     geo: Axisym,
     config: ModelConfig,
     h: float,
-    jacobian_every: int = 8,
+    jacobian_every: int = 1,
 ):
     """Linearly implicit Euler (a Rosenbrock–W method), order 1.
 
     ``(M − h D − h² K) Δq̇ = h (F + h K q̇)``, ``q̇' = q̇ + Δq̇``, ``q' = q + h q̇'`` with
     ``K = ∂F/∂q`` and ``D = ∂F/∂q̇`` evaluated exactly (:func:`jacobians`) every
-    ``jacobian_every`` steps and reused in between (the order of a W-method does not depend
-    on the Jacobian's age; the matrix changes slowly under a steady drive). The driven top
+    ``jacobian_every`` steps (default: every step) and reused in between. Reuse keeps the
+    order (a W-method's order does not depend on the Jacobian's age) but not the stability:
+    with reuse every 8 steps ~29 % of random in-bound parameter sets blew up over a 450 µm
+    curve, against ~9 % with a fresh Jacobian every step (see the README). The driven top
     pole and floor contacts are held (masked rows and columns).
     """
     q, qd = state.x, state.v

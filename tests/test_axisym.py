@@ -1,0 +1,168 @@
+"""The axisymmetric fast path is the full model restricted to rotation-symmetric states."""
+
+import math
+
+import pytest
+import torch
+
+from torchcell import axisym
+from torchcell.forces import ModelConfig, internal_force
+from torchcell.integrate import EXPLODED, NONFINITE, OK
+from torchcell.mesh import build_mesh
+from torchcell.params import log_uniform, make_params
+from torchcell.simulate import simulate
+
+CONFIGS = [
+    ModelConfig(),
+    ModelConfig(pressure="normal"),
+    ModelConfig(pressure="normal", volume="disks"),
+]
+
+
+def _typical(**over):
+    genes = dict(m=1e-7, m_c=1e-7, k1=1.0, k2=0.1, b1=1e-3, b2=1e-2, kappa=1.0)
+    genes.update(over)
+    return make_params(**genes)
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+@pytest.mark.parametrize("centre", [True, False])
+def test_generalized_force_equals_the_full_models_force_on_a_symmetric_state(config, centre):
+    mesh = build_mesh(5, 10, centre=centre, dtype=torch.float64)
+    geo = axisym.axisym_geometry(mesh, config)
+    gen = torch.Generator().manual_seed(3)
+    p = log_uniform(4, gen)
+    q = axisym.rest_state(geo, 4) + 15 * torch.randn(
+        4, geo.n_dof, generator=gen, dtype=torch.float64
+    )
+    qd = 40 * torch.randn(4, geo.n_dof, generator=gen, dtype=torch.float64)
+    x, v = axisym.expand(q, mesh), axisym.expand(qd, mesh)
+    v[:, mesh.bottom] = 0.0  # expand() places the bottom pole at -R; its velocity is 0
+    full = internal_force(x, v, p, mesh, config)
+    reduced = axisym.generalized_force(q, qd, p, geo, config)
+    scale = full.abs().max()
+    assert (axisym.reduce(full, mesh) - reduced).abs().max() < 1e-11 * scale
+    # By symmetry the full force on each ring's slot-0 particle has no azimuthal component.
+    slot0 = full[:, 1 : mesh.bottom : mesh.n_per_ring, 1]
+    assert slot0.abs().max() < 1e-11 * scale
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_rest_state_feels_no_force_and_has_the_meshs_volume(config):
+    mesh = build_mesh(6, 12, dtype=torch.float32)
+    geo = axisym.axisym_geometry(mesh, config)
+    q = axisym.rest_state(geo, 2)
+    f = axisym.generalized_force(
+        q, torch.zeros_like(q), _typical(kappa=1e-4)[None].float().expand(2, -1), geo, config
+    )
+    assert f.abs().max() < 1e-3  # µN, with the stiffest pressure in bounds
+    v0 = mesh.v0_polyhedral if config.volume == "polyhedral" else mesh.v0_disks
+    assert geo.v0 == pytest.approx(v0, rel=1e-6)  # float32 rounding of the rest positions
+
+
+def test_expand_then_reduce_is_the_identity_and_matches_the_mesh_at_rest():
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    geo = axisym.axisym_geometry(mesh, ModelConfig())
+    q = axisym.rest_state(geo, 1)
+    assert torch.allclose(axisym.expand(q, mesh)[0], mesh.x0, atol=1e-10)
+    q2 = q + torch.randn_like(q)
+    assert torch.equal(axisym.reduce(axisym.expand(q2, mesh), mesh), q2)
+
+
+def test_exact_jacobians_match_finite_differences():
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    config = ModelConfig()
+    geo = axisym.axisym_geometry(mesh, config)
+    gen = torch.Generator().manual_seed(0)
+    p = log_uniform(2, gen)
+    q = axisym.rest_state(geo, 2) + 5 * torch.randn(
+        2, geo.n_dof, generator=gen, dtype=torch.float64
+    )
+    qd = torch.randn(2, geo.n_dof, generator=gen, dtype=torch.float64)
+    force, jq, jv = axisym.jacobians(q, qd, p, geo, config)
+    eps = 1e-5
+    atol = 1e-9 * float(force.abs().max()) / eps  # round-off of the central differences
+    for j in range(geo.n_dof):
+        e = torch.zeros_like(q)
+        e[:, j] = eps
+        fd_q = (
+            axisym.generalized_force(q + e, qd, p, geo, config)
+            - axisym.generalized_force(q - e, qd, p, geo, config)
+        ) / (2 * eps)
+        fd_v = (
+            axisym.generalized_force(q, qd + e, p, geo, config)
+            - axisym.generalized_force(q, qd - e, p, geo, config)
+        ) / (2 * eps)
+        assert torch.allclose(jq[..., j], fd_q, rtol=1e-5, atol=atol)
+        assert torch.allclose(jv[..., j], fd_v, rtol=1e-5, atol=atol)
+
+
+def test_axisymmetric_and_full_models_follow_the_same_trajectory_before_any_buckling():
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    # Slow dynamics and a converged RK4 in both, so that only the state representation differs.
+    p = torch.stack([_typical(m=1e-3, m_c=1e-3), _typical(m=1e-3, m_c=1e-3, k1=3.0, b2=0.05)])
+    d = torch.linspace(0.0, 60.0, 7)
+    kw = dict(dt=1e-3, method="rk4", position_times=[0.3, 0.6])
+    full = simulate(p, torch.tensor([100.0, 120.0]), d, mesh, model="full", **kw)
+    fast = simulate(p, torch.tensor([100.0, 120.0]), d, mesh, model="axisymmetric", **kw)
+    assert (full.status == OK).all() and (fast.status == OK).all()
+    assert torch.allclose(fast.force, full.force, rtol=1e-5, atol=1e-6 * full.force.abs().max())
+    assert (fast.positions - full.positions).abs().max() < 1e-5
+
+
+@pytest.mark.parametrize("method, order", [("rk4", 4), ("semi_implicit", 1)])
+def test_measured_convergence_order_matches_the_declared_order(method, order):
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    config = ModelConfig(floor=False)
+    geo = axisym.axisym_geometry(mesh, config)
+    step = axisym.METHODS[method]
+    assert step.order == order
+    p = _typical(m=1e-3, m_c=1e-3, b1=1e-2)[None]  # slow, smooth dynamics
+    speed = torch.tensor([100.0], dtype=torch.float64)
+
+    def run(h, fn, t_end=0.4):
+        s = axisym.initial_state(geo, speed)
+        for _ in range(round(t_end / h)):
+            s, _ = fn(s, p, speed, geo, config, h)
+        return s.x
+
+    ref = run(6.25e-5, axisym.rk4_step, t_end=0.05)
+    hs = [0.01, 0.005, 0.0025] if method == "semi_implicit" else [1e-3, 5e-4, 2.5e-4]
+    errs = [float((run(h, step, t_end=0.05) - ref).abs().max()) for h in hs]
+    slope = math.log(errs[0] / errs[-1]) / math.log(hs[0] / hs[-1])
+    assert abs(slope - order) < 0.5, (errs, slope)
+
+
+def test_a_batch_equals_its_individuals_run_alone():
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    p = torch.stack([_typical(), _typical(k1=0.3, kappa=0.1), _typical(m=1e-9, b2=0.1)])
+    speed = torch.tensor([100.0, 120.0, 100.0])
+    d = torch.linspace(0.0, 100.0, 11)
+    batch = simulate(p, speed, d, mesh, dt=1e-2)
+    for i in range(3):
+        alone = simulate(p[i : i + 1], speed[i : i + 1], d, mesh, dt=1e-2)
+        assert torch.allclose(batch.force[i], alone.force[0], rtol=1e-10, atol=1e-10)
+
+
+def test_an_exploding_individual_is_frozen_and_flagged_without_touching_its_batch_mates():
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    good = torch.stack([_typical(m=1e-3, m_c=1e-3), _typical(m=1e-3, m_c=1e-3, k1=2.0)])
+    # RK4 far above the stability limit of a light, stiff cell blows up.
+    bad = _typical(m=1e-10, m_c=1e-10, k1=100.0, b1=1e-6, b2=1e-5)[None]
+    d = torch.linspace(0.0, 20.0, 5)
+    alone = simulate(good, 100.0, d, mesh, method="rk4", dt=1e-3)
+    mixed = simulate(torch.cat([good, bad]), 100.0, d, mesh, method="rk4", dt=1e-3)
+    assert int(mixed.status[2]) in (NONFINITE, EXPLODED)
+    assert torch.isnan(mixed.force[2]).all()
+    assert torch.equal(mixed.force[:2], alone.force)
+    assert (mixed.status[:2] == OK).all()
+
+
+def test_floor_is_never_crossed():
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    p = _typical(kappa=0.1)[None]
+    r = simulate(p, 100.0, [300.0], mesh, dt=5e-3, position_times=[1.0, 2.0, 3.0])
+    assert r.status[0] == OK
+    assert r.positions[..., 2].min() >= -mesh.radius
+    # ... while the rings do reach it (so the check above is not vacuous).
+    assert r.positions[:, -1, :, 2].min() <= -mesh.radius * (1 - 1e-6)
