@@ -133,18 +133,21 @@ def main(argv=None) -> None:
         "quick": args.quick,
     }
 
-    # Accuracy against a converged RK4 reference, on sets whose RK4 run is affordable.
-    n_sets = 12 if args.quick else 48
-    max_rk4_steps = 40_000 if args.quick else 150_000
-    cand = log_uniform(n_sets * 4, gen)
+    # Accuracy against a converged RK4 reference. RK4 must resolve the stiffest mode, so the
+    # test set is the least stiff of a larger random draw inside the bounds (most random sets
+    # would need 1e6+ RK4 steps); the README states how far it reaches.
+    n_sets = 4 if args.quick else 12
+    cand = log_uniform(n_sets * 25, gen)
     h_rk4 = rk4_step_needed(cand, mesh64)
-    steps_needed = (TRAVEL_UM / SPEED) / h_rk4
-    ok = (steps_needed <= max_rk4_steps).nonzero()[:, 0][:n_sets]
-    test_set = cand[ok]
-    h_ref = float(h_rk4[ok].min()) * 0.5
+    order = torch.argsort(h_rk4, descending=True)[:n_sets]
+    test_set = cand[order]
+    h_ref = float(h_rk4[order].min()) * 0.5
+    results["rk4_reference_steps"] = math.ceil(TRAVEL_UM / SPEED / h_ref)
+    results["rk4_steps_needed_median_of_draw"] = float((TRAVEL_UM / SPEED / h_rk4).median())
     print(
-        f"accuracy test set: {len(ok)} of {len(cand)} random in-bound sets have RK4 runs of "
-        f"<= {max_rk4_steps} steps; reference RK4 dt = {h_ref:.2e} s"
+        f"accuracy test set: the {n_sets} least stiff of {len(cand)} random in-bound sets; "
+        f"reference RK4 dt = {h_ref:.2e} s ({results['rk4_reference_steps']} steps); the "
+        f"median random set would need {results['rk4_steps_needed_median_of_draw']:.2e} steps"
     )
     ref, t_ref = timed(lambda: curve(test_set, mesh64, dt=h_ref, method="rk4").force)
     print(f"  reference took {t_ref:.0f} s")
