@@ -1,31 +1,32 @@
 """torchcell: batched particle-system mechanics of cell microinjection.
 
 Units inside the library: micrometres (µm), seconds (s), micronewtons (µN); mass then comes
-in µN·s²/µm, which is exactly 1 kg (see :mod:`torchcell.params`). Data files keep the thesis's units (mN, ms) and
-are converted at the boundary (:mod:`torchcell.data`).
+in µN·s²/µm, which is exactly 1 kg (see :mod:`torchcell.params`). Data files keep the
+thesis's units (mN, ms) and are converted at the boundary (:mod:`torchcell.data`).
 """
 
 __version__ = "0.1.0"
 
-# The data API (CSV schema, loader, pre-processing, summary); see torchcell.data.
-from torchcell.data import (  # noqa: E402, F401
-    COLUMNS,
-    DataSummary,
-    IndentationSeries,
-    Penetration,
-    Preprocessed,
-    PreprocessWarning,
-    common_grid,
-    detect_penetration,
-    detect_touch_point,
-    load_indentation_csv,
-    load_indentation_series,
-    mean_curve,
-    moving_average,
-    parse_thesis_appendix,
-    preprocess,
-    resample,
-    summarize,
-    to_series,
-    trim_to_touch,
-)
+# The data API (CSV schema, loader, pre-processing, summary): exactly torchcell.data.__all__.
+from torchcell import data
+from torchcell.data import *  # noqa: F403
+
+# The simulator API.
+from torchcell.forces import ModelConfig
+from torchcell.mesh import Mesh, build_mesh, parse_mesh_spec
+from torchcell.params import GENES, bounds, log_uniform, make_params
+from torchcell.simulate import SimResult, simulate
+
+__all__ = [
+    *data.__all__,
+    "GENES",
+    "Mesh",
+    "ModelConfig",
+    "SimResult",
+    "bounds",
+    "build_mesh",
+    "log_uniform",
+    "make_params",
+    "parse_mesh_spec",
+    "simulate",
+]
