@@ -7,7 +7,7 @@ import torch
 
 from torchcell import axisym
 from torchcell.forces import ModelConfig, internal_force
-from torchcell.integrate import EXPLODED, NONFINITE, OK
+from torchcell.integrate import COLLAPSED, EXPLODED, NONFINITE, OK
 from torchcell.mesh import build_mesh
 from torchcell.params import log_uniform, make_params
 from torchcell.simulate import simulate
@@ -152,7 +152,7 @@ def test_an_exploding_individual_is_frozen_and_flagged_without_touching_its_batc
     d = torch.linspace(0.0, 20.0, 5)
     alone = simulate(good, 100.0, d, mesh, method="rk4", dt=1e-3)
     mixed = simulate(torch.cat([good, bad]), 100.0, d, mesh, method="rk4", dt=1e-3)
-    assert int(mixed.status[2]) in (NONFINITE, EXPLODED)
+    assert int(mixed.status[2]) in (NONFINITE, EXPLODED, COLLAPSED)
     assert torch.isnan(mixed.force[2]).all()
     assert torch.equal(mixed.force[:2], alone.force)
     assert (mixed.status[:2] == OK).all()
@@ -166,3 +166,56 @@ def test_floor_is_never_crossed():
     assert r.positions[..., 2].min() >= -mesh.radius
     # ... while the rings do reach it (so the check above is not vacuous).
     assert r.positions[:, -1, :, 2].min() <= -mesh.radius * (1 - 1e-6)
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+@pytest.mark.parametrize("centre", [True, False])
+def test_analytic_jacobians_equal_the_autodiff_ones(config, centre):
+    mesh = build_mesh(5, 10, centre=centre, dtype=torch.float64)
+    geo = axisym.axisym_geometry(mesh, config)
+    gen = torch.Generator().manual_seed(1)
+    p = log_uniform(3, gen)
+    q = axisym.rest_state(geo, 3) + 20 * torch.randn(
+        3, geo.n_dof, generator=gen, dtype=torch.float64
+    )
+    qd = 50 * torch.randn(3, geo.n_dof, generator=gen, dtype=torch.float64)
+    f_ad, jq_ad, jv_ad = axisym.jacobians_autodiff(q, qd, p, geo, config)
+    for _ in range(2):  # the second call reuses the cached assembly layout
+        f, jq, jv = axisym.jacobians(q, qd, p, geo, config)
+        assert torch.allclose(f, f_ad, rtol=1e-14, atol=0)
+        scale_q = jq_ad.abs().amax((1, 2), keepdim=True)
+        scale_v = jv_ad.abs().amax((1, 2), keepdim=True)
+        assert ((jq - jq_ad).abs() / scale_q).max() < 1e-12
+        assert ((jv - jv_ad).abs() / scale_v).max() < 1e-12
+
+
+def test_a_light_stiff_cell_landing_on_the_floor_is_not_pumped_to_an_explosion():
+    # This set blew up when floor contact was a projection after the step: each landing
+    # removed volume, the stiff pressure kicked back, and the ring chattered with growing energy.
+    mesh = build_mesh(12, 24, dtype=torch.float64)
+    p = make_params(
+        m=4.68e-09, m_c=2.33e-06, k1=86.3, k2=5.94e-04, b1=8.76e-06, b2=1.18e-04, kappa=9.99e-03
+    )
+    r = simulate(p[None], 100.0, torch.linspace(0.0, 200.0, 21), mesh, position_times=[2.0])
+    assert r.status[0] == OK
+    assert r.positions[0, 0, :, 2].min() >= -mesh.radius
+    assert (
+        r.positions[0, 0, :, 2] <= -mesh.radius * (1 - 1e-6)
+    ).sum() > mesh.n_per_ring  # rings rest on it
+    assert r.force[0].max() < 5e3  # µN: no pressure kicks (it reached 1e5-1e6 when it failed)
+
+
+def test_a_membrane_folding_through_itself_is_flagged_collapsed():
+    mesh = build_mesh(12, 24, dtype=torch.float64)
+    geo = axisym.axisym_geometry(mesh, ModelConfig())
+    q = axisym.rest_state(geo, 3)
+    q[1, 0] = -1.0  # ring 1 across the axis
+    q[2, geo.n_rings : geo.zc] = 0.0  # every ring squashed flat onto the equator plane
+    q[2, geo.ztop] = 0.0
+    assert axisym.collapsed(q, geo).tolist() == [False, True, True]
+    # ... and such an individual ends with the COLLAPSED status, not as a silent garbage curve.
+    soft = make_params(
+        m=2.54e-09, m_c=2.94e-09, k1=5.17e-03, k2=0.347, b1=1.51e-06, b2=6.81e-05, kappa=2.65e-04
+    )
+    r = simulate(soft[None], 100.0, [450.0], mesh)
+    assert int(r.status[0]) == COLLAPSED and torch.isnan(r.force).all()

@@ -15,6 +15,7 @@ from torchcell.forces import (
     spring_energy,
 )
 from torchcell.integrate import (
+    COLLAPSED,
     EXPLODED,
     NONFINITE,
     OK,
@@ -334,7 +335,7 @@ def test_an_unstable_individual_is_frozen_and_flagged_while_its_batch_mates_fini
     d = torch.linspace(0.0, 0.4, 5)
     with_bad = simulate(mixed, 0.05, d, unit_mesh, **kw)
     without = simulate(good, 0.05, d, unit_mesh, **kw)
-    assert with_bad.status[1] in (NONFINITE, EXPLODED)
+    assert with_bad.status[1] in (NONFINITE, EXPLODED, COLLAPSED)
     assert torch.all(torch.isnan(with_bad.force[1]))
     assert with_bad.status[[0, 2]].tolist() == [OK, OK]
     assert torch.equal(with_bad.force[[0, 2]], without.force)

@@ -25,12 +25,12 @@ Index layout of ``q``: ``RHO = [0, R)``, ``Z = [R, 2R)``, ``ZC = 2R``, ``ZTOP = 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import torch
 
 from torchcell.forces import ModelConfig
-from torchcell.integrate import State
+from torchcell.integrate import COLLAPSE_FRACTION, State
 from torchcell.mesh import Mesh
 from torchcell.params import B1, B2, K1, K2, KAPPA, M_C, M
 
@@ -56,6 +56,7 @@ class Axisym:
     shape: float
     area: float
     v0: float
+    jacobian_layout: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
     def n_dof(self) -> int:
@@ -122,6 +123,13 @@ def volume(q: torch.Tensor, geo: Axisym) -> torch.Tensor:
     rho, z = levels(q, geo)
     a, b = rho[:, :-1], rho[:, 1:]
     return (geo.shape / 3.0 * (z[:, :-1] - z[:, 1:]) * (a * a + a * b + b * b)).sum(1)
+
+
+def collapsed(q: torch.Tensor, geo: Axisym) -> torch.Tensor:
+    """``[B]``: a ring crossed the axis or the volume fell below ``COLLAPSE_FRACTION · V0``
+    (the membrane folded through itself; see :data:`torchcell.integrate.COLLAPSE_FRACTION`)."""
+    crossed = (q[:, : geo.n_rings] < 0).any(1)
+    return crossed | (volume(q.double(), geo) < COLLAPSE_FRACTION * geo.v0)
 
 
 def generalized_force(
@@ -313,8 +321,12 @@ def rk4_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: f
 rk4_step.order = 4
 
 
-def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
-    """``F``, ``∂F/∂q`` and ``∂F/∂q̇`` ``[B, D, D]`` by forward-mode autodiff (exact)."""
+def jacobians_autodiff(q, qd, params, geo: Axisym, config: ModelConfig):
+    """``F``, ``∂F/∂q`` and ``∂F/∂q̇`` ``[B, D, D]`` by forward-mode autodiff.
+
+    Exact but slow (2D tangent directions per individual); the oracle the tests hold
+    :func:`jacobians` to.
+    """
     b, d = q.shape
     eye = torch.eye(d, dtype=q.dtype, device=q.device)
     zero = torch.zeros(d, d, dtype=q.dtype, device=q.device)
@@ -328,6 +340,181 @@ def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
     force, jvp = torch.func.jvp(f, (q.repeat(2 * d, 1), qd.repeat(2 * d, 1)), (tq, tv))
     cols = jvp.reshape(2 * d, b, d).permute(1, 2, 0)  # [B, D(row), 2D(col)]
     return force[:b], cols[..., :d], cols[..., d:]
+
+
+def _level_dofs(geo: Axisym):
+    """Per level (top, rings, bottom): its ρ and z coordinate indices (-1: none) and the
+    number of particles it holds, as tensors ``[R+2]`` on the geometry's device."""
+    r, dev = geo.n_rings, geo.rho0.device
+    rho = torch.tensor([-1, *range(r), -1], device=dev)
+    z = torch.tensor([geo.ztop, *range(r, 2 * r), -1], device=dev)
+    mult = torch.tensor(
+        [1.0, *([float(geo.n_per_ring)] * r), 1.0], dtype=geo.rho0.dtype, device=dev
+    )
+    return rho, z, mult
+
+
+class _Assembly:
+    """Collects entries ``(row, col, value [B, n])`` of a ``[B, D, D]`` matrix; an entry
+    whose row or column is -1 (a coordinate that is not a degree of freedom) is dropped.
+
+    The flat indices depend only on the geometry and the order of the ``add`` calls, so they
+    are kept in ``layout`` (a list owned by the caller) after the first assembly.
+    """
+
+    def __init__(self, batch: int, n_dof: int, like: torch.Tensor, layout: list):
+        self.n = n_dof
+        self.flat = torch.zeros(batch, n_dof * n_dof + 1, dtype=like.dtype, device=like.device)
+        self.layout, self.calls = layout, 0
+
+    def add(self, row: torch.Tensor, col: torch.Tensor, value: torch.Tensor) -> None:
+        if self.calls == len(self.layout):
+            row, col = torch.broadcast_tensors(row, col)
+            index = torch.where((row < 0) | (col < 0), self.n * self.n, row * self.n + col)
+            self.layout.append(index.reshape(-1))
+        index = self.layout[self.calls]
+        self.calls += 1
+        self.flat.index_add_(1, index, value.reshape(value.shape[0], -1))
+
+    def add_pair(self, dof_a, dof_b, mult_a, mult_b, s: torch.Tensor) -> None:
+        """Blocks of a link whose force on a, ``f_a(x_b − x_a)``, has ``∂f_a/∂x_b = s``
+        ``[B, E, 2, 2]`` and whose force on b is ``−f_a``; ``dof_* [E, 2]`` the (ρ, z)
+        coordinates of each end, ``mult_* [E]`` the number of such links per particle."""
+        ra, rb = dof_a[:, :, None], dof_b[:, :, None]
+        ca, cb = dof_a[:, None, :], dof_b[:, None, :]
+        ma, mb = mult_a[None, :, None, None], mult_b[None, :, None, None]
+        self.add(ra, ca, -s * ma)
+        self.add(ra, cb, s * ma)
+        self.add(rb, ca, s * mb)
+        self.add(rb, cb, -s * mb)
+
+    def matrix(self) -> torch.Tensor:
+        return self.flat[:, :-1].reshape(-1, self.n, self.n)
+
+
+def _outer(u: torch.Tensor) -> torch.Tensor:
+    return u[..., :, None] * u[..., None, :]
+
+
+def _spring_block(d: torch.Tensor, k: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
+    """``∂f_a/∂x_b`` of a spring ``k (|d| − L) d/|d|``, ``d = x_b − x_a`` ``[B, E, 2]``."""
+    length = d.norm(dim=-1)
+    uu = _outer(d / length[..., None])
+    eye = torch.eye(2, dtype=d.dtype, device=d.device)
+    return k[..., None, None] * (uu + (1.0 - rest / length)[..., None, None] * (eye - uu))
+
+
+def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
+    """``F [B, D]``, ``∂F/∂q`` and ``∂F/∂q̇`` ``[B, D, D]``, assembled analytically.
+
+    Term by term as in :func:`generalized_force`: meridian springs and centre links as
+    2 × 2 link blocks (with the multiplicity of the ring or pole they act on), hoop springs
+    and membrane damping on the diagonal, and the pressure as ``ΔP ∂g/∂q`` (per-band
+    Hessians of the frustum volume, or the derivative of the thesis's normal) plus the
+    rank-one ``g ⊗ ∂ΔP/∂q``. The tests check it against :func:`jacobians_autodiff`.
+    """
+    b, n_dof = q.shape
+    r, n = geo.n_rings, geo.n_per_ring
+    force = generalized_force(q, qd, params, geo, config)
+    rho_dof, z_dof, mult = _level_dofs(geo)
+    dofs = torch.stack([rho_dof, z_dof], 1)  # [R+2, 2]
+    rho, z = levels(q, geo)
+    x = torch.stack([rho, z], -1)  # [B, R+2, 2] level positions
+    layout = geo.jacobian_layout.setdefault((config, q.device), ([], []))
+    jq, jv = _Assembly(b, n_dof, q, layout[0]), _Assembly(b, n_dof, q, layout[1])
+    k1, k2 = params[:, K1, None], params[:, K2, None]
+
+    # Meridian springs between consecutive levels.
+    s = _spring_block(x[:, 1:] - x[:, :-1], k1.expand(-1, r + 1), geo.meridian_rest)
+    # A pole has n meridian links (one per particle of its ring), a ring particle one each way.
+    jq.add_pair(dofs[:-1], dofs[1:], n / mult[:-1], n / mult[1:], s)
+    ring_rho = torch.arange(r, device=q.device)
+    hoop = -4.0 * geo.half_angle_sin**2 * k1.expand(-1, r)
+    jq.add(ring_rho, ring_rho, hoop)
+
+    # Membrane damping on rings and the top pole (not on the centre).
+    moving = torch.cat(
+        [torch.arange(2 * r, device=q.device), torch.tensor([geo.ztop], device=q.device)]
+    )
+    jv.add(moving, moving, -params[:, B1, None].expand(-1, 2 * r + 1))
+
+    if geo.centre:
+        centre = torch.tensor([[-1, geo.zc]], device=q.device).expand(r + 2, 2)
+        xc = torch.stack([torch.zeros_like(q[:, geo.zc]), q[:, geo.zc]], -1)[:, None]
+        d = xc - x  # [B, R+2, 2]: from each level to the centre
+        length = d.norm(dim=-1, keepdim=True)
+        u = d / length
+        vel = torch.stack(levels(qd, geo), -1)
+        vel[:, -1] = 0.0
+        vc = torch.stack([torch.zeros_like(qd[:, geo.zc]), qd[:, geo.zc]], -1)[:, None]
+        dv = vc - vel
+        along = (u * dv).sum(-1, keepdim=True)
+        eye = torch.eye(2, dtype=q.dtype, device=q.device)
+        proj = (eye - _outer(u)) / length[..., None]
+        b2 = params[:, B2, None, None, None]
+        # Dashpot b2 (u·Δv) u: its position dependence through u.
+        dash = b2 * (
+            u[..., :, None] * (proj @ dv[..., None]).transpose(-1, -2) + along[..., None] * proj
+        )
+        s = _spring_block(d, k2.expand(-1, r + 2), torch.full_like(mult, geo.radius)) + dash
+        ones = torch.ones_like(mult)
+        jq.add_pair(dofs, centre, ones, mult, s)
+        jv.add_pair(dofs, centre, ones, mult, b2 * _outer(u))
+
+    # Pressure: F = ΔP g.
+    dp = -(volume(q.double(), geo) - geo.v0).to(q.dtype) / (params[:, KAPPA] * geo.v0)
+    g_rho, g_z, g_top = _pressure_direction(rho, z, geo, config)
+    g = torch.cat([g_rho, g_z, torch.zeros_like(g_top[:, None]), g_top[:, None]], 1)
+    grad_v = _volume_gradient(rho, z, geo)  # ∂V/∂q, [B, D]
+    rank_one = g[:, :, None] * (-grad_v / (params[:, KAPPA, None] * geo.v0))[:, None, :]
+    if config.pressure == "gradient":
+        # Per band i (levels i, i+1), the Hessian of s Δz_i (a² + ab + b²) in (a, z_i, b, z_i+1).
+        a, bb = rho[:, :-1], rho[:, 1:]
+        dz = z[:, :-1] - z[:, 1:]
+        c = geo.shape / 3.0
+        zero = torch.zeros_like(a)
+        h = torch.stack(
+            [
+                torch.stack([2 * c * dz, c * (2 * a + bb), c * dz, -c * (2 * a + bb)], -1),
+                torch.stack([c * (2 * a + bb), zero, c * (2 * bb + a), zero], -1),
+                torch.stack([c * dz, c * (2 * bb + a), 2 * c * dz, -c * (2 * bb + a)], -1),
+                torch.stack([-c * (2 * a + bb), zero, -c * (2 * bb + a), zero], -1),
+            ],
+            -2,
+        )  # [B, R+1, 4, 4]
+        band_dofs = torch.cat([dofs[:-1], dofs[1:]], 1)  # [R+1, 4]: ρ_i, z_i, ρ_i+1, z_i+1
+        row_mult = torch.cat([mult[:-1, None].expand(-1, 2), mult[1:, None].expand(-1, 2)], 1)
+        jq.add(
+            band_dofs[:, :, None],
+            band_dofs[:, None, :],
+            dp[:, None, None, None] * h / row_mult[None, :, :, None],
+        )
+    else:
+        up_rho, down_rho, up_z, down_z = rho[:, :-2], rho[:, 2:], z[:, :-2], z[:, 2:]
+        w = torch.stack([up_z - down_z, down_rho - up_rho], -1)  # [B, R, 2]
+        norm = w.norm(dim=-1, keepdim=True)
+        unit = torch.stack([g_rho, g_z], -1) / geo.area  # the oriented normal
+        dn = (torch.eye(2, dtype=q.dtype, device=q.device) - _outer(unit)) / norm[..., None]
+        sign = (unit * w).sum(-1).sign()[..., None, None]
+        dg = dp[:, None, None, None] * geo.area * sign * dn  # ∂g/∂w, [B, R, 2, 2]
+        rows = dofs[1:-1]  # rings
+        for col, (wi, dirn) in {0: (0, 1.0), 2: (0, -1.0)}.items():  # z of the level above/below
+            jq.add(rows, z_dof[col : col + r][:, None], dirn * dg[..., wi])
+        for col, dirn in ((0, -1.0), (2, 1.0)):  # ρ of the level above/below
+            jq.add(rows, rho_dof[col : col + r][:, None], dirn * dg[..., 1])
+    return force, jq.matrix() + rank_one, jv.matrix()
+
+
+def _volume_gradient(rho, z, geo: Axisym) -> torch.Tensor:
+    """``∂V/∂q [B, D]`` of :func:`volume` (zero for the centre)."""
+    a, b = rho[:, :-1], rho[:, 1:]
+    dz = z[:, :-1] - z[:, 1:]
+    c = geo.shape / 3.0
+    quad = a * a + a * b + b * b
+    pad = torch.zeros_like(quad[:, :1])
+    dv_dz = c * (torch.cat([quad, pad], 1) - torch.cat([pad, quad], 1))  # levels 0..R+1
+    dv_drho = c * (dz[:, 1:] * (2 * a[:, 1:] + b[:, 1:]) + dz[:, :-1] * (2 * b[:, :-1] + a[:, :-1]))
+    return torch.cat([dv_drho, dv_dz[:, 1:-1], pad, dv_dz[:, :1]], 1)
 
 
 def semi_implicit_step(
@@ -347,7 +534,14 @@ def semi_implicit_step(
     order (a W-method's order does not depend on the Jacobian's age) but not the stability:
     with reuse every 8 steps ~29 % of random in-bound parameter sets blew up over a 450 µm
     curve, against ~9 % with a fresh Jacobian every step (see the README). The driven top
-    pole and floor contacts are held (masked rows and columns).
+    pole and floor contacts are held.
+
+    Floor contact is a velocity constraint inside the solve (an active set): a ring resting
+    on the floor and pushed into it ends the step at rest vertically, and a ring that would
+    cross the floor during the step is re-solved to land on it exactly. Either way the
+    impulse reaches its neighbours through the implicit system, so the volume (and with a
+    stiff κ the pressure) sees no jump; a projection after the step instead pumped energy
+    into light, stiff cells until they blew up.
     """
     q, qd = state.x, state.v
     cached = state.warm
@@ -357,18 +551,38 @@ def semi_implicit_step(
     else:
         jq, jv, age = cached
         force = generalized_force(q, qd, params, geo, config)
-    mask = dof_mask(q, force, geo, config)
     mass = coordinate_mass(params, geo)
     a = torch.diag_embed(mass) - h * jv - (h * h) * jq
     rhs = h * (force + h * (jq @ qd[..., None])[..., 0])
-    keep = mask[:, :, None] * mask[:, None, :]
-    a = a * keep + torch.diag_embed(1.0 - mask)
-    dqd = torch.linalg.solve(a, (rhs * mask)[..., None])[..., 0]
-    qd_new = qd + dqd * mask
+    free = dof_mask(q, force, geo, config)
+    target_dqd = -qd * (1.0 - free)  # held coordinates end the step at rest ...
+    target_dqd[:, geo.ztop] = 0.0  # ... except the top pole, which keeps its drive speed
+    rings_z = slice(geo.n_rings, geo.zc)
+    for _ in range(geo.n_rings + 1):  # at most one new landing per ring
+        dqd = _solve_with_held(a, rhs, free, target_dqd)
+        if not config.floor:
+            break
+        z_new = q[:, rings_z] + h * (qd[:, rings_z] + dqd[:, rings_z])
+        lands = (z_new < -geo.radius) & (free[:, rings_z] > 0)
+        if not bool(lands.any()):
+            break
+        free[:, rings_z] = free[:, rings_z] * (~lands).to(q.dtype)
+        landing = (-geo.radius - q[:, rings_z]) / h - qd[:, rings_z]
+        target_dqd[:, rings_z] = torch.where(lands, landing, target_dqd[:, rings_z])
+    qd_new = qd + dqd
     q_new = q + h * qd_new
     q_new, qd_new = enforce_boundary(q_new, qd_new, state.t + h, speed, geo, config)
     new = replace(state, x=q_new, v=qd_new, t=state.t + h, warm=(jq, jv, age + 1))
     return new, force[:, geo.ztop]
+
+
+def _solve_with_held(a, rhs, free, held_value):
+    """Solve ``a x = rhs`` for the free coordinates (``free`` 1) with the others held at
+    ``held_value``: their known part moves to the right-hand side."""
+    held = held_value * (1.0 - free)
+    b = (rhs - (a @ held[..., None])[..., 0]) * free
+    a_free = a * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
+    return torch.linalg.solve(a_free, b[..., None])[..., 0] * free + held
 
 
 semi_implicit_step.order = 1

@@ -40,9 +40,12 @@ from torchcell.forces import (
 from torchcell.mesh import Mesh
 from torchcell.params import M_C, M
 
-OK, NONFINITE, EXPLODED = 0, 1, 2
-STATUS_NAMES = {OK: "ok", NONFINITE: "non-finite", EXPLODED: "exploded"}
+OK, NONFINITE, EXPLODED, COLLAPSED = 0, 1, 2, 3
+STATUS_NAMES = {OK: "ok", NONFINITE: "non-finite", EXPLODED: "exploded", COLLAPSED: "collapsed"}
 EXPLODE_FACTOR = 10.0  # a particle farther than this many radii from its start has exploded
+# A cell whose enclosed volume fell below this fraction of V0 has collapsed: its membrane has
+# folded through itself (a non-physical state of the particle model, not an integrator error).
+COLLAPSE_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
@@ -290,13 +293,20 @@ semi_implicit_step.order = 1
 METHODS = {"rk4": rk4_step, "semi_implicit": semi_implicit_step}
 
 
-def guard(old: State, new: State, x0: torch.Tensor, radius: float) -> State:
-    """Mark individuals that went non-finite or exploded, and freeze them at ``old``.
+def guard(
+    old: State,
+    new: State,
+    x0: torch.Tensor,
+    radius: float,
+    collapsed: torch.Tensor | None = None,
+) -> State:
+    """Mark individuals that went non-finite, exploded or collapsed; freeze them at ``old``.
 
     ``x0`` is the rest state (any shape after the batch dimension, e.g. ``[P, 3]``); an
     individual has exploded when a coordinate moved more than ``EXPLODE_FACTOR`` radii.
-    A frozen individual keeps its last good state and its status stays non-zero; the rest
-    of the batch is untouched.
+    ``collapsed [B]`` (bool, optional) flags new states the model itself judges invalid
+    (see :data:`COLLAPSE_FRACTION`). A frozen individual keeps its last good state and its
+    status stays non-zero; the rest of the batch is untouched.
     """
     flat_x, flat_v = new.x.flatten(1), new.v.flatten(1)
     finite = torch.isfinite(flat_x).all(1) & torch.isfinite(flat_v).all(1)
@@ -304,6 +314,8 @@ def guard(old: State, new: State, x0: torch.Tensor, radius: float) -> State:
     status = old.status.clone()
     status = torch.where((status == OK) & ~finite, torch.full_like(status, NONFINITE), status)
     status = torch.where((status == OK) & far, torch.full_like(status, EXPLODED), status)
+    if collapsed is not None:
+        status = torch.where((status == OK) & collapsed, torch.full_like(status, COLLAPSED), status)
     bad = (status != OK).reshape(-1, *([1] * (new.x.ndim - 1)))
     warm = new.warm
     if isinstance(warm, torch.Tensor):

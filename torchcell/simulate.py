@@ -15,8 +15,8 @@ from dataclasses import dataclass
 import torch
 
 from torchcell import axisym, integrate
-from torchcell.forces import ModelConfig, indentation_force, internal_force
-from torchcell.integrate import OK, guard
+from torchcell.forces import ModelConfig, indentation_force, internal_force, rest_volume, volume
+from torchcell.integrate import COLLAPSE_FRACTION, OK, guard
 from torchcell.mesh import Mesh
 from torchcell.params import check_params
 
@@ -103,6 +103,10 @@ def simulate(
 
         def positions(st):
             return st.x
+
+        def collapsed(st):
+            v = volume(st.x.double(), mesh.to(dtype=torch.float64), config)
+            return v < COLLAPSE_FRACTION * rest_volume(mesh, config)
     else:
         space = axisym.axisym_geometry(mesh, config)
         rest = axisym.rest_state(space, 1)[0]
@@ -114,6 +118,9 @@ def simulate(
 
         def positions(st):
             return axisym.expand(st.x, mesh)
+
+        def collapsed(st):
+            return axisym.collapsed(st.x, space)
 
     record = sorted(position_times) if position_times is not None else []
     record_steps: dict[int, list[int]] = {}
@@ -130,7 +137,7 @@ def simulate(
             break
         new, f = step_fn(state, params, speed, space, config, dt, **step_options)
         history.append(f)
-        state = guard(state, new, rest, mesh.radius)
+        state = guard(state, new, rest, mesh.radius, collapsed(new))
     force_t = torch.stack(history, 1)  # [B, steps + 1], at t = n dt
     force = _interpolate_in_time(force_t, sample_t, dt)
     force = torch.where((state.status == OK)[:, None], force, torch.full_like(force, math.nan))
