@@ -1,19 +1,23 @@
 """Benchmark the simulator side by side in one run (a benchmark, not a test).
 
-    python experiments/benchmark.py [--quick] [--out logs/bench] [--device cpu] [--dtype float32]
+    python experiments/benchmark.py [--quick] [--out logs/bench] [--device cpu|cuda]
+        [--dtype float32|float64] [--seed N]
 
-Writes OUT/benchmark.json, OUT/step_error.png and prints the tables. Measures, on the
-12 × 24 mesh and a full 100 µm/s curve (450 µm of travel):
+Writes OUT/benchmark.json and OUT/step_error.png and prints the tables. On the 12 × 24 mesh
+and a full 100 µm/s curve (450 µm of travel, 4.5 s):
 
-- accuracy: the semi-implicit step against a converged RK4 reference over a set of parameter
-  sets drawn log-uniformly inside the GA bounds (RMS over the curve / peak force), and the
-  error against the step size (table and plot);
-- the batched semi-implicit step at several batch sizes (curves per second, peak RSS);
-- the same step looped over individuals (batch 1 each);
-- scipy's stiff solver (``solve_ivp``, BDF, analytic Jacobian) on one individual at a time,
-  on the same axisymmetric equations;
-- the full 3-D model's semi-implicit step (CG) at a small batch, for scale;
-- cost against mesh size at batch 200.
+1. accuracy: the semi-implicit step against a converged reference on parameter sets drawn
+   log-uniformly inside the GA bounds, RMS over the curve / peak force, for several steps.
+   Most in-bound sets are far too stiff for explicit RK4 (a converged RK4 curve needs up to
+   ~1e6-1e10 steps), so the reference is scipy's Radau IIA (an implicit Runge–Kutta method of
+   order 5) at rtol 1e-7, itself checked against converged RK4 on slow (heavy) sets.
+   The floor is off in this part (the reference ODE must be smooth); a floor-on
+   self-convergence check (dt against dt/8) follows;
+2. the batched semi-implicit step at batch 1, 20, 200, 1000 (curves/s, peak RSS);
+3. the same step looped over individuals (batch 1 each);
+4. scipy's stiff BDF (analytic Jacobian) on one individual at a time, on the same equations;
+5. the full 3-D model's step (conjugate gradient), timed over a few steps;
+6. cost against mesh size at batch 200.
 """
 
 from __future__ import annotations
@@ -30,34 +34,26 @@ import torch
 
 from torchcell import axisym
 from torchcell.forces import ModelConfig
+from torchcell.integrate import OK, guard
+from torchcell.integrate import initial_state as full_initial_state
+from torchcell.integrate import semi_implicit_step as full_step
 from torchcell.mesh import build_mesh, parse_mesh_spec
-from torchcell.params import log_uniform
+from torchcell.params import log_uniform, make_params
 from torchcell.simulate import DEFAULT_DT, simulate
 
 TRAVEL_UM = 450.0
 SPEED = 100.0
+SAMPLES = torch.linspace(0.0, TRAVEL_UM, 91)
+NO_FLOOR = ModelConfig(floor=False)
 
 
-def curve(params, mesh, dt=DEFAULT_DT, method="semi_implicit", model="axisymmetric", n=91):
-    d = torch.linspace(0.0, TRAVEL_UM, n)
-    return simulate(params, SPEED, d, mesh, method=method, dt=dt, model=model)
+def curve(params, mesh, dt=DEFAULT_DT, method="semi_implicit", config=ModelConfig()):
+    return simulate(params, SPEED, SAMPLES, mesh, config=config, method=method, dt=dt)
 
 
 def rms_rel(a: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
     """RMS of ``a − ref`` over the curve divided by the peak |ref|, per individual."""
     return (a - ref).pow(2).mean(1).sqrt() / ref.abs().amax(1)
-
-
-def rk4_step_needed(params, mesh) -> torch.Tensor:
-    """A stable RK4 step per individual: 1/ω_max of the rest-state linearisation."""
-    config = ModelConfig()
-    geo = axisym.axisym_geometry(mesh, config)
-    q = axisym.rest_state(geo, params.shape[0])
-    _, jq, jv = axisym.jacobians(q, torch.zeros_like(q), params, geo, config)
-    mass = axisym.coordinate_mass(params, geo)
-    lam_k = torch.linalg.eigvals(-jq / mass[..., None]).abs().amax(-1)
-    lam_d = torch.linalg.eigvals(-jv / mass[..., None]).abs().amax(-1)
-    return 1.0 / torch.maximum(lam_k.sqrt(), lam_d)
 
 
 def timed(fn):
@@ -66,135 +62,174 @@ def timed(fn):
     return out, time.perf_counter() - start
 
 
-def scipy_curve(params_row, mesh) -> float:
-    """Seconds for one curve with scipy's BDF on the axisymmetric ODE (float64)."""
-    from scipy.integrate import solve_ivp
+def rk4_steps_needed(params, mesh) -> torch.Tensor:
+    """Steps a stable RK4 curve needs per individual: 4.5 s · max(ω, damping rate) at rest."""
+    geo = axisym.axisym_geometry(mesh, NO_FLOOR)
+    q = axisym.rest_state(geo, params.shape[0])
+    _, jq, jv = axisym.jacobians(q, torch.zeros_like(q), params, geo, NO_FLOOR)
+    mass = axisym.coordinate_mass(params, geo)[..., None]
+    omega = torch.linalg.eigvals(-jq / mass).abs().amax(-1).sqrt()
+    rate = torch.linalg.eigvals(-jv / mass).abs().amax(-1)
+    return (TRAVEL_UM / SPEED) * torch.maximum(omega, rate)
 
-    config = ModelConfig(floor=False)
-    geo = axisym.axisym_geometry(mesh.to(dtype=torch.float64), config)
-    p = params_row[None].double()
-    d = geo.n_dof
-    mass = axisym.coordinate_mass(p, geo)[0]
-    mask = torch.ones(d, dtype=torch.float64)
-    mask[geo.ztop] = 0.0
 
-    def split(t, y):
-        q = torch.from_numpy(y[:d].copy())[None]
-        v = torch.from_numpy(y[d:].copy())[None]
-        q[0, geo.ztop] = geo.radius - SPEED * t
-        v[0, geo.ztop] = -SPEED
+class AxisymODE:
+    """The axisymmetric equations as a first-order ODE for scipy, floor off, float64."""
+
+    def __init__(self, params_row: torch.Tensor, mesh):
+        self.geo = axisym.axisym_geometry(mesh.to(dtype=torch.float64), NO_FLOOR)
+        self.p = params_row[None].double()
+        self.d = self.geo.n_dof
+        self.inv_mass = (1.0 / axisym.coordinate_mass(self.p, self.geo)[0]).numpy()
+        self.inv_mass[self.geo.ztop] = 0.0  # the driven top pole does not accelerate
+
+    def _state(self, t, y):
+        q = torch.from_numpy(y[: self.d].copy())[None]
+        v = torch.from_numpy(y[self.d :].copy())[None]
+        q[0, self.geo.ztop] = self.geo.radius - SPEED * float(t)
+        v[0, self.geo.ztop] = -SPEED
         return q, v
 
-    def rhs(t, y):
-        q, v = split(t, y)
-        f = axisym.generalized_force(q, v, p, geo, config)[0]
-        return np.concatenate([v[0].numpy() * mask.numpy(), (f / mass * mask).numpy()])
+    def rhs(self, t, y):
+        q, v = self._state(t, y)
+        f = axisym.generalized_force(q, v, self.p, self.geo, NO_FLOOR)[0].numpy()
+        vel = v[0].numpy().copy()
+        vel[self.geo.ztop] = 0.0
+        return np.concatenate([vel, f * self.inv_mass])
 
-    def jac(t, y):
-        q, v = split(t, y)
-        _, jq, jv = axisym.jacobians(q, v, p, geo, config)
-        m = (mask / mass)[:, None]
-        top = np.concatenate([np.zeros((d, d)), np.diag(mask.numpy())], 1)
-        bottom = np.concatenate([(m * jq[0]).numpy(), (m * jv[0]).numpy()], 1)
-        return np.concatenate([top, bottom], 0)
+    def jac(self, t, y):
+        q, v = self._state(t, y)
+        _, jq, jv = axisym.jacobians(q, v, self.p, self.geo, NO_FLOOR)
+        d, m = self.d, self.inv_mass[:, None]
+        eye = np.eye(d)
+        eye[self.geo.ztop, self.geo.ztop] = 0.0
+        top = np.concatenate([np.zeros((d, d)), eye], 1)
+        return np.concatenate([top, np.concatenate([m * jq[0].numpy(), m * jv[0].numpy()], 1)])
 
-    y0 = np.concatenate([axisym.rest_state(geo, 1)[0].numpy(), np.zeros(d)])
-    y0[d + geo.ztop] = -SPEED
-    start = time.perf_counter()
-    sol = solve_ivp(rhs, (0.0, TRAVEL_UM / SPEED), y0, method="BDF", jac=jac, rtol=1e-4, atol=1e-6)
-    if not sol.success:
-        raise RuntimeError(f"scipy BDF failed: {sol.message}")
-    return time.perf_counter() - start
+    def y0(self):
+        q = axisym.rest_state(self.geo, 1)[0].numpy()
+        v = np.zeros(self.d)
+        v[self.geo.ztop] = -SPEED
+        return np.concatenate([q, v])
+
+    def top_force(self, t, y):
+        q, v = self._state(t, y)
+        return float(axisym.generalized_force(q, v, self.p, self.geo, NO_FLOOR)[0, self.geo.ztop])
+
+    def solve(self, method: str, rtol: float, atol: float):
+        from scipy.integrate import solve_ivp
+
+        times = (SAMPLES / SPEED).double().numpy()
+        sol = solve_ivp(
+            self.rhs,
+            (0.0, times[-1]),
+            self.y0(),
+            method=method,
+            jac=self.jac,
+            t_eval=times,
+            rtol=rtol,
+            atol=atol,
+        )
+        if not sol.success:
+            raise RuntimeError(f"scipy {method} failed: {sol.message}")
+        return torch.tensor([self.top_force(t, y) for t, y in zip(sol.t, sol.y.T, strict=True)])
 
 
-def main(argv=None) -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--quick", action="store_true", help="a smaller run of the same shape")
-    ap.add_argument("--out", default="logs/bench", help="output folder (default logs/bench)")
-    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
-    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
-    ap.add_argument("--seed", type=int, default=0)
-    args = ap.parse_args(argv)
-    if args.device == "cuda" and not torch.cuda.is_available():
-        raise SystemExit("--device cuda: no CUDA device is available here")
-    torch.set_num_threads(max(1, torch.get_num_threads()))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    dtype = getattr(torch, args.dtype)
-    mesh = build_mesh(12, 24, dtype=dtype, device=args.device)
+def radau(params_row, mesh) -> torch.Tensor:
+    """The reference curve ``[S]`` (µN): Radau IIA at rtol = atol = 1e-7, floor off."""
+    return AxisymODE(params_row, mesh).solve("Radau", 1e-7, 1e-7)
+
+
+def accuracy(args, gen, dtype, results):
     mesh64 = build_mesh(12, 24, dtype=torch.float64)
-    gen = torch.Generator().manual_seed(args.seed)
-    results: dict = {
-        "device": args.device,
-        "dtype": args.dtype,
-        "dt_s": DEFAULT_DT,
-        "travel_um": TRAVEL_UM,
-        "speed_um_s": SPEED,
-        "quick": args.quick,
-    }
-
-    # Accuracy against a converged RK4 reference. RK4 must resolve the stiffest mode, so the
-    # test set is the least stiff of a larger random draw inside the bounds (most random sets
-    # would need 1e6+ RK4 steps); the README states how far it reaches.
-    n_sets = 4 if args.quick else 12
-    cand = log_uniform(n_sets * 25, gen)
-    h_rk4 = rk4_step_needed(cand, mesh64)
-    order = torch.argsort(h_rk4, descending=True)[:n_sets]
-    test_set = cand[order]
-    h_ref = float(h_rk4[order].min()) * 0.5
-    results["rk4_reference_steps"] = math.ceil(TRAVEL_UM / SPEED / h_ref)
-    results["rk4_steps_needed_median_of_draw"] = float((TRAVEL_UM / SPEED / h_rk4).median())
+    mesh = build_mesh(12, 24, dtype=dtype, device=args.device)
+    n = 4 if args.quick else 12
+    draw = log_uniform(3 * n, gen)
+    # Keep sets that neither collapse nor blow up over the curve (a fair accuracy test).
+    ok = curve(draw, mesh64, config=NO_FLOOR).status == OK
+    test_set = draw[ok][:n]
+    steps_needed = rk4_steps_needed(test_set, mesh64)
     print(
-        f"accuracy test set: the {n_sets} least stiff of {len(cand)} random in-bound sets; "
-        f"reference RK4 dt = {h_ref:.2e} s ({results['rk4_reference_steps']} steps); the "
-        f"median random set would need {results['rk4_steps_needed_median_of_draw']:.2e} steps"
+        f"[accuracy] {len(test_set)} random in-bound sets; converged RK4 would need "
+        f"{steps_needed.min():.1e} … {steps_needed.max():.1e} steps per curve"
     )
-    ref, t_ref = timed(lambda: curve(test_set, mesh64, dt=h_ref, method="rk4").force)
-    print(f"  reference took {t_ref:.0f} s")
+    ref, sec = timed(lambda: torch.stack([radau(p, mesh64) for p in test_set]))
+    print(f"  Radau reference: {sec:.0f} s")
+    # The reference method against converged RK4, on sets slow enough for RK4: the heaviest
+    # masses in bounds (random sets need 1e6-1e10 RK4 steps per curve).
+    slow = torch.stack(
+        [
+            make_params(m=1e-5, m_c=1e-5, k1=1.0, k2=0.1, b1=1e-3, b2=1e-2, kappa=1.0),
+            make_params(m=1e-5, m_c=1e-5, k1=10.0, k2=1.0, b1=1e-2, b2=1e-1, kappa=0.1),
+        ]
+    )
+    slow = slow[:1] if args.quick else slow
+    h_rk4 = float((TRAVEL_UM / SPEED) / rk4_steps_needed(slow, mesh64).max()) / 2
+    rk4, sec = timed(lambda: curve(slow, mesh64, dt=h_rk4, method="rk4", config=NO_FLOOR).force)
+    radau_vs_rk4 = float(rms_rel(torch.stack([radau(p, mesh64) for p in slow]), rk4).max())
+    print(
+        f"  Radau vs converged RK4 (dt {h_rk4:.1e} s, {sec:.0f} s) on {len(slow)} slow "
+        f"set(s): {100 * radau_vs_rk4:.5f} % RMS/peak"
+    )
     rows = []
     for dt in [1e-2, 5e-3, DEFAULT_DT, 1.25e-3, 6.25e-4]:
-        got = curve(test_set.to(dtype), mesh, dt=dt).force.double().cpu()
-        err = rms_rel(got, ref)
+        res = curve(test_set.to(dtype), mesh, dt=dt, config=NO_FLOOR)
+        err = rms_rel(res.force.double().cpu(), ref)
         fin = torch.isfinite(err)
         rows.append(
             {
                 "dt_s": dt,
                 "steps": math.ceil(TRAVEL_UM / SPEED / dt),
-                "max_rel_error": float(err[fin].max()),
-                "median_rel_error": float(err[fin].median()),
+                "max_rel_error": float(err[fin].max()) if fin.any() else math.nan,
+                "median_rel_error": float(err[fin].median()) if fin.any() else math.nan,
                 "failed": int((~fin).sum()),
             }
         )
-    results["step_error"] = rows
-    results["max_rel_error_vs_reference"] = next(
-        r["max_rel_error"] for r in rows if r["dt_s"] == DEFAULT_DT
-    )
-    print("dt (s)   steps   max err   median err   failed")
+    print("  dt (s)   steps   max err   median err   failed")
     for r in rows:
         print(
-            f"{r['dt_s']:.2e}  {r['steps']:6d}  {100 * r['max_rel_error']:7.3f}%  {100 * r['median_rel_error']:8.3f}%  {r['failed']:4d}"
+            f"  {r['dt_s']:.2e}  {r['steps']:6d}  {100 * r['max_rel_error']:7.3f}%  "
+            f"{100 * r['median_rel_error']:8.3f}%  {r['failed']:4d}"
         )
-    _plot_step_error(rows, out / "step_error.png")
+    # With the floor: the default step against one eight times smaller.
+    fine = curve(test_set.to(dtype), mesh, dt=DEFAULT_DT / 8).force.double().cpu()
+    coarse = curve(test_set.to(dtype), mesh, dt=DEFAULT_DT).force.double().cpu()
+    floor_err = rms_rel(coarse, fine)
+    floor_err = float(floor_err[torch.isfinite(floor_err)].max())
+    print(f"  with the floor, dt {DEFAULT_DT} vs dt/8: max {100 * floor_err:.3f} % RMS/peak")
+    results.update(
+        step_error=rows,
+        max_rel_error_vs_reference=next(
+            r["max_rel_error"] for r in rows if r["dt_s"] == DEFAULT_DT
+        ),
+        reference="scipy Radau rtol=atol=1e-7, floor off",
+        reference_vs_rk4=radau_vs_rk4,
+        rk4_steps_needed_range=[float(steps_needed.min()), float(steps_needed.max())],
+        floor_on_self_convergence=floor_err,
+        accuracy_sets=len(test_set),
+    )
+    _plot_step_error(rows, Path(args.out) / "step_error.png")
 
-    # Throughput of the batched semi-implicit step.
-    batches = [1, 20, 200] if args.quick else [1, 20, 200, 1000]
-    throughput = {}
-    for b in batches:
+
+def throughput(args, gen, dtype, results):
+    mesh = build_mesh(12, 24, dtype=dtype, device=args.device)
+    batched = {}
+    for b in [1, 20, 200] + ([] if args.quick else [1000]):
         p = log_uniform(b, gen).to(dtype)
         res, sec = timed(lambda p=p: curve(p, mesh))
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        throughput[b] = {
+        batched[b] = {
             "curves_per_s": b / sec,
             "seconds": sec,
             "peak_rss_mib": rss,
-            "failed": int((res.status != 0).sum()),
+            "not_ok": int((res.status != OK).sum()),
         }
         print(
-            f"batch {b:5d}: {b / sec:8.2f} curves/s ({sec:.1f} s), peak RSS {rss:.0f} MiB, "
-            f"failed {throughput[b]['failed']}"
+            f"[batched] batch {b:5d}: {b / sec:8.2f} curves/s ({sec:.1f} s), peak RSS "
+            f"{rss:.0f} MiB, not ok {batched[b]['not_ok']}"
         )
-    results["batched"] = throughput
-    results["curves_per_s_batch200"] = throughput[200]["curves_per_s"]
+    results["batched"] = batched
+    results["curves_per_s_batch200"] = batched[200]["curves_per_s"]
 
     n_loop = 5 if args.quick else 20
     p = log_uniform(n_loop, gen).to(dtype)
@@ -202,30 +237,41 @@ def main(argv=None) -> None:
     results["loop_curves_per_s"] = n_loop / sec
     results["ratio_vs_loop"] = results["curves_per_s_batch200"] / results["loop_curves_per_s"]
     print(
-        f"loop of batch-1 runs: {results['loop_curves_per_s']:.2f} curves/s; batch 200 is "
+        f"[loop] batch-1 runs: {results['loop_curves_per_s']:.3f} curves/s; batch 200 is "
         f"{results['ratio_vs_loop']:.1f}x faster"
     )
 
     n_scipy = 2 if args.quick else 5
     p = log_uniform(n_scipy, gen)
-    secs = [scipy_curve(p[i], mesh64) for i in range(n_scipy)]
-    results["scipy_curves_per_s"] = n_scipy / sum(secs)
+    mesh64 = build_mesh(12, 24, dtype=torch.float64)
+    _, sec = timed(
+        lambda: [AxisymODE(p[i], mesh64).solve("BDF", 1e-4, 1e-6) for i in range(n_scipy)]
+    )
+    results["scipy_curves_per_s"] = n_scipy / sec
     results["ratio_vs_scipy"] = results["curves_per_s_batch200"] / results["scipy_curves_per_s"]
     print(
-        f"scipy BDF (same axisymmetric ODE, analytic Jacobian): {results['scipy_curves_per_s']:.2f} "
-        f"curves/s; batch 200 is {results['ratio_vs_scipy']:.0f}x faster"
+        f"[scipy] BDF, analytic Jacobian, same equations (floor off): "
+        f"{results['scipy_curves_per_s']:.3f} curves/s; batch 200 is {results['ratio_vs_scipy']:.0f}x faster"
     )
 
-    b_full = 4 if args.quick else 20
+    b_full, n_steps = (4, 5) if args.quick else (20, 10)
     p = log_uniform(b_full, gen).to(dtype)
-    travel = 45.0 if args.quick else 90.0
-    d = torch.linspace(0, travel, 10)
-    _, sec = timed(lambda: simulate(p, SPEED, d, mesh, model="full"))
-    full_rate = b_full / (sec * TRAVEL_UM / travel)
-    results["full3d_curves_per_s"] = full_rate
+    speed = torch.full((b_full,), SPEED, dtype=dtype, device=args.device)
+    state = full_initial_state(mesh, speed)
+    config = ModelConfig()
+
+    def run_full(state=state):
+        for _ in range(n_steps):
+            new, _ = full_step(state, p, speed, mesh, config, DEFAULT_DT)
+            state = guard(state, new, mesh.x0, mesh.radius)
+        return state
+
+    _, sec = timed(run_full)
+    steps = math.ceil(TRAVEL_UM / SPEED / DEFAULT_DT)
+    results["full3d_curves_per_s"] = b_full / (sec / n_steps * steps)
     print(
-        f"full 3-D model (CG), batch {b_full}: {full_rate:.3f} curves/s "
-        f"(timed over the first {travel:.0f} µm, scaled to {TRAVEL_UM:.0f} µm)"
+        f"[full 3-D] batch {b_full}: {sec / n_steps * 1e3:.0f} ms per step -> "
+        f"{results['full3d_curves_per_s']:.4f} curves/s (first {n_steps} steps, extrapolated)"
     )
 
     mesh_rows = {}
@@ -236,10 +282,37 @@ def main(argv=None) -> None:
         p = log_uniform(b, gen).to(dtype)
         _, sec = timed(lambda m=m, p=p: curve(p, m))
         mesh_rows[spec] = {"curves_per_s": b / sec, "batch": b}
-        print(f"mesh {spec:>6}: {b / sec:8.2f} curves/s at batch {b}")
+        print(f"[mesh] {spec:>6}: {b / sec:8.2f} curves/s at batch {b}")
     results["mesh_cost"] = mesh_rows
 
-    path = out / "benchmark.json"
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--quick", action="store_true", help="a smaller run of the same shape")
+    ap.add_argument("--out", default="logs/bench", help="output folder (default logs/bench)")
+    ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
+    ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--skip-accuracy", action="store_true", help="throughput only")
+    args = ap.parse_args(argv)
+    if args.device == "cuda" and not torch.cuda.is_available():
+        raise SystemExit("--device cuda: no CUDA device is available here")
+    Path(args.out).mkdir(parents=True, exist_ok=True)
+    dtype = getattr(torch, args.dtype)
+    gen = torch.Generator().manual_seed(args.seed)
+    results: dict = {
+        "device": args.device,
+        "dtype": args.dtype,
+        "dt_s": DEFAULT_DT,
+        "travel_um": TRAVEL_UM,
+        "speed_um_s": SPEED,
+        "quick": args.quick,
+        "threads": torch.get_num_threads(),
+    }
+    if not args.skip_accuracy:
+        accuracy(args, gen, dtype, results)
+    throughput(args, gen, dtype, results)
+    path = Path(args.out) / "benchmark.json"
     path.write_text(json.dumps(results, indent=2))
     print(f"wrote {path}")
 
@@ -250,23 +323,15 @@ def _plot_step_error(rows, path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    dts = [r["dt_s"] for r in rows]
+    dts = np.array([r["dt_s"] for r in rows])
     fig, ax = plt.subplots(figsize=(5, 4))
     ax.loglog(dts, [100 * r["max_rel_error"] for r in rows], "o-", label="max over test set")
     ax.loglog(dts, [100 * r["median_rel_error"] for r in rows], "s-", label="median")
-    ax.loglog(
-        dts,
-        [
-            100 * r["median_rel_error"] * dt / dts[-1]
-            for dt, r in zip(dts, [rows[-1]] * len(dts), strict=True)
-        ],
-        "k:",
-        label="slope 1",
-    )
+    ax.loglog(dts, 100 * rows[-1]["median_rel_error"] * dts / dts[-1], "k:", label="slope 1")
     ax.axhline(1.0, color="grey", lw=0.8)
     ax.set_xlabel("time step (s)")
     ax.set_ylabel("RMS error / peak force (%)")
-    ax.set_title("semi-implicit vs converged RK4, 12x24")
+    ax.set_title("semi-implicit vs converged reference, 12x24")
     ax.legend()
     fig.tight_layout()
     fig.savefig(path, dpi=120)

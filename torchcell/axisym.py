@@ -359,22 +359,29 @@ class _Assembly:
     whose row or column is -1 (a coordinate that is not a degree of freedom) is dropped.
 
     The flat indices depend only on the geometry and the order of the ``add`` calls, so they
-    are kept in ``layout`` (a list owned by the caller) after the first assembly.
+    are kept in ``layout`` (a list owned by the caller) after the first assembly, and all the
+    entries are scattered at once by :meth:`matrix`.
     """
 
-    def __init__(self, batch: int, n_dof: int, like: torch.Tensor, layout: list):
-        self.n = n_dof
-        self.flat = torch.zeros(batch, n_dof * n_dof + 1, dtype=like.dtype, device=like.device)
-        self.layout, self.calls = layout, 0
+    def __init__(self, n_dof: int, layout: list):
+        self.n, self.layout, self.values = n_dof, layout, []
 
     def add(self, row: torch.Tensor, col: torch.Tensor, value: torch.Tensor) -> None:
-        if self.calls == len(self.layout):
+        if not self.layout or isinstance(self.layout[-1], list):
+            if not self.layout:
+                self.layout.append([])
             row, col = torch.broadcast_tensors(row, col)
             index = torch.where((row < 0) | (col < 0), self.n * self.n, row * self.n + col)
-            self.layout.append(index.reshape(-1))
-        index = self.layout[self.calls]
-        self.calls += 1
-        self.flat.index_add_(1, index, value.reshape(value.shape[0], -1))
+            self.layout[-1].append(index.reshape(-1))
+        self.values.append(value.reshape(value.shape[0], -1))
+
+    def matrix(self) -> torch.Tensor:
+        if isinstance(self.layout[-1], list):  # first assembly: freeze the layout
+            self.layout[-1] = torch.cat(self.layout[-1])
+        values = torch.cat(self.values, 1)
+        flat = values.new_zeros(values.shape[0], self.n * self.n + 1)
+        flat.index_add_(1, self.layout[-1], values)
+        return flat[:, :-1].reshape(-1, self.n, self.n)
 
     def add_pair(self, dof_a, dof_b, mult_a, mult_b, s: torch.Tensor) -> None:
         """Blocks of a link whose force on a, ``f_a(x_b − x_a)``, has ``∂f_a/∂x_b = s``
@@ -387,9 +394,6 @@ class _Assembly:
         self.add(ra, cb, s * ma)
         self.add(rb, ca, s * mb)
         self.add(rb, cb, -s * mb)
-
-    def matrix(self) -> torch.Tensor:
-        return self.flat[:, :-1].reshape(-1, self.n, self.n)
 
 
 def _outer(u: torch.Tensor) -> torch.Tensor:
@@ -421,7 +425,7 @@ def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
     rho, z = levels(q, geo)
     x = torch.stack([rho, z], -1)  # [B, R+2, 2] level positions
     layout = geo.jacobian_layout.setdefault((config, q.device), ([], []))
-    jq, jv = _Assembly(b, n_dof, q, layout[0]), _Assembly(b, n_dof, q, layout[1])
+    jq, jv = _Assembly(n_dof, layout[0]), _Assembly(n_dof, layout[1])
     k1, k2 = params[:, K1, None], params[:, K2, None]
 
     # Meridian springs between consecutive levels.

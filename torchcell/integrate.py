@@ -44,8 +44,10 @@ OK, NONFINITE, EXPLODED, COLLAPSED = 0, 1, 2, 3
 STATUS_NAMES = {OK: "ok", NONFINITE: "non-finite", EXPLODED: "exploded", COLLAPSED: "collapsed"}
 EXPLODE_FACTOR = 10.0  # a particle farther than this many radii from its start has exploded
 # A cell whose enclosed volume fell below this fraction of V0 has collapsed: its membrane has
-# folded through itself (a non-physical state of the particle model, not an integrator error).
-COLLAPSE_FRACTION = 0.5
+# folded flat or through itself (a non-physical state of the particle model, not an
+# integrator error). A soft, compressible cell may legitimately lose much of its volume
+# under a 450 µm indentation, so the bar is low.
+COLLAPSE_FRACTION = 0.1
 
 
 @dataclass(frozen=True)
