@@ -116,20 +116,31 @@ class AxisymODE:
         q, v = self._state(t, y)
         return float(axisym.generalized_force(q, v, self.p, self.geo, NO_FLOOR)[0, self.geo.ztop])
 
-    def solve(self, method: str, rtol: float, atol: float):
+    def solve(self, method: str, rtol: float, atol: float, budget_s: float | None = None):
+        """The force curve ``[S]``; ``None`` if ``budget_s`` of wall time ran out first."""
         from scipy.integrate import solve_ivp
 
         times = (SAMPLES / SPEED).double().numpy()
-        sol = solve_ivp(
-            self.rhs,
-            (0.0, times[-1]),
-            self.y0(),
-            method=method,
-            jac=self.jac,
-            t_eval=times,
-            rtol=rtol,
-            atol=atol,
-        )
+        deadline = math.inf if budget_s is None else time.perf_counter() + budget_s
+
+        def rhs(t, y):
+            if time.perf_counter() > deadline:
+                raise TimeoutError
+            return self.rhs(t, y)
+
+        try:
+            sol = solve_ivp(
+                rhs,
+                (0.0, times[-1]),
+                self.y0(),
+                method=method,
+                jac=self.jac,
+                t_eval=times,
+                rtol=rtol,
+                atol=atol,
+            )
+        except TimeoutError:
+            return None
         if not sol.success:
             raise RuntimeError(f"scipy {method} failed: {sol.message}")
         return torch.tensor([self.top_force(t, y) for t, y in zip(sol.t, sol.y.T, strict=True)])
@@ -143,7 +154,7 @@ def radau(params_row, mesh) -> torch.Tensor:
 def accuracy(args, gen, dtype, results):
     mesh64 = build_mesh(12, 24, dtype=torch.float64)
     mesh = build_mesh(12, 24, dtype=dtype, device=args.device)
-    n = 4 if args.quick else 12
+    n = 4 if args.quick else 8
     draw = log_uniform(3 * n, gen)
     # Keep sets that neither collapse nor blow up over the curve (a fair accuracy test).
     ok = curve(draw, mesh64, config=NO_FLOOR).status == OK
@@ -156,11 +167,11 @@ def accuracy(args, gen, dtype, results):
     ref, sec = timed(lambda: torch.stack([radau(p, mesh64) for p in test_set]))
     print(f"  Radau reference: {sec:.0f} s")
     # The reference method against converged RK4, on sets slow enough for RK4: the heaviest
-    # masses in bounds (random sets need 1e6-1e10 RK4 steps per curve).
+    # masses in bounds and light damping (~1e4 RK4 steps; random sets need 1e6-1e10).
     slow = torch.stack(
         [
-            make_params(m=1e-5, m_c=1e-5, k1=1.0, k2=0.1, b1=1e-3, b2=1e-2, kappa=1.0),
-            make_params(m=1e-5, m_c=1e-5, k1=10.0, k2=1.0, b1=1e-2, b2=1e-1, kappa=0.1),
+            make_params(m=1e-5, m_c=1e-5, k1=1.0, k2=0.1, b1=1e-4, b2=1e-5, kappa=1.0),
+            make_params(m=1e-5, m_c=1e-5, k1=10.0, k2=0.01, b1=1e-3, b2=1e-4, kappa=0.3),
         ]
     )
     slow = slow[:1] if args.quick else slow
@@ -241,17 +252,23 @@ def throughput(args, gen, dtype, results):
         f"{results['ratio_vs_loop']:.1f}x faster"
     )
 
-    n_scipy = 2 if args.quick else 5
+    n_scipy = 2 if args.quick else 3
     p = log_uniform(n_scipy, gen)
     mesh64 = build_mesh(12, 24, dtype=torch.float64)
-    _, sec = timed(
-        lambda: [AxisymODE(p[i], mesh64).solve("BDF", 1e-4, 1e-6) for i in range(n_scipy)]
+    budget = 60.0  # s per curve; a curve still running then is stopped and counted as done
+    sols, sec = timed(
+        lambda: [AxisymODE(p[i], mesh64).solve("BDF", 1e-4, 1e-6, budget) for i in range(n_scipy)]
     )
+    unfinished = sum(s is None for s in sols)
     results["scipy_curves_per_s"] = n_scipy / sec
+    results["scipy_unfinished"] = unfinished
     results["ratio_vs_scipy"] = results["curves_per_s_batch200"] / results["scipy_curves_per_s"]
+    bound = "at most " if unfinished else ""
     print(
-        f"[scipy] BDF, analytic Jacobian, same equations (floor off): "
-        f"{results['scipy_curves_per_s']:.3f} curves/s; batch 200 is {results['ratio_vs_scipy']:.0f}x faster"
+        f"[scipy] BDF, analytic Jacobian, same equations (floor off): {bound}"
+        f"{results['scipy_curves_per_s']:.4f} curves/s ({unfinished} of {n_scipy} curves not "
+        f"finished within {budget:.0f} s); batch 200 is {'at least ' if unfinished else ''}"
+        f"{results['ratio_vs_scipy']:.0f}x faster"
     )
 
     b_full, n_steps = (4, 5) if args.quick else (20, 10)
