@@ -14,10 +14,12 @@ approximated: :func:`expand` rebuilds every particle's position, and the tests c
 forces and trajectories against the full 3-D model (:mod:`torchcell.forces`).
 
 Why: a step then costs one small dense solve per individual ([B, 2R+2, 2R+2]) with the
-*exact* Jacobian (``torch.func``), instead of a conjugate-gradient solve over all 3·P
+*exact* Jacobian (assembled analytically, :func:`jacobians`; checked against forward-mode
+autodiff, :func:`jacobians_autodiff`), instead of a conjugate-gradient solve over all 3·P
 degrees of freedom — two orders of magnitude less work, independent of ``n_per_ring``.
 Its limit: it is valid only for axisymmetric loads and states; an off-axis pipette or a
-symmetry-breaking (buckling) response needs the full model.
+symmetry-breaking (buckling) response needs the full model, and the full model does buckle
+for some parameter sets under deep indentation (see the README).
 
 Index layout of ``q``: ``RHO = [0, R)``, ``Z = [R, 2R)``, ``ZC = 2R``, ``ZTOP = 2R + 1``.
 """
@@ -536,9 +538,9 @@ def semi_implicit_step(
     ``K = ∂F/∂q`` and ``D = ∂F/∂q̇`` evaluated exactly (:func:`jacobians`) every
     ``jacobian_every`` steps (default: every step) and reused in between. Reuse keeps the
     order (a W-method's order does not depend on the Jacobian's age) but not the stability:
-    with reuse every 8 steps ~29 % of random in-bound parameter sets blew up over a 450 µm
-    curve, against ~9 % with a fresh Jacobian every step (see the README). The driven top
-    pole and floor contacts are held.
+    reusing it for 4 steps, 4.8 % of 1,000 random in-bound parameter sets failed over a
+    450 µm curve, against 1.2 % with a fresh Jacobian every step (see the README). The
+    driven top pole and floor contacts are held.
 
     Floor contact is a velocity constraint inside the solve (an active set): a ring resting
     on the floor and pushed into it ends the step at rest vertically, and a ring that would
