@@ -25,17 +25,23 @@ def _typical(**over):
     return make_params(**genes)
 
 
+def _random_symmetric_states(config, centre, seed, batch, dq, dv):
+    """A 5x10 mesh, its axisymmetric geometry, random in-bound genes and random states
+    ``q`` (rest ± ``dq`` µm) and ``q̇`` (± ``dv`` µm/s)."""
+    mesh = build_mesh(5, 10, centre=centre, dtype=torch.float64)
+    geo = axisym.axisym_geometry(mesh, config)
+    gen = torch.Generator().manual_seed(seed)
+    p = log_uniform(batch, gen)
+    noise = torch.randn(batch, geo.n_dof, generator=gen, dtype=torch.float64)
+    q = axisym.rest_state(geo, batch) + dq * noise
+    qd = dv * torch.randn(batch, geo.n_dof, generator=gen, dtype=torch.float64)
+    return mesh, geo, p, q, qd
+
+
 @pytest.mark.parametrize("config", CONFIGS)
 @pytest.mark.parametrize("centre", [True, False])
 def test_generalized_force_equals_the_full_models_force_on_a_symmetric_state(config, centre):
-    mesh = build_mesh(5, 10, centre=centre, dtype=torch.float64)
-    geo = axisym.axisym_geometry(mesh, config)
-    gen = torch.Generator().manual_seed(3)
-    p = log_uniform(4, gen)
-    q = axisym.rest_state(geo, 4) + 15 * torch.randn(
-        4, geo.n_dof, generator=gen, dtype=torch.float64
-    )
-    qd = 40 * torch.randn(4, geo.n_dof, generator=gen, dtype=torch.float64)
+    mesh, geo, p, q, qd = _random_symmetric_states(config, centre, seed=3, batch=4, dq=15, dv=40)
     x, v = axisym.expand(q, mesh), axisym.expand(qd, mesh)
     v[:, mesh.bottom] = 0.0  # expand() places the bottom pole at -R; its velocity is 0
     full = internal_force(x, v, p, mesh, config)
@@ -171,14 +177,7 @@ def test_floor_is_never_crossed():
 @pytest.mark.parametrize("config", CONFIGS)
 @pytest.mark.parametrize("centre", [True, False])
 def test_analytic_jacobians_equal_the_autodiff_ones(config, centre):
-    mesh = build_mesh(5, 10, centre=centre, dtype=torch.float64)
-    geo = axisym.axisym_geometry(mesh, config)
-    gen = torch.Generator().manual_seed(1)
-    p = log_uniform(3, gen)
-    q = axisym.rest_state(geo, 3) + 20 * torch.randn(
-        3, geo.n_dof, generator=gen, dtype=torch.float64
-    )
-    qd = 50 * torch.randn(3, geo.n_dof, generator=gen, dtype=torch.float64)
+    _, geo, p, q, qd = _random_symmetric_states(config, centre, seed=1, batch=3, dq=20, dv=50)
     f_ad, jq_ad, jv_ad = axisym.jacobians_autodiff(q, qd, p, geo, config)
     for _ in range(2):  # the second call reuses the cached assembly layout
         f, jq, jv = axisym.jacobians(q, qd, p, geo, config)
