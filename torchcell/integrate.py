@@ -251,7 +251,13 @@ def semi_implicit_step(
     tol: float = 1e-5,
     max_iter: int = 200,
 ):
-    """One linearised backward-Euler step (order 1); see the module docstring."""
+    """One linearised backward-Euler step (order 1); see the module docstring.
+
+    Floor contact is an active set of velocity constraints inside the solve, as in
+    :func:`torchcell.axisym.semi_implicit_step`: a particle resting on the floor and pushed
+    into it ends the step at rest vertically, and one that would cross the floor is
+    re-solved to land on it exactly.
+    """
     x, v = state.x, state.v
     mass = particle_mass(params, mesh)
     force = internal_force(x, v, params, mesh, config)
@@ -262,9 +268,10 @@ def semi_implicit_step(
     c_iso, c_axial = _link_coefficients(lin, h, with_damping=False)
     h2_kv = -_link_apply(v[:, None], lin, c_iso, c_axial, mesh)[:, 0]
     s = lin.pressure_stiffness
+    hs = (h * h) * s
     gv = (lin.g * v).sum((-1, -2))
-    h2_kv = h2_kv - (h * h) * (s * gv)[:, None, None] * lin.g
-    rhs = (h * force + h2_kv) * mask
+    h2_kv = h2_kv - (hs * gv)[:, None, None] * lin.g
+    rhs = h * force + h2_kv
 
     c_iso, c_axial = _link_coefficients(lin, h)
     on_membrane = (torch.arange(mesh.n_particles, device=x.device) != mesh.centre_index).to(x.dtype)
@@ -273,17 +280,36 @@ def semi_implicit_step(
     def apply(w):  # (M − hD − h²K) w without the pressure term, w [B, K, P, 3]
         return (mass[:, None] + damping) * w + _link_apply(w, lin, c_iso, c_axial, mesh)
 
-    inv_diag = (mask / _jacobi_diagonal(lin, h, mass, mesh))[:, None]
-    g = lin.g * mask
-    b = torch.stack([rhs, g], 1)
-    warm = state.warm if state.warm is not None else torch.zeros_like(b)
-    sol, _ = conjugate_gradient(apply, b, warm, inv_diag, state.status == OK, tol, max_iter)
-    y, zg = sol[:, 0], sol[:, 1]
-    hs = (h * h) * s
-    factor = hs * (g * y).sum((-1, -2)) / (1.0 + hs * (g * zg).sum((-1, -2)))
-    dv = y - factor[:, None, None] * zg
+    diagonal = _jacobi_diagonal(lin, h, mass, mesh)
+    held = -v * (1.0 - mask)  # held coordinates end the step at rest ...
+    held[:, mesh.top] = 0.0  # ... but the poles keep their prescribed motion
+    held[:, mesh.bottom] = 0.0
+    sol = state.warm
+    for _ in range(mesh.n_rings + 1):  # at most one new landing per ring
+        dv_held = held * (1.0 - mask)
+        coupling = (
+            apply(dv_held[:, None])[:, 0]
+            + (hs * (lin.g * dv_held).sum((-1, -2)))[:, None, None] * lin.g
+        )
+        g = lin.g * mask
+        b = torch.stack([(rhs - coupling) * mask, g], 1)
+        warm = sol if sol is not None else torch.zeros_like(b)
+        inv_diag = (mask / diagonal)[:, None]
+        sol, _ = conjugate_gradient(apply, b, warm, inv_diag, state.status == OK, tol, max_iter)
+        y, zg = sol[:, 0], sol[:, 1]
+        factor = hs * (g * y).sum((-1, -2)) / (1.0 + hs * (g * zg).sum((-1, -2)))
+        dv = (y - factor[:, None, None] * zg) * mask + dv_held
+        if not config.floor:
+            break
+        z_new = x[..., 2] + h * (v[..., 2] + dv[..., 2])
+        lands = (z_new < -mesh.radius) & (mask[..., 2] > 0)
+        if not bool(lands.any()):
+            break
+        mask[..., 2] = mask[..., 2] * (~lands).to(x.dtype)
+        landing = (-mesh.radius - x[..., 2]) / h - v[..., 2]
+        held[..., 2] = torch.where(lands, landing, held[..., 2])
 
-    v_new = v + dv * mask
+    v_new = v + dv
     x_new = x + h * v_new
     x_new, v_new = enforce_boundary(x_new, v_new, state.t + h, speed, mesh, config)
     new = replace(state, x=x_new, v=v_new, t=state.t + h, warm=sol)
