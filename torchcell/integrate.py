@@ -99,7 +99,9 @@ def enforce_boundary(
     - top pole: ``x = (0, 0, R − speed·t)``, ``v = (0, 0, −speed)`` (driven by the pipette);
     - bottom pole: fixed at ``(0, 0, −R)``, at rest;
     - floor (``config.floor``): a particle below ``z = −R`` is put back on it and loses its
-      downward velocity (an inelastic contact with the dish / holder plane).
+      downward velocity (an inelastic contact with the dish / holder plane). The
+      semi-implicit steps already hold or land contacts inside their solve, so for them this
+      is a safety net; RK4 relies on it (with its small steps the projection is harmless).
     """
     x, v = x.clone(), v.clone()
     x[:, mesh.top] = mesh.x0[mesh.top]
