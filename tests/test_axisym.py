@@ -1,6 +1,7 @@
 """The axisymmetric fast path is the full model restricted to rotation-symmetric states."""
 
 import math
+from dataclasses import replace
 
 import pytest
 import torch
@@ -186,6 +187,28 @@ def test_analytic_jacobians_equal_the_autodiff_ones(config, centre):
         scale_v = jv_ad.abs().amax((1, 2), keepdim=True)
         assert ((jq - jq_ad).abs() / scale_q).max() < 1e-12
         assert ((jv - jv_ad).abs() / scale_v).max() < 1e-12
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_step_solves_the_linearised_backward_euler_system(config):
+    # The step solves for the new velocity, (M − hD − h²K) q̇' = M q̇ + h F(q, 0); that is the
+    # textbook (M − hD − h²K) Δq̇ = h (F + h K q̇) only because F is affine in q̇. Check the
+    # textbook residual with the separately assembled Jacobians (no floor, top pole held).
+    cfg = replace(config, floor=False)
+    _, geo, p, q, qd = _random_symmetric_states(cfg, True, seed=5, batch=3, dq=10, dv=30)
+    speed = -qd[:, geo.ztop]
+    h = 1e-3
+    state = axisym.State(x=q, v=qd, t=0.0, status=torch.zeros(3, dtype=torch.long))
+    new, _ = axisym.semi_implicit_step(state, p, speed, geo, cfg, h)
+    force, jq, jv = axisym.jacobians(q, qd, p, geo, cfg)
+    mass = axisym.coordinate_mass(p, geo)
+    dqd = new.v - qd
+    lhs = mass * dqd - h * (jv @ dqd[..., None])[..., 0] - h * h * (jq @ dqd[..., None])[..., 0]
+    rhs = h * (force + h * (jq @ qd[..., None])[..., 0])
+    free = slice(0, geo.ztop)  # the top pole's row is replaced by its prescribed speed
+    scale = rhs[:, free].abs().max()
+    assert ((lhs - rhs)[:, free].abs().max() / scale) < 1e-10
+    assert torch.equal(new.v[:, geo.ztop], -speed)
 
 
 def test_a_light_stiff_cell_landing_on_the_floor_is_not_pumped_to_an_explosion():

@@ -361,45 +361,59 @@ class _Assembly:
     whose row or column is -1 (a coordinate that is not a degree of freedom) is dropped.
 
     The flat indices depend only on the geometry and the order of the ``add`` calls, so they
-    are kept in ``layout`` (a list owned by the caller) after the first assembly, and all the
-    entries are scattered at once by :meth:`matrix`.
+    are kept in ``layout`` (a list owned by the caller, filled by the first assembly). Each
+    group of entries is scattered as it comes: one concatenation of all the values costs
+    more than the scatters on the CPU.
     """
 
-    def __init__(self, n_dof: int, layout: list):
-        self.n, self.layout, self.values = n_dof, layout, []
+    def __init__(self, n_dof: int, layout: list, batch: int, like: torch.Tensor):
+        self.n, self.layout, self.calls = n_dof, layout, 0
+        self.flat = like.new_zeros(batch, n_dof * n_dof + 1)
 
     def add(self, row: torch.Tensor, col: torch.Tensor, value: torch.Tensor) -> None:
-        if not self.layout or isinstance(self.layout[-1], list):
-            if not self.layout:
-                self.layout.append([])
+        if self.calls == len(self.layout):
             row, col = torch.broadcast_tensors(row, col)
             index = torch.where((row < 0) | (col < 0), self.n * self.n, row * self.n + col)
-            self.layout[-1].append(index.reshape(-1))
-        self.values.append(value.reshape(value.shape[0], -1))
+            self.layout.append(index.reshape(-1))
+        self.flat.index_add_(1, self.layout[self.calls], value.reshape(value.shape[0], -1))
+        self.calls += 1
+
+    def scaled(self, factor: float) -> _Scaled:
+        """A view whose entries are added multiplied by ``factor``."""
+        return _Scaled(self, factor)
 
     def matrix(self) -> torch.Tensor:
-        if isinstance(self.layout[-1], list):  # first assembly: freeze the layout
-            self.layout[-1] = torch.cat(self.layout[-1])
-        values = torch.cat(self.values, 1)
-        flat = values.new_zeros(values.shape[0], self.n * self.n + 1)
-        flat.index_add_(1, self.layout[-1], values)
-        return flat[:, :-1].reshape(-1, self.n, self.n)
+        return self.flat[:, :-1].reshape(-1, self.n, self.n)
 
-    def add_pair(self, dof_a, dof_b, mult_a, mult_b, s: torch.Tensor) -> None:
-        """Blocks of a link whose force on a, ``f_a(x_b − x_a)``, has ``∂f_a/∂x_b = s``
-        ``[B, E, 2, 2]`` and whose force on b is ``−f_a``; ``dof_* [E, 2]`` the (ρ, z)
-        coordinates of each end, ``mult_* [E]`` the number of such links per particle."""
-        ra, rb = dof_a[:, :, None], dof_b[:, :, None]
-        ca, cb = dof_a[:, None, :], dof_b[:, None, :]
-        ma, mb = mult_a[None, :, None, None], mult_b[None, :, None, None]
-        self.add(ra, ca, -s * ma)
-        self.add(ra, cb, s * ma)
-        self.add(rb, ca, s * mb)
-        self.add(rb, cb, -s * mb)
+
+@dataclass(frozen=True)
+class _Scaled:
+    base: _Assembly
+    factor: float
+
+    def add(self, row, col, value) -> None:
+        self.base.add(row, col, value * self.factor)
+
+
+def _add_pair(out, dof_a, dof_b, mult_a, mult_b, s: torch.Tensor) -> None:
+    """Add to ``out`` the blocks of a link whose force on a, ``f_a(x_b − x_a)``, has
+    ``∂f_a/∂x_b = s`` ``[B, E, 2, 2]`` and whose force on b is ``−f_a``; ``dof_* [E, 2]``
+    the (ρ, z) coordinates of each end, ``mult_* [E]`` the number of such links per particle."""
+    ra, rb = dof_a[:, :, None], dof_b[:, :, None]
+    ca, cb = dof_a[:, None, :], dof_b[:, None, :]
+    ma, mb = mult_a[None, :, None, None], mult_b[None, :, None, None]
+    out.add(ra, ca, -s * ma)
+    out.add(ra, cb, s * ma)
+    out.add(rb, ca, s * mb)
+    out.add(rb, cb, -s * mb)
 
 
 def _outer(u: torch.Tensor) -> torch.Tensor:
-    return u[..., :, None] * u[..., None, :]
+    """``u uᵀ [..., 2, 2]`` of 2-vectors ``u [..., 2]``, by components (a broadcast
+    product of this shape is several times slower on the CPU)."""
+    a, b = u[..., 0], u[..., 1]
+    ab = a * b
+    return torch.stack([a * a, ab, ab, b * b], -1).unflatten(-1, (2, 2))
 
 
 def _spring_block(d: torch.Tensor, k: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
@@ -419,21 +433,39 @@ def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
     Hessians of the frustum volume, or the derivative of the thesis's normal) plus the
     rank-one ``g ⊗ ∂ΔP/∂q``. The tests check it against :func:`jacobians_autodiff`.
     """
-    b, n_dof = q.shape
-    r, n = geo.n_rings, geo.n_per_ring
+    layout = geo.jacobian_layout.setdefault(("jacobians", config, q.device), ([], []))
+    jq, jv = (_Assembly(q.shape[1], part, q.shape[0], q) for part in layout)
+    g, dp_dq = _jacobian_terms(q, qd, params, geo, config, jq, jv)
     force = generalized_force(q, qd, params, geo, config)
+    return force, jq.matrix() + g[:, :, None] * dp_dq[:, None, :], jv.matrix()
+
+
+def step_matrix(q, qd, params, geo: Axisym, config: ModelConfig, h: float) -> torch.Tensor:
+    """``M − h ∂F/∂q̇ − h² ∂F/∂q`` ``[B, D, D]``, the matrix of :func:`semi_implicit_step`,
+    assembled in one scatter (the same entries as :func:`jacobians`)."""
+    layout = geo.jacobian_layout.setdefault(("step", config, q.device), [])
+    a = _Assembly(q.shape[1], layout, q.shape[0], q)
+    g, dp_dq = _jacobian_terms(q, qd, params, geo, config, a.scaled(-h * h), a.scaled(-h))
+    diagonal = torch.arange(q.shape[1], device=q.device)
+    a.add(diagonal, diagonal, coordinate_mass(params, geo))
+    return a.matrix().addcmul_(g[:, :, None], dp_dq[:, None, :], value=-h * h)
+
+
+def _jacobian_terms(q, qd, params, geo: Axisym, config: ModelConfig, jq, jv):
+    """Add the local entries of ``∂F/∂q`` to ``jq`` and of ``∂F/∂q̇`` to ``jv``; return the
+    pressure's rank-one factors ``g, ∂ΔP/∂q`` ``[B, D]``."""
+    r = geo.n_rings
+    n = geo.n_per_ring
     rho_dof, z_dof, mult = _level_dofs(geo)
     dofs = torch.stack([rho_dof, z_dof], 1)  # [R+2, 2]
     rho, z = levels(q, geo)
     x = torch.stack([rho, z], -1)  # [B, R+2, 2] level positions
-    layout = geo.jacobian_layout.setdefault((config, q.device), ([], []))
-    jq, jv = _Assembly(n_dof, layout[0]), _Assembly(n_dof, layout[1])
     k1, k2 = params[:, K1, None], params[:, K2, None]
 
     # Meridian springs between consecutive levels.
     s = _spring_block(x[:, 1:] - x[:, :-1], k1.expand(-1, r + 1), geo.meridian_rest)
     # A pole has n meridian links (one per particle of its ring), a ring particle one each way.
-    jq.add_pair(dofs[:-1], dofs[1:], n / mult[:-1], n / mult[1:], s)
+    _add_pair(jq, dofs[:-1], dofs[1:], n / mult[:-1], n / mult[1:], s)
     ring_rho = torch.arange(r, device=q.device)
     hoop = -4.0 * geo.half_angle_sin**2 * k1.expand(-1, r)
     jq.add(ring_rho, ring_rho, hoop)
@@ -456,45 +488,48 @@ def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
         dv = vc - vel
         along = (u * dv).sum(-1, keepdim=True)
         eye = torch.eye(2, dtype=q.dtype, device=q.device)
-        proj = (eye - _outer(u)) / length[..., None]
+        uu = _outer(u)
+        proj = (eye - uu) / length[..., None]
         b2 = params[:, B2, None, None, None]
         # Dashpot b2 (u·Δv) u: its position dependence through u.
+        proj_dv = (proj * dv[..., None, :]).sum(-1)  # proj @ dv, [B, R+2, 2]
         dash = b2 * (
-            u[..., :, None] * (proj @ dv[..., None]).transpose(-1, -2) + along[..., None] * proj
+            torch.stack([u[..., :1] * proj_dv, u[..., 1:] * proj_dv], -2) + along[..., None] * proj
         )
         s = _spring_block(d, k2.expand(-1, r + 2), torch.full_like(mult, geo.radius)) + dash
         ones = torch.ones_like(mult)
-        jq.add_pair(dofs, centre, ones, mult, s)
-        jv.add_pair(dofs, centre, ones, mult, b2 * _outer(u))
+        _add_pair(jq, dofs, centre, ones, mult, s)
+        _add_pair(jv, dofs, centre, ones, mult, b2 * uu)
 
     # Pressure: F = ΔP g.
     dp = -(volume(q.double(), geo) - geo.v0).to(q.dtype) / (params[:, KAPPA] * geo.v0)
     g_rho, g_z, g_top = _pressure_direction(rho, z, geo, config)
     g = torch.cat([g_rho, g_z, torch.zeros_like(g_top[:, None]), g_top[:, None]], 1)
-    grad_v = _volume_gradient(rho, z, geo)  # ∂V/∂q, [B, D]
-    rank_one = g[:, :, None] * (-grad_v / (params[:, KAPPA, None] * geo.v0))[:, None, :]
+    dp_dq = -_volume_gradient(rho, z, geo) / (params[:, KAPPA, None] * geo.v0)
     if config.pressure == "gradient":
-        # Per band i (levels i, i+1), the Hessian of s Δz_i (a² + ab + b²) in (a, z_i, b, z_i+1).
+        # Per band i (levels i, i+1), ΔP times the Hessian of c Δz_i (a² + ab + b²) in
+        # (a, z_i, b, z_i+1); rows divided by the multiplicity of their level. Built from
+        # [B, R+1] components: a broadcast product of this shape is slow on the CPU.
         a, bb = rho[:, :-1], rho[:, 1:]
-        dz = z[:, :-1] - z[:, 1:]
-        c = geo.shape / 3.0
-        zero = torch.zeros_like(a)
+        cdp = (geo.shape / 3.0) * dp[:, None]
+        e1, e2, e3 = cdp * (z[:, :-1] - z[:, 1:]), cdp * (2 * a + bb), cdp * (2 * bb + a)
+        zero = torch.zeros_like(e1)
+        upper, lower = 1.0 / mult[:-1], 1.0 / mult[1:]
+        rows = [
+            [2 * e1, e2, e1, -e2],
+            [e2, zero, e3, zero],
+            [e1, e3, 2 * e1, -e3],
+            [-e2, zero, -e3, zero],
+        ]
         h = torch.stack(
             [
-                torch.stack([2 * c * dz, c * (2 * a + bb), c * dz, -c * (2 * a + bb)], -1),
-                torch.stack([c * (2 * a + bb), zero, c * (2 * bb + a), zero], -1),
-                torch.stack([c * dz, c * (2 * bb + a), 2 * c * dz, -c * (2 * bb + a)], -1),
-                torch.stack([-c * (2 * a + bb), zero, -c * (2 * bb + a), zero], -1),
+                torch.stack(row, -1) * (upper if i < 2 else lower)[:, None]
+                for i, row in enumerate(rows)
             ],
             -2,
         )  # [B, R+1, 4, 4]
         band_dofs = torch.cat([dofs[:-1], dofs[1:]], 1)  # [R+1, 4]: ρ_i, z_i, ρ_i+1, z_i+1
-        row_mult = torch.cat([mult[:-1, None].expand(-1, 2), mult[1:, None].expand(-1, 2)], 1)
-        jq.add(
-            band_dofs[:, :, None],
-            band_dofs[:, None, :],
-            dp[:, None, None, None] * h / row_mult[None, :, :, None],
-        )
+        jq.add(band_dofs[:, :, None], band_dofs[:, None, :], h)
     else:
         up_rho, down_rho, up_z, down_z = rho[:, :-2], rho[:, 2:], z[:, :-2], z[:, 2:]
         w = torch.stack([up_z - down_z, down_rho - up_rho], -1)  # [B, R, 2]
@@ -508,7 +543,7 @@ def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
             jq.add(rows, z_dof[col : col + r][:, None], dirn * dg[..., wi])
         for col, dirn in ((0, -1.0), (2, 1.0)):  # ρ of the level above/below
             jq.add(rows, rho_dof[col : col + r][:, None], dirn * dg[..., 1])
-    return force, jq.matrix() + rank_one, jv.matrix()
+    return g, dp_dq
 
 
 def _volume_gradient(rho, z, geo: Axisym) -> torch.Tensor:
@@ -523,72 +558,61 @@ def _volume_gradient(rho, z, geo: Axisym) -> torch.Tensor:
     return torch.cat([dv_drho, dv_dz[:, 1:-1], pad, dv_dz[:, :1]], 1)
 
 
-def semi_implicit_step(
-    state: State,
-    params,
-    speed,
-    geo: Axisym,
-    config: ModelConfig,
-    h: float,
-    jacobian_every: int = 1,
-):
+def semi_implicit_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: float):
     """Linearly implicit Euler (a Rosenbrock–W method), order 1.
 
     ``(M − h D − h² K) Δq̇ = h (F + h K q̇)``, ``q̇' = q̇ + Δq̇``, ``q' = q + h q̇'`` with
-    ``K = ∂F/∂q`` and ``D = ∂F/∂q̇`` evaluated exactly (:func:`jacobians`) every
-    ``jacobian_every`` steps (default: every step) and reused in between. Reuse keeps the
-    order (a W-method's order does not depend on the Jacobian's age) but not the stability:
-    reusing it for 4 steps, 4.8 % of 1,000 random in-bound parameter sets failed over a
-    450 µm curve, against 1.2 % with a fresh Jacobian every step (see the README). The
-    driven top pole and floor contacts are held.
+    ``K = ∂F/∂q`` and ``D = ∂F/∂q̇`` evaluated exactly every step. The force is affine in
+    the velocities (every damper is linear), ``F(q, q̇) = F(q, 0) + D q̇``, so the same step
+    reads ``(M − h D − h² K) q̇' = M q̇ + h F(q, 0)``: solved for the new velocity directly,
+    with no matrix–vector product. (Reusing the Jacobian for 4 steps was tried and cost
+    stability: 4.8 % of 1,000 random in-bound sets failed against 1.2 %; see the README.)
+    The driven top pole and floor contacts are held.
 
     Floor contact is a velocity constraint inside the solve (an active set): a ring resting
     on the floor and pushed into it ends the step at rest vertically, and a ring that would
-    cross the floor during the step is re-solved to land on it exactly. Either way the
+    cross the floor during the step is re-solved (that individual alone) to land on it
+    exactly. Either way the
     impulse reaches its neighbours through the implicit system, so the volume (and with a
     stiff κ the pressure) sees no jump; a projection after the step instead pumped energy
     into light, stiff cells until they blew up.
     """
     q, qd = state.x, state.v
-    cached = state.warm
-    if cached is None or cached[2] >= jacobian_every:
-        force, jq, jv = jacobians(q, qd, params, geo, config)
-        age = 0
-    else:
-        jq, jv, age = cached
-        force = generalized_force(q, qd, params, geo, config)
-    mass = coordinate_mass(params, geo)
-    a = torch.diag_embed(mass) - h * jv - (h * h) * jq
-    rhs = h * (force + h * (jq @ qd[..., None])[..., 0])
+    force = generalized_force(q, qd, params, geo, config)
+    a = step_matrix(q, qd, params, geo, config, h)
+    rhs = coordinate_mass(params, geo) * qd + h * generalized_force(
+        q, torch.zeros_like(qd), params, geo, config
+    )
     free = dof_mask(q, force, geo, config)
-    target_dqd = -qd * (1.0 - free)  # held coordinates end the step at rest ...
-    target_dqd[:, geo.ztop] = 0.0  # ... except the top pole, which keeps its drive speed
+    held_qd = torch.zeros_like(qd)  # held coordinates end the step at rest ...
+    held_qd[:, geo.ztop] = qd[:, geo.ztop]  # ... except the top pole, which keeps its speed
+    qd_new = _solve_with_held(a, rhs, free, held_qd)
     rings_z = slice(geo.n_rings, geo.zc)
-    for _ in range(geo.n_rings + 1):  # at most one new landing per ring
-        dqd = _solve_with_held(a, rhs, free, target_dqd)
-        if not config.floor:
+    redo = torch.arange(q.shape[0], device=q.device)  # individuals still to settle
+    for _ in range(geo.n_rings if config.floor else 0):  # at most one landing per ring
+        z_new = q[redo, rings_z] + h * qd_new[redo, rings_z]
+        lands = (z_new < -geo.radius) & (free[redo, rings_z] > 0)
+        landed = lands.any(1)
+        if not bool(landed.any()):
             break
-        z_new = q[:, rings_z] + h * (qd[:, rings_z] + dqd[:, rings_z])
-        lands = (z_new < -geo.radius) & (free[:, rings_z] > 0)
-        if not bool(lands.any()):
-            break
-        free[:, rings_z] = free[:, rings_z] * (~lands).to(q.dtype)
-        landing = (-geo.radius - q[:, rings_z]) / h - qd[:, rings_z]
-        target_dqd[:, rings_z] = torch.where(lands, landing, target_dqd[:, rings_z])
-    qd_new = qd + dqd
+        redo, lands = redo[landed], lands[landed]
+        free[redo, rings_z] = free[redo, rings_z] * (~lands).to(q.dtype)
+        landing = (-geo.radius - q[redo, rings_z]) / h
+        held_qd[redo, rings_z] = torch.where(lands, landing, held_qd[redo, rings_z])
+        qd_new[redo] = _solve_with_held(a[redo], rhs[redo], free[redo], held_qd[redo])
     q_new = q + h * qd_new
     q_new, qd_new = enforce_boundary(q_new, qd_new, state.t + h, speed, geo, config)
-    new = replace(state, x=q_new, v=qd_new, t=state.t + h, warm=(jq, jv, age + 1))
-    return new, force[:, geo.ztop]
+    return replace(state, x=q_new, v=qd_new, t=state.t + h), force[:, geo.ztop]
 
 
 def _solve_with_held(a, rhs, free, held_value):
     """Solve ``a x = rhs`` for the free coordinates (``free`` 1) with the others held at
-    ``held_value``: their known part moves to the right-hand side."""
-    held = held_value * (1.0 - free)
-    b = (rhs - (a @ held[..., None])[..., 0]) * free
-    a_free = a * (free[:, :, None] * free[:, None, :]) + torch.diag_embed(1.0 - free)
-    return torch.linalg.solve(a_free, b[..., None])[..., 0] * free + held
+    ``held_value``: a held coordinate's row becomes ``x_i = held_i`` (its column stays, so
+    the free rows see the held values)."""
+    a_held = a * free[:, :, None]
+    a_held.diagonal(dim1=1, dim2=2).add_(1.0 - free)
+    b = rhs * free + held_value * (1.0 - free)
+    return torch.linalg.solve(a_held, b[..., None])[..., 0]
 
 
 semi_implicit_step.order = 1
