@@ -122,7 +122,7 @@ def test_ga_descends_rosenbrock_in_seven_dimensions():
     assert bool((f < 5.0).all()), f
     assert bool((f < 2e-2 * first).all())
     for b in search.best:  # elitism: the best never gets worse
-        assert all(x >= y for x, y in zip(b[:-1], b[1:]))
+        assert all(x >= y for x, y in zip(b[:-1], b[1:], strict=True))
 
 
 def test_a_folds_run_is_the_same_alone_or_in_a_batch():
