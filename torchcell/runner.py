@@ -1,0 +1,315 @@
+"""A resumable leave-one-out run: the GA loop with checkpoints, TensorBoard and outputs.
+
+Everything is written under one ``logdir``::
+
+    checkpoint.pt            after every generation (atomic: written aside, then renamed)
+    tb/speed100/fold03/ …    TensorBoard, one run per fold: fitness/best, fitness/mean per
+                             generation; test/rmse_mN, test/baseline_rmse_mN and an image
+                             of the prediction at the end
+    results.csv, results.json, figures/*.png
+
+A run refuses a ``logdir`` that holds a previous run unless asked to ``resume`` it (the
+settings must match the checkpoint's) or ``force`` (which deletes only the files above).
+Ctrl-C saves the last complete generation and says how to resume; a resumed run ends
+exactly where an uninterrupted one would (the GA's generators are in the checkpoint).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import io
+import json
+import os
+import shutil
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from torchcell import figures
+from torchcell.data import load_indentation_series, preprocess
+from torchcell.forces import ModelConfig
+from torchcell.ga import GAConfig, Search
+from torchcell.loocv import Problem, evaluate_folds, make_folds, summarize_speed
+from torchcell.mesh import build_mesh, parse_mesh_spec
+from torchcell.params import GENES
+
+OUTPUTS = ("checkpoint.pt", "results.csv", "results.json", "tb", "figures")
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSettings:
+    """Everything that decides a run's result (checked on resume). The device is not in
+    it: a run may resume on another device (its floats may then differ slightly)."""
+
+    data: str
+    data_sha256: str
+    speeds: tuple[float, ...] = (100.0, 120.0)
+    mesh: str = "12x24"
+    centre: bool = True
+    ga: GAConfig = GAConfig()
+    seed: int = 0
+    n_points: int = 40
+    dt: float = 2.5e-3
+    dtype: str = "float32"
+
+    def as_dict(self) -> dict:
+        d = dataclasses.asdict(self)
+        d["speeds"] = list(self.speeds)
+        return d
+
+
+def file_sha256(path) -> str:
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def _atomic_write(path: Path, write) -> None:
+    """``write(file)`` into a temporary file beside ``path``, then rename it over ``path``."""
+    tmp = path.with_name(path.name + ".tmp")
+    with open(tmp, "wb") as f:
+        write(f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
+
+
+def _save_checkpoint(path: Path, settings: RunSettings, state: dict, elapsed: float) -> None:
+    payload = {"settings": settings.as_dict(), "search": state, "elapsed_s": elapsed}
+    _atomic_write(path, lambda f: torch.save(payload, f))
+
+
+def _prepare_logdir(logdir: Path, settings: RunSettings, resume: bool, force: bool):
+    """The checkpoint to resume from (or ``None``), after the overwrite checks."""
+    if resume and force:
+        raise ValueError("--resume and --force exclude each other")
+    existing = [name for name in OUTPUTS if (logdir / name).exists()]
+    checkpoint = logdir / "checkpoint.pt"
+    if resume:
+        if not checkpoint.exists():
+            raise ValueError(f"--resume: no checkpoint at {checkpoint}")
+        saved = torch.load(checkpoint, weights_only=False)
+        theirs, ours = saved["settings"], settings.as_dict()
+        diff = [k for k in ours if theirs.get(k) != ours[k]]
+        if diff:
+            detail = "; ".join(f"{k}: checkpoint {theirs.get(k)!r}, now {ours[k]!r}" for k in diff)
+            raise ValueError(f"--resume: {checkpoint} was made with other settings ({detail})")
+        return saved
+    if existing and not force:
+        raise ValueError(
+            f"{logdir} already holds a run ({', '.join(existing)}); pass --resume to continue "
+            "it or --force to replace it"
+        )
+    for name in existing:
+        target = logdir / name
+        shutil.rmtree(target) if target.is_dir() else target.unlink()
+    return None
+
+
+def _load_folds(settings: RunSettings):
+    series = load_indentation_series(settings.data)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the data summary reports what preprocessing removed
+        curves = [p.series for p in preprocess(series)]
+    return make_folds(curves, settings.speeds, settings.n_points)
+
+
+def _progress(search: Search, folds, generation_s: float, elapsed: float) -> str:
+    parts = []
+    for speed in sorted({f.speed for f in folds}):
+        idx = [k for k, f in enumerate(folds) if f.speed == speed]
+        best = [search.best[k][-1] for k in idx if search.best[k]]
+        mean = [search.mean[k][-1] for k in idx if search.mean[k]]
+        running = sum(search.reason[k] is None for k in idx)
+        parts.append(
+            f"{speed:g} µm/s best {np.median(best):.3e} mean {np.median(mean):.3e} "
+            f"running {running}/{len(idx)}"
+        )
+    gen = max(len(b) for b in search.best)
+    return (
+        f"gen {gen:3d}/{search.config.max_generations} | "
+        + " | ".join(parts)
+        + f" | {generation_s:.1f} s/gen, {elapsed / 60:.1f} min (medians over folds)"
+    )
+
+
+def run(
+    settings: RunSettings,
+    logdir,
+    *,
+    device: str = "cpu",
+    resume: bool = False,
+    force: bool = False,
+    log=print,
+) -> dict:
+    """Run (or resume) the leave-one-out fits of ``settings`` into ``logdir``; return the
+    results dict that is also written to ``results.json``."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    logdir = Path(logdir)
+    saved = _prepare_logdir(logdir, settings, resume, force)
+    logdir.mkdir(parents=True, exist_ok=True)
+    folds = _load_folds(settings)
+    rings, per_ring = parse_mesh_spec(settings.mesh)
+    mesh = build_mesh(
+        rings, per_ring, centre=settings.centre, dtype=getattr(torch, settings.dtype), device=device
+    )
+    problem = Problem(folds, mesh, ModelConfig(), settings.dt)
+    keys = [f.key for f in folds]
+    if saved is None:
+        search = Search(len(folds), len(GENES), settings.ga, settings.seed, keys)
+        elapsed = 0.0
+    else:
+        search = Search.from_state_dict(saved["search"], settings.ga, settings.seed)
+        elapsed = float(saved["elapsed_s"])
+        log(f"resuming {logdir} at generation {max(len(b) for b in search.best)}")
+    writers = {
+        k: SummaryWriter(
+            str(logdir / "tb" / f.name), purge_step=len(search.best[k]) + 1 if saved else None
+        )
+        for k, f in enumerate(folds)
+    }
+    checkpoint = logdir / "checkpoint.pt"
+    try:
+        while not search.done:
+            snapshot = search.state_dict()
+            t0 = time.perf_counter()
+            try:
+                ran = search.generation(problem)
+            except KeyboardInterrupt:
+                _save_checkpoint(checkpoint, settings, snapshot, elapsed)
+                gen = max(len(b) for b in snapshot["best"])
+                log(
+                    f"\ninterrupted: {checkpoint} holds generation {gen}; continue with the "
+                    f"same command and --resume (logdir {logdir})"
+                )
+                raise SystemExit(130) from None
+            took = time.perf_counter() - t0
+            elapsed += took
+            _save_checkpoint(checkpoint, settings, search.state_dict(), elapsed)
+            for k in ran:
+                step = len(search.best[k])
+                writers[k].add_scalar("fitness/best", search.best[k][-1], step)
+                writers[k].add_scalar("fitness/mean", search.mean[k][-1], step)
+            log(_progress(search, folds, took, elapsed))
+        results = _finish(search, problem, folds, settings, logdir, writers, elapsed)
+    finally:
+        for w in writers.values():
+            w.close()
+    return results
+
+
+def _finish(search, problem, folds, settings, logdir: Path, writers, elapsed) -> dict:
+    u, fitness = search.winners()
+    params = problem.params(u)
+    tests = evaluate_folds(problem, params)
+    rows = []
+    for k, (fold, test) in enumerate(zip(folds, tests, strict=True)):
+        row = {
+            "speed_um_s": fold.speed,
+            "left_out": fold.left_out,
+            **{g: float(params[k, j]) for j, g in enumerate(GENES)},
+            "train_mse_mN2": float(fitness[k]),
+            "test_rmse_mN": test.test_rmse_mN,
+            "baseline_rmse_mN": test.baseline_rmse_mN,
+            "test_rmse_full_mN": test.test_rmse_full_mN,
+            "generations": len(search.best[k]),
+            "stopped_by": search.reason[k],
+        }
+        rows.append(row)
+        w = writers[k]
+        w.add_scalar("test/rmse_mN", test.test_rmse_mN, row["generations"])
+        w.add_scalar("test/baseline_rmse_mN", test.baseline_rmse_mN, row["generations"])
+        fig, ax = figures.plt.subplots(figsize=(5, 3.5))
+        figures.fold_prediction(ax, fold, test)
+        ax.set(xlabel="deformation (µm)", ylabel="force (mN)")
+        w.add_figure("prediction", fig, row["generations"])
+    summary = {
+        f"{speed:g}": summarize_speed([r for r in rows if r["speed_um_s"] == speed])
+        for speed in settings.speeds
+    }
+    results = {
+        "settings": settings.as_dict(),
+        "elapsed_s": elapsed,
+        "folds": rows,
+        "summary": summary,
+    }
+    _write_results(logdir, rows, results)
+    _write_figures(logdir, search, folds, tests, settings)
+    return results
+
+
+def _write_results(logdir: Path, rows, results) -> None:
+    text = io.StringIO()
+    writer = csv.DictWriter(text, fieldnames=list(rows[0]))
+    writer.writeheader()
+    writer.writerows(rows)
+    _atomic_write(logdir / "results.csv", lambda f: f.write(text.getvalue().encode()))
+    body = json.dumps(results, indent=2, default=_json_default, allow_nan=True)
+    _atomic_write(logdir / "results.json", lambda f: f.write(body.encode()))
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value)}")
+
+
+def _write_figures(logdir: Path, search, folds, tests, settings) -> None:
+    out = logdir / "figures"
+    out.mkdir(exist_ok=True)
+    for speed in settings.speeds:
+        idx = [k for k, f in enumerate(folds) if f.speed == speed]
+        tag = f"{speed:g}"
+        fig = figures.fitness_history(
+            [search.best[k] for k in idx],
+            [search.mean[k] for k in idx],
+            [f"embryo {folds[k].left_out} out" for k in idx],
+            f"{tag} µm/s",
+        )
+        fig.savefig(out / f"fitness_{tag}.png", dpi=120)
+        figures.plt.close(fig)
+        fig = figures.predictions(
+            [folds[k] for k in idx],
+            [tests[k] for k in idx],
+            f"Leave-one-out predictions, {tag} µm/s",
+        )
+        fig.savefig(out / f"predictions_{tag}.png", dpi=120)
+        figures.plt.close(fig)
+        # Mean curves on the grid every embryo covers (5.7–5.8).
+        series = [folds[k].test for k in idx]
+        hi = min(s.deformation_um[-1] for s in series)
+        lo = max(s.deformation_um[0] for s in series)
+        grid = np.linspace(lo, hi, 40)
+        measured = np.stack([np.interp(grid, s.deformation_um, s.force_mN) for s in series])
+        predicted = np.stack(
+            [np.interp(grid, folds[k].test.deformation_um, tests[k].prediction_mN) for k in idx]
+        )
+        fig = figures.mean_curves(
+            grid,
+            measured.mean(0),
+            measured.std(0, ddof=1),
+            np.nanmean(predicted, 0),
+            f"Mean curves, {tag} µm/s",
+        )
+        fig.savefig(out / f"mean_curves_{tag}.png", dpi=120)
+        figures.plt.close(fig)
+
+
+def format_summary(results: dict) -> str:
+    """A plain-text table of the per-speed summary."""
+    lines = []
+    for speed, s in results["summary"].items():
+        t, b, full = s["test_rmse_mN"], s["baseline_rmse_mN"], s["test_rmse_full_mN"]
+        lines.append(
+            f"{speed} µm/s ({s['folds']} folds): test RMSE {t['mean']:.4f} ± {t['sd']:.4f} mN "
+            f"(baseline {b['mean']:.4f} ± {b['sd']:.4f}; whole curve {full['mean']:.4f} ± "
+            f"{full['sd']:.4f}); model beats baseline in {s['model_beats_baseline']}/{s['folds']}"
+        )
+        for g, gs in s["genes"].items():
+            lines.append(f"    {g:6s} {gs['mean']:.3e} ± {gs['sd']:.3e}  (cv {gs['cv']:.2f})")
+    lines.append(f"elapsed {results['elapsed_s'] / 60:.1f} min of generations")
+    return "\n".join(lines)
