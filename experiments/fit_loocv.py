@@ -11,6 +11,7 @@ Writes LOGDIR/results.csv, results.json, figures/*.png, tb/ and checkpoint.pt.
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 

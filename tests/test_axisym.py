@@ -160,7 +160,8 @@ def test_an_exploding_individual_is_frozen_and_flagged_without_touching_its_batc
     alone = simulate(good, 100.0, d, mesh, method="rk4", dt=1e-3)
     mixed = simulate(torch.cat([good, bad]), 100.0, d, mesh, method="rk4", dt=1e-3)
     assert int(mixed.status[2]) in (NONFINITE, EXPLODED, COLLAPSED)
-    assert torch.isnan(mixed.force[2]).all()
+    # Its force stands up to its last good state (d = 0 here) and is NaN after it.
+    assert torch.isfinite(mixed.force[2, 0]) and torch.isnan(mixed.force[2, 1:]).all()
     assert torch.equal(mixed.force[:2], alone.force)
     assert (mixed.status[:2] == OK).all()
 

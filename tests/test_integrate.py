@@ -336,7 +336,7 @@ def test_an_unstable_individual_is_frozen_and_flagged_while_its_batch_mates_fini
     with_bad = simulate(mixed, 0.05, d, unit_mesh, **kw)
     without = simulate(good, 0.05, d, unit_mesh, **kw)
     assert with_bad.status[1] in (NONFINITE, EXPLODED, COLLAPSED)
-    assert torch.all(torch.isnan(with_bad.force[1]))
+    assert torch.isfinite(with_bad.force[1, 0]) and torch.all(torch.isnan(with_bad.force[1, 1:]))
     assert with_bad.status[[0, 2]].tolist() == [OK, OK]
     assert torch.equal(with_bad.force[[0, 2]], without.force)
 

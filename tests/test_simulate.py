@@ -159,3 +159,21 @@ def test_float32_and_float64_agree_at_stiff_compressibility(mesh48):
     r32 = simulate(p.float(), 100.0, d, mesh48.to(dtype=torch.float32), **FULL)
     err = (r32.force.double() - r64.force).abs().max() / r64.force.abs().max()
     assert err < 1e-3
+
+
+def test_a_failed_individual_keeps_the_force_it_reached_before_failing():
+    # The soft, light set collapses somewhere before 450 µm: the samples before that stand
+    # (equal to a run that stops short of the failure), the ones after are NaN.
+    mesh = build_mesh(12, 24, dtype=torch.float64)
+    soft = make_params(
+        m=2.54e-09, m_c=2.94e-09, k1=5.17e-03, k2=0.347, b1=1.51e-06, b2=6.81e-05, kappa=2.65e-04
+    )[None]
+    d = torch.linspace(0.0, 450.0, 46)
+    far = simulate(soft, 100.0, d, mesh)
+    assert int(far.status[0]) != 0
+    good = torch.isfinite(far.force[0])
+    n_good = int(good.sum())
+    assert 1 < n_good < len(d) and bool(good[:n_good].all())  # a prefix
+    short = simulate(soft, 100.0, d[:n_good], mesh)
+    assert int(short.status[0]) == 0
+    assert torch.allclose(far.force[0, :n_good], short.force[0], rtol=1e-12, atol=1e-9)

@@ -27,7 +27,8 @@ METHODS = ("semi_implicit", "rk4")
 
 @dataclass(frozen=True)
 class SimResult:
-    """``force [B, S]`` (µN) at the requested deformations (NaN where the individual failed),
+    """``force [B, S]`` (µN) at the requested deformations (NaN after an individual failed:
+    the samples reached before its last good state stand),
     ``status [B]`` (0 ok; see :data:`torchcell.integrate.STATUS_NAMES`), ``steps`` taken,
     ``dt`` (s), and, if asked, ``positions [B, T, P, 3]`` (µm) at ``position_times [T]`` (s).
     """
@@ -129,6 +130,7 @@ def simulate(
     frames: list[torch.Tensor | None] = [None] * len(record)
 
     history = []
+    failed_at = torch.full_like(speed, math.inf)  # time of the last good state (s)
     for n in range(steps + 1):
         for i in record_steps.get(n, []):
             frames[i] = positions(state)
@@ -138,9 +140,13 @@ def simulate(
         new, f = step_fn(state, params, speed, space, config, dt, **step_options)
         history.append(f)
         state = guard(state, new, rest, mesh.radius, collapsed(new))
+        newly = (state.status != OK) & torch.isinf(failed_at)
+        failed_at = torch.where(newly, torch.full_like(failed_at, n * dt), failed_at)
     force_t = torch.stack(history, 1)  # [B, steps + 1], at t = n dt
     force = _interpolate_in_time(force_t, sample_t, dt)
-    force = torch.where((state.status == OK)[:, None], force, torch.full_like(force, math.nan))
+    # Samples up to the last good state stand; later ones are NaN.
+    valid = sample_t <= failed_at[:, None] * (1 + 1e-9)
+    force = torch.where(valid, force, torch.full_like(force, math.nan))
     return SimResult(
         force=force,
         status=state.status,
