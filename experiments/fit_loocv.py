@@ -102,7 +102,12 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     try:
         results = run(
-            settings, args.logdir, device=args.device, resume=args.resume, force=args.force
+            settings,
+            args.logdir,
+            device=args.device,
+            resume=args.resume,
+            force=args.force,
+            log=functools.partial(print, flush=True),
         )
     except ValueError as e:
         print(f"error: {e}", file=sys.stderr)
