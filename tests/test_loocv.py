@@ -1,0 +1,130 @@
+"""Leave-one-out folds, the batched fitness, and the resumable run with its outputs."""
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from torchcell import ga, runner
+from torchcell.data import load_indentation_series, preprocess, resample
+from torchcell.loocv import Problem, evaluate_folds, make_folds
+from torchcell.mesh import build_mesh
+from torchcell.simulate import simulate
+
+DATA = "data/zebrafish_indentation.csv"
+
+
+@pytest.fixture(scope="module")
+def curves():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return [p.series for p in preprocess(load_indentation_series(DATA))]
+
+
+def test_each_fold_trains_on_the_mean_of_the_other_nine_embryos(curves):
+    folds = make_folds(curves, [100.0, 120.0], n_points=20)
+    assert [f.left_out for f in folds] == list(range(1, 11)) * 2
+    fold = folds[13]  # 120 µm/s, embryo 4 out
+    train = [s for s in curves if s.speed_um_s == 120.0 and s.embryo != 4]
+    assert fold.train == tuple(s.embryo for s in train) and 4 not in fold.train
+    by_hand = np.mean([resample(s.deformation_um, s.force_mN, fold.grid) for s in train], 0)
+    assert np.allclose(fold.target, by_hand)
+    assert fold.grid[-1] == min(s.deformation_um[-1] for s in train)  # covered by all nine
+    assert fold.test.embryo == 4 and len({f.key for f in folds}) == 20
+
+
+def test_a_speed_without_data_is_refused_with_the_speeds_found(curves):
+    with pytest.raises(ValueError, match=r"150 µm/s.*found 0.*\[100\.0, 120\.0\]"):
+        make_folds(curves, [150.0])
+
+
+def test_fitness_is_the_mse_to_the_folds_target_whatever_shares_the_batch(curves):
+    folds = make_folds(curves, [100.0, 120.0], n_points=10)
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    problem = Problem(folds, mesh, dt=1e-2)
+    u = ga.initial_population(ga.fold_generators(0, [0]), 6, 7)[0]
+    fold = torch.tensor([0, 3, 12, 12, 19, 5])
+    batch = problem(u, fold)
+    alone = problem(u[2:3], fold[2:3])
+    assert torch.allclose(batch[2:3], alone, rtol=1e-10)
+    f = folds[12]
+    sim = simulate(problem.params(u[2:3]), f.speed, torch.tensor(f.grid), mesh, dt=1e-2)
+    by_hand = float(((sim.force[0].numpy() / 1000.0 - f.target) ** 2).mean())
+    assert float(batch[2]) == pytest.approx(by_hand, rel=1e-10)
+
+
+def test_the_baseline_is_the_training_mean_at_the_left_out_embryos_samples(curves):
+    folds = make_folds(curves, [100.0], n_points=25)
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    problem = Problem(folds, mesh, dt=1e-2)
+    u = torch.full((10, 7), 0.5, dtype=torch.float64)
+    tests = evaluate_folds(problem, problem.params(u))
+    for fold, t in zip(folds, tests, strict=True):
+        d, f = fold.test.deformation_um, fold.test.force_mN
+        inside = (d >= fold.grid[0]) & (d <= fold.grid[-1])
+        base = np.interp(d[inside], fold.grid, fold.target)
+        assert t.baseline_rmse_mN == pytest.approx(np.sqrt(np.mean((base - f[inside]) ** 2)))
+        assert t.prediction_mN.shape == d.shape
+
+
+def _settings(**over):
+    cfg = dict(population=4, elite=1, max_generations=3, tolerance=0.0, window=2)
+    base = dict(
+        data=DATA,
+        data_sha256=runner.file_sha256(DATA),
+        speeds=(120.0,),
+        mesh="4x8",
+        ga=ga.GAConfig(**cfg),
+        n_points=8,
+        dt=1e-2,
+    )
+    base.update(over)
+    return runner.RunSettings(**base)
+
+
+def _quiet(*_):
+    pass
+
+
+def test_a_run_writes_results_tensorboard_and_figures_and_refuses_to_overwrite(tmp_path):
+    results = runner.run(_settings(), tmp_path, log=_quiet)
+    rows = results["folds"]
+    assert len(rows) == 10 and all(r["generations"] == 3 for r in rows)
+    assert (tmp_path / "results.csv").read_text().count("\n") == 11
+    saved = json.loads((tmp_path / "results.json").read_text())
+    assert saved["summary"]["120"]["folds"] == 10
+    assert set(saved["summary"]["120"]["genes"]) == {"m", "m_c", "k1", "k2", "b1", "b2", "kappa"}
+    for k in (1, 10):
+        events = list((tmp_path / "tb" / "speed120" / f"fold{k:02d}").glob("events.out.tfevents.*"))
+        assert events
+    names = {p.name for p in (tmp_path / "figures").iterdir()}
+    assert names == {"fitness_120.png", "predictions_120.png", "mean_curves_120.png"}
+    with pytest.raises(ValueError, match="already holds a run.*--resume.*--force"):
+        runner.run(_settings(), tmp_path, log=_quiet)
+
+
+def test_an_interrupted_run_resumes_to_exactly_the_uninterrupted_result(tmp_path, monkeypatch):
+    full = runner.run(_settings(), tmp_path / "full", log=_quiet)
+
+    calls = {"n": 0}
+    original = ga.Search.generation
+
+    def interrupt_second(self, objective):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise KeyboardInterrupt
+        return original(self, objective)
+
+    monkeypatch.setattr(ga.Search, "generation", interrupt_second)
+    messages = []
+    with pytest.raises(SystemExit) as stop:
+        runner.run(_settings(), tmp_path / "cut", log=messages.append)
+    assert stop.value.code == 130 and "--resume" in messages[-1]
+    monkeypatch.setattr(ga.Search, "generation", original)
+
+    with pytest.raises(ValueError, match="other settings.*seed: checkpoint 0, now 1"):
+        runner.run(_settings(seed=1), tmp_path / "cut", resume=True, log=_quiet)
+    resumed = runner.run(_settings(), tmp_path / "cut", resume=True, log=_quiet)
+    assert resumed["folds"] == full["folds"]
