@@ -24,7 +24,7 @@ fi
 cmd="${1:-}"
 shift || true
 case "$cmd" in
-  main) exec "$venv/bin/python" experiments/summarize_data.py "$@" ;;
+  main) exec "$venv/bin/python" experiments/fit_loocv.py "$@" ;;
   test) exec "$venv/bin/python" -m pytest "$@" ;;
   *) echo "usage: bash experiments/run.sh main|test [args...]" >&2; exit 2 ;;
 esac

@@ -1,0 +1,58 @@
+"""The experiment scripts' flags: bad values are refused with the flag named."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _script(name):
+    spec = importlib.util.spec_from_file_location(name, ROOT / "experiments" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--mesh", "12by24"], "--mesh"),
+        (["--population", "1"], "--population"),
+        (["--max-generations", "0"], "--max-generations"),
+        (["--tolerance", "-1"], "--tolerance"),
+        (["--dt", "0"], "--dt"),
+        (["--elite", "20"], "--elite"),
+        (["--speed", "110"], "--speed"),
+        (["--device", "cuda:7"], "--device"),
+    ],
+)
+def test_fit_loocv_refuses_bad_flags_naming_them(argv, message, capsys):
+    fit = _script("fit_loocv")
+    if message == "--device":
+        pytest.importorskip("torch")
+        import torch
+
+        if torch.cuda.is_available():
+            pytest.skip("CUDA is available here")
+    with pytest.raises(SystemExit) as stop:
+        fit.parse_args(argv)
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_fit_loocv_quick_profile_and_missing_data_file(tmp_path, capsys):
+    fit = _script("fit_loocv")
+    args = fit.parse_args(["--quick"])
+    assert (args.population, args.max_generations, args.mesh) == (8, 3, "6x12")
+    code = fit.main(["--data", str(tmp_path / "none.csv"), "--logdir", str(tmp_path / "run")])
+    assert code == 2 and "none.csv" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # nothing written for a failed start
+
+
+def test_mesh_study_refuses_bad_meshes(capsys):
+    study = _script("mesh_study")
+    with pytest.raises(SystemExit):
+        study.parse_args(["--meshes", "12x24,abc"])
+    assert "--meshes" in capsys.readouterr().err
