@@ -109,7 +109,8 @@ def _prepare_logdir(logdir: Path, settings: RunSettings, resume: bool, force: bo
     return None
 
 
-def _load_folds(settings: RunSettings):
+def load_folds(settings: RunSettings):
+    """The leave-one-out folds of a run's data file and speeds."""
     series = load_indentation_series(settings.data)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the data summary reports what preprocessing removed
@@ -152,7 +153,7 @@ def run(
     logdir = Path(logdir)
     saved = _prepare_logdir(logdir, settings, resume, force)
     logdir.mkdir(parents=True, exist_ok=True)
-    folds = _load_folds(settings)
+    folds = load_folds(settings)
     rings, per_ring = parse_mesh_spec(settings.mesh)
     mesh = build_mesh(
         rings, per_ring, centre=settings.centre, dtype=getattr(torch, settings.dtype), device=device

@@ -1,0 +1,77 @@
+"""Residual analysis: it finds a planted bias, a planted ripple and its correlation."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from torchcell.data import load_indentation_series, preprocess
+from torchcell.diagnose import EmbryoResidual, analyze_residuals, held_out_residuals
+from torchcell.loocv import Problem, evaluate_folds, make_folds
+from torchcell.mesh import build_mesh
+from torchcell.params import GENES, make_params
+
+
+def _embryo(k, residual_fn, speed=100.0, n=60, dt=0.075, noise=0.0, seed=0):
+    rng = np.random.default_rng(seed + k)
+    t = np.arange(n) * dt
+    d = speed * t
+    r = residual_fn(d, t) + noise * rng.standard_normal(n)
+    pred = 0.002 * d
+    return EmbryoResidual(speed, k, d, t, pred + r, pred)
+
+
+def test_a_bias_planted_in_one_deformation_band_is_found_there():
+    def bump(d, t):
+        return np.where((d >= 150) & (d < 200), 0.2, 0.0)
+
+    embryos = [_embryo(k, bump, noise=0.01) for k in range(1, 11)]
+    report = analyze_residuals(embryos, bin_um=50.0)
+    b = report.by_deformation[100.0]
+    assert b.mean[3] == pytest.approx(0.2, abs=0.01)  # 150–200 µm
+    assert b.low[3] > 0.15 and b.high[3] < 0.25
+    assert np.all(np.abs(b.mean[np.arange(len(b.mean)) != 3]) < 0.02)
+    assert "150–200 µm" in report.summary[0].split("Worst")[0]
+    assert b.per_embryo.shape == (10, len(b.edges) - 1)
+
+
+def test_a_periodic_ripple_is_found_at_its_frequency_and_white_noise_is_uncorrelated():
+    ripple = [
+        _embryo(k, lambda d, t: 0.05 * np.sin(2 * np.pi * 2.0 * t), speed=120.0)
+        for k in range(1, 6)
+    ]
+    white = [_embryo(k, lambda d, t: 0 * t, noise=0.05) for k in range(1, 6)]
+    report = analyze_residuals(ripple + white)
+    assert report.ripple[120.0]["hz"] == pytest.approx(2.0, abs=0.15)
+    assert report.autocorrelation[120.0][1] > 0.5  # 2 Hz sampled at 13 Hz: smooth
+    assert abs(report.autocorrelation[100.0][1]) < 0.2
+
+
+def test_the_worst_embryo_is_named_with_its_share():
+    embryos = [
+        _embryo(k, lambda d, t, k=k: (0.3 if k == 4 else 0.02) * np.ones_like(t))
+        for k in range(1, 8)
+    ]
+    report = analyze_residuals(embryos)
+    assert "Worst embryos: 4 (0.300 mN" in report.summary[0]
+
+
+def test_held_out_residuals_refit_nothing_and_name_a_missing_fold():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        curves = [
+            p.series for p in preprocess(load_indentation_series("data/zebrafish_indentation.csv"))
+        ]
+    folds = make_folds(curves, [120.0], n_points=8)
+    problem = Problem(folds, build_mesh(4, 8, dtype=torch.float64), dt=1e-2)
+    genes = dict(m=1e-7, m_c=1e-7, k1=1.0, k2=0.1, b1=1e-3, b2=1e-2, kappa=1.0)
+    rows = [{"speed_um_s": 120.0, "left_out": f.left_out, **genes} for f in folds]
+    res = held_out_residuals(problem, rows)
+    direct = evaluate_folds(problem, make_params(**genes)[None].expand(10, -1))
+    for r, t, f in zip(res, direct, folds, strict=True):
+        assert np.array_equal(r.predicted_mN, t.prediction_mN)
+        assert np.array_equal(r.residual_mN, f.test.force_mN - t.prediction_mN)
+    with pytest.raises(ValueError, match="120 µm/s, embryo 3"):
+        held_out_residuals(problem, [r for r in rows if r["left_out"] != 3])
+    assert set(GENES) <= set(rows[0])
