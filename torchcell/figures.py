@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from pathlib import Path
 
 import matplotlib
 
@@ -79,3 +80,75 @@ def mean_curves(grid, measured_mean, measured_sd, predicted_mean, title):
     ax.legend()
     fig.tight_layout()
     return fig
+
+
+def _band(ax, binned, label):
+    centres = 0.5 * (binned.edges[:-1] + binned.edges[1:])
+    ax.plot(centres, binned.mean, "o-", label=label)
+    ax.fill_between(centres, binned.low, binned.high, alpha=0.2)
+
+
+def residual_figures(report, out) -> None:
+    """The held-out residual figures of a :class:`~torchcell.diagnose.ResidualReport` into
+    folder ``out``: residual_bins.png, residual_heatmap.png, residual_correlation.png."""
+    out = Path(out)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    for speed in report.by_deformation:
+        _band(a, report.by_deformation[speed], f"{speed:g} µm/s")
+        _band(b, report.by_time[speed], f"{speed:g} µm/s")
+    for ax, xl in ((a, "deformation (µm)"), (b, "time since contact (s)")):
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set(xlabel=xl, ylabel="held-out residual, measured − model (mN)")
+        ax.legend()
+    a.set_title("Residual along deformation (mean, 95 % band)")
+    b.set_title("Residual along time")
+    fig.tight_layout()
+    fig.savefig(out / "residual_bins.png", dpi=120)
+    plt.close(fig)
+
+    speeds = list(report.by_deformation)
+    fig, axes = plt.subplots(1, len(speeds), figsize=(5.5 * len(speeds), 3.8), squeeze=False)
+    for ax, speed in zip(axes[0], speeds, strict=True):
+        binned = report.by_deformation[speed]
+        lim = np.nanmax(np.abs(binned.per_embryo))
+        im = ax.imshow(
+            binned.per_embryo,
+            aspect="auto",
+            cmap="RdBu_r",
+            vmin=-lim,
+            vmax=lim,
+            extent=[binned.edges[0], binned.edges[-1], binned.per_embryo.shape[0] + 0.5, 0.5],
+        )
+        ax.set(xlabel="deformation (µm)", ylabel="embryo", title=f"{speed:g} µm/s: residual (mN)")
+        fig.colorbar(im, ax=ax)
+    fig.tight_layout()
+    fig.savefig(out / "residual_heatmap.png", dpi=120)
+    plt.close(fig)
+
+    fig, (a, b, c) = plt.subplots(1, 3, figsize=(15, 3.8))
+    for k, speed in enumerate(speeds):
+        group = [e for e in report.embryos if e.speed == speed]
+        a.bar(
+            np.arange(len(group)) + 0.4 * k,
+            [e.rmse_mN for e in group],
+            width=0.4,
+            label=f"{speed:g} µm/s",
+        )
+        acf = report.autocorrelation[speed]
+        b.plot(np.arange(len(acf)), acf, "o-", label=f"{speed:g} µm/s")
+        freq, power = report.spectrum[speed]
+        c.plot(freq, power, label=f"{speed:g} µm/s (peak {report.dominant_hz[speed]:.2f} Hz)")
+    a.set(xlabel="embryo", ylabel="held-out RMSE (mN)", title="Held-out error per embryo")
+    a.set_xticks(np.arange(10) + 0.2, [str(i) for i in range(1, 11)])
+    b.axhline(0, color="k", lw=0.8)
+    b.set(
+        xlabel="lag (samples)",
+        ylabel="autocorrelation",
+        title="Residual autocorrelation (mean over embryos)",
+    )
+    c.set(xlabel="frequency (Hz)", ylabel="normalised power", title="Residual spectrum (detrended)")
+    for ax in (a, b, c):
+        ax.legend()
+    fig.tight_layout()
+    fig.savefig(out / "residual_correlation.png", dpi=120)
+    plt.close(fig)

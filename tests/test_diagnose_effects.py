@@ -1,0 +1,134 @@
+"""Candidate effects: exact null, the right shape, and a planted effect found by the refit."""
+
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from torchcell import ga
+from torchcell.data import IndentationSeries
+from torchcell.diagnose import effects, gap
+from torchcell.loocv import Fold
+
+T = torch.arange(0, 401, dtype=torch.float64) * 0.01  # 4 s at 10 ms
+SPEED = 100.0
+
+
+def _curve(query_d, force=None):
+    f = 0.002 * SPEED * T if force is None else force  # a ramp, mN
+    return effects.Curve(SPEED, T, f, torch.as_tensor(query_d, dtype=torch.float64))
+
+
+@pytest.mark.parametrize("name", effects.implemented())
+def test_every_output_effect_is_exactly_the_baseline_at_its_null(name):
+    effect = effects.get(name)
+    d = torch.linspace(0.0, 350.0, 50, dtype=torch.float64)
+    force = 0.001 * SPEED * T + 0.05 * torch.sin(3 * T)
+    base = torch.tensor(np.interp(d, SPEED * T, force), dtype=torch.float64)
+    out = effect.apply(_curve(d, force), effect.null(2))
+    assert torch.allclose(out, base.expand(2, -1), atol=1e-12, rtol=0)
+
+
+def test_offset_shifts_the_curve_and_there_is_no_force_before_contact():
+    out = effects.get("offset").apply(
+        _curve([5.0, 100.0]), torch.tensor([[10.0, 0.03]], dtype=torch.float64)
+    )
+    assert out[0, 0].item() == pytest.approx(0.03)  # d − d0 < 0: not touching yet
+    assert out[0, 1].item() == pytest.approx(0.002 * 90 + 0.03)
+
+
+def test_a_first_order_filter_lags_a_ramp_by_its_time_constant():
+    tau = 0.2
+    out = effects.get("sensor_filter").apply(
+        _curve([300.0]), torch.tensor([[tau]], dtype=torch.float64)
+    )
+    slope = 0.002 * SPEED  # mN/s
+    assert out[0, 0].item() == pytest.approx(0.002 * 300 - slope * tau, rel=1e-3)
+
+
+def test_a_periodic_disturbance_adds_its_sine_at_the_sample_times():
+    d = torch.tensor([0.0, 25.0, 50.0], dtype=torch.float64)  # t = 0, 0.25, 0.5 s
+    out = effects.get("periodic_disturbance").apply(
+        _curve(d), torch.tensor([[0.01, 1.0, 0.0]], dtype=torch.float64)
+    )
+    expected = 0.002 * d + 0.01 * torch.sin(2 * math.pi * d / SPEED)
+    assert torch.allclose(out[0], expected, atol=1e-12)
+
+
+def test_unknown_and_unimplemented_effects_are_refused_clearly():
+    with pytest.raises(ValueError, match="unknown effect 'wobble'"):
+        effects.get("wobble")
+    with pytest.raises(NotImplementedError, match="stiffening.*not implemented"):
+        effects.get("stiffening")
+    assert set(effects.REGISTRY) >= {
+        "stiffening",
+        "prestress",
+        "relaxation",
+        "holder_compliance",
+        "offset",
+        "tip_contact",
+        "sensor_filter",
+        "periodic_disturbance",
+    }
+
+
+def _quadratic(d):
+    return 0.002 * d + 2e-6 * d**2  # curved, so a shift is not a force offset
+
+
+def _fold(k, d0, f0):
+    grid = np.linspace(0.0, 300.0, 40)
+    d = np.linspace(0.0, 320.0, 60)
+
+    def truth(x):
+        shifted = np.clip(x - d0, 0.0, None)
+        return np.where(x - d0 < 0, 0.0, _quadratic(shifted)) + f0
+
+    test = IndentationSeries(SPEED, k, d / SPEED * 1000, d, truth(d))
+    return Fold(SPEED, k, (), grid, truth(grid), np.zeros_like(grid), test)
+
+
+def test_a_planted_touch_point_offset_is_recovered_accepted_and_a_wrong_effect_rejected():
+    folds = [_fold(k, d0=12.0, f0=0.02) for k in range(1, 5)]
+    base = gap.Baseline(SimpleNamespace(folds=folds), None, T, _quadratic(SPEED * T).expand(4, -1))
+    cfg = ga.GAConfig(population=30, max_generations=40, tolerance=0.0)
+    fits = [gap.fit_effect(base, effects.get(n), cfg, seed=1) for n in ("offset", "sensor_filter")]
+    offset = fits[0]
+    assert np.allclose(offset.params[:, 0], 12.0, atol=1.0)
+    assert np.allclose(offset.params[:, 1], 0.02, atol=3e-3)
+    assert (offset.train_mse_after <= offset.train_mse_before).all()
+    assert offset.test_rmse_after.max() < 0.2 * offset.test_rmse_before.min()
+    ranking = gap.judge(fits, folds, effects.REGISTRY)
+    verdicts = {r["effect"]: r for r in ranking}
+    assert ranking[0]["effect"] == "offset" and verdicts["offset"]["verdict"] == "accepted"
+    assert verdicts["sensor_filter"]["verdict"] == "rejected"
+    assert verdicts["offset"]["params"]["d0"] == pytest.approx(12.0, abs=1.0)
+
+
+def test_two_effects_with_close_gains_are_ambiguous_and_name_each_other():
+    folds = [_fold(k, d0=0.0, f0=0.0) for k in range(1, 5)]
+    d = np.linspace(0.0, 300.0, 30)
+    bumpy = [(d, 0.05 * np.sin(d / 30.0))] * 4
+    flat = [(d, 0.001 * np.sin(d / 30.0))] * 4
+
+    def fit(name, after):
+        return gap.EffectFit(
+            effect=name,
+            params=np.zeros((4, len(effects.REGISTRY[name].genes))),
+            train_mse_before=np.full(4, 1e-3),
+            train_mse_after=np.full(4, 1e-5),
+            test_rmse_before=np.full(4, 0.1),
+            test_rmse_after=np.full(4, after),
+            delta_bic=np.full(4, -50.0),
+            residual_before=bumpy,
+            residual_after=flat,
+        )
+
+    ranking = gap.judge([fit("offset", 0.05), fit("sensor_filter", 0.055)], folds, effects.REGISTRY)
+    by = {r["effect"]: r for r in ranking}
+    assert by["offset"]["verdict"] == by["sensor_filter"]["verdict"] == "ambiguous"
+    assert by["offset"]["confused_with"] == "sensor_filter"
+    assert by["sensor_filter"]["confused_with"] == "offset"
+    assert "speed" in by["offset"]["separating_experiment"]

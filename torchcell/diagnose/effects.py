@@ -1,0 +1,212 @@
+"""Candidate unmodelled effects: a registry of switchable extensions of the baseline model.
+
+Each :class:`Effect` adds one to three genes with physical bounds and a *null* value at
+which it reduces exactly to the baseline model. Two kinds:
+
+- ``"output"`` effects act on the simulated force curve (what the instrument and the
+  pre-processing do to it), so they can be fitted on top of a baseline simulation without
+  simulating again: ``offset``, ``sensor_filter``, ``periodic_disturbance``.
+- ``"mechanical"`` effects change the particle system itself (``stiffening``,
+  ``prestress``, ``relaxation``, ``holder_compliance``, ``tip_contact``). They are
+  registered with their genes and bounds but **not implemented yet** (``apply`` is
+  ``None``); :func:`get` refuses them with that message rather than returning a stub.
+
+Adding an effect is one entry in :data:`REGISTRY` (and, for an output effect, one function
+``apply(curve, values) -> force``).
+
+An output effect's ``apply(curve, values [n, genes])`` returns the force ``[n, Q]`` (mN) at
+the query deformations of ``curve`` (a :class:`Curve`: the baseline model's force on a fine
+time grid of one fold, plus where to read it).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+
+@dataclass(frozen=True)
+class Gene:
+    """An extra gene: bounds, the null value (exact baseline), log or linear search, unit."""
+
+    name: str
+    lower: float
+    upper: float
+    null: float
+    log: bool
+    unit: str
+
+    def decode(self, u: torch.Tensor) -> torch.Tensor:
+        if self.log:
+            return self.lower * (self.upper / self.lower) ** u
+        return self.lower + u * (self.upper - self.lower)
+
+
+@dataclass(frozen=True, eq=False)
+class Curve:
+    """One fold's baseline force ``force_mN [T]`` at times ``t_s [T]`` (uniform, from 0)
+    for pipette ``speed`` (µm/s), read at ``query_d [Q]`` (µm)."""
+
+    speed: float
+    t_s: torch.Tensor
+    force_mN: torch.Tensor
+    query_d: torch.Tensor
+
+    @property
+    def query_t(self) -> torch.Tensor:
+        return self.query_d / self.speed
+
+
+def _interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor, left: float | None = None):
+    """Linear interpolation of ``fp [n, T]`` (or ``[T]``) sampled at increasing ``xp [T]``,
+    at ``x [n, Q]``; clamped at the ends, or ``left`` below ``xp[0]``."""
+    fp = fp.expand(x.shape[0], -1) if fp.ndim == 1 else fp
+    idx = torch.searchsorted(xp, x.clamp(xp[0], xp[-1]).contiguous()).clamp(1, len(xp) - 1)
+    x0, x1 = xp[idx - 1], xp[idx]
+    w = ((x.clamp(xp[0], xp[-1]) - x0) / (x1 - x0)).clamp(0, 1)
+    y = torch.gather(fp, 1, idx - 1) * (1 - w) + torch.gather(fp, 1, idx) * w
+    if left is not None:
+        y = torch.where(x < xp[0], torch.full_like(y, left), y)
+    return y
+
+
+def _offset(curve: Curve, values: torch.Tensor) -> torch.Tensor:
+    """Touch-point error: the model's curve shifted by ``d0`` along deformation (zero force
+    before the shifted contact) plus a force offset ``F0``."""
+    d0, f0 = values[:, :1], values[:, 1:2]
+    d_model = curve.t_s * curve.speed
+    q = curve.query_d[None, :] - d0
+    return _interp(q, d_model, curve.force_mN, left=0.0) + f0
+
+
+def _sensor_filter(curve: Curve, values: torch.Tensor) -> torch.Tensor:
+    """A first-order low-pass ``τ y' = x − y`` of the simulated force (the load cell's 20 Hz
+    filter and the acquisition chain), stepped exactly for an input linear between the
+    fine samples; ``τ = 0`` is the identity."""
+    tau = values[:, 0]
+    h = float(curve.t_s[1] - curve.t_s[0])
+    alpha = torch.exp(-h / tau.clamp_min(1e-300))  # 0 where tau = 0
+    x = curve.force_mN
+    y = [x[0].expand_as(tau)]
+    for k in range(1, len(x)):
+        lag = tau * (x[k] - x[k - 1]) / h  # slope × tau
+        y.append(x[k] - lag + (y[-1] - x[k - 1] + lag) * alpha)
+    filtered = torch.stack(y, 1)  # [n, T]
+    return _interp(curve.query_t[None, :].expand(len(tau), -1), curve.t_s, filtered)
+
+
+def _periodic(curve: Curve, values: torch.Tensor) -> torch.Tensor:
+    """A disturbance ``A sin(2π f t + φ)`` at a fixed temporal frequency (stage or sensor)."""
+    amp, freq, phase = values[:, :1], values[:, 1:2], values[:, 2:3]
+    t = curve.query_t[None, :]
+    base = _interp(t.expand(len(values), -1), curve.t_s, curve.force_mN)
+    return base + amp * torch.sin(2 * math.pi * freq * t + phase)
+
+
+@dataclass(frozen=True)
+class Effect:
+    name: str
+    kind: str
+    description: str
+    genes: tuple[Gene, ...]
+    apply: Callable | None = None
+
+    @property
+    def implemented(self) -> bool:
+        return self.apply is not None
+
+    def decode(self, u: torch.Tensor) -> torch.Tensor:
+        """Gene values ``[n, genes]`` from unit coordinates ``u [n, genes]``."""
+        return torch.stack([g.decode(u[:, i]) for i, g in enumerate(self.genes)], 1)
+
+    def null(self, n: int = 1, dtype=torch.float64) -> torch.Tensor:
+        return torch.tensor([[g.null for g in self.genes]] * n, dtype=dtype)
+
+
+REGISTRY: dict[str, Effect] = {
+    e.name: e
+    for e in [
+        Effect(
+            "offset",
+            "output",
+            "touch-point error: the deformation axis shifted by d0 and a force offset F0",
+            (
+                Gene("d0", -30.0, 30.0, 0.0, False, "µm"),
+                Gene("F0", -0.1, 0.1, 0.0, False, "mN"),
+            ),
+            _offset,
+        ),
+        Effect(
+            "sensor_filter",
+            "output",
+            "first-order low-pass of time constant tau on the simulated force (20 Hz load "
+            "cell: tau = 8 ms)",
+            (Gene("tau", 0.0, 0.5, 0.0, False, "s"),),
+            _sensor_filter,
+        ),
+        Effect(
+            "periodic_disturbance",
+            "output",
+            "a disturbance A sin(2π f t + φ) at a fixed temporal frequency",
+            (
+                Gene("A", 0.0, 0.1, 0.0, False, "mN"),
+                Gene("f", 0.5, 6.0, 1.0, True, "Hz"),
+                Gene("phi", 0.0, 2 * math.pi, 0.0, False, "rad"),
+            ),
+            _periodic,
+        ),
+        Effect(
+            "stiffening",
+            "mechanical",
+            "strain-stiffening membrane springs k1 (1 + beta strain²)",
+            (Gene("beta", 0.0, 100.0, 0.0, False, "–"),),
+        ),
+        Effect(
+            "prestress",
+            "mechanical",
+            "membrane tension at rest, balanced by an internal pressure",
+            (Gene("strain0", 0.0, 0.2, 0.0, False, "–"),),
+        ),
+        Effect(
+            "relaxation",
+            "mechanical",
+            "standard linear solid on the membrane links (a Maxwell arm k_r, tau_r)",
+            (
+                Gene("k_r", 1e-4, 1e2, 1e-4, True, "µN/µm"),
+                Gene("tau_r", 1e-2, 1e1, 1.0, True, "s"),
+            ),
+        ),
+        Effect(
+            "holder_compliance",
+            "mechanical",
+            "the holding pipette as a spring k_h under the bottom pole",
+            (Gene("k_h", 1e-1, 1e4, 1e4, True, "µN/µm"),),
+        ),
+        Effect(
+            "tip_contact",
+            "mechanical",
+            "the 30 µm pipette tip in contact with every particle within its radius",
+            (Gene("r_tip", 1.0, 100.0, 1.0, True, "µm"),),
+        ),
+    ]
+}
+
+
+def get(name: str) -> Effect:
+    """The implemented effect ``name``; a clear error for an unknown or unimplemented one."""
+    if name not in REGISTRY:
+        raise ValueError(f"unknown effect {name!r}; known: {', '.join(REGISTRY)}")
+    effect = REGISTRY[name]
+    if not effect.implemented:
+        raise NotImplementedError(
+            f"effect {name!r} ({effect.kind}: {effect.description}) is registered but not "
+            "implemented yet: it changes the particle system and needs its forces and Jacobian"
+        )
+    return effect
+
+
+def implemented() -> list[str]:
+    return [n for n, e in REGISTRY.items() if e.implemented]
