@@ -75,3 +75,25 @@ def test_held_out_residuals_refit_nothing_and_name_a_missing_fold():
     with pytest.raises(ValueError, match="120 µm/s, embryo 3"):
         held_out_residuals(problem, [r for r in rows if r["left_out"] != 3])
     assert set(GENES) <= set(rows[0])
+
+
+def test_the_gap_budget_is_what_a_perfect_model_of_the_mean_would_gain():
+    from torchcell.diagnose import gap_budget
+
+    rows = [
+        {
+            "speed_um_s": 100.0,
+            "test_rmse_mN": 0.10,
+            "baseline_rmse_mN": 0.09,
+            "train_mse_mN2": 4e-4,
+        },
+        {
+            "speed_um_s": 100.0,
+            "test_rmse_mN": 0.12,
+            "baseline_rmse_mN": 0.09,
+            "train_mse_mN2": 4e-4,
+        },
+    ]
+    b = gap_budget(rows)["100"]
+    assert b["max_reduction_pct"] == pytest.approx(100 * (0.11 - 0.09) / 0.11)
+    assert b["model_to_training_mean_rmse_mN"] == pytest.approx(0.02)

@@ -92,6 +92,7 @@ def residual_figures(report, out) -> None:
     """The held-out residual figures of a :class:`~torchcell.diagnose.ResidualReport` into
     folder ``out``: residual_bins.png, residual_heatmap.png, residual_correlation.png."""
     out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
     fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
     for speed in report.by_deformation:
         _band(a, report.by_deformation[speed], f"{speed:g} µm/s")

@@ -4,7 +4,14 @@ from torchcell.diagnose.residuals import (
     EmbryoResidual,
     ResidualReport,
     analyze_residuals,
+    gap_budget,
     held_out_residuals,
 )
 
-__all__ = ["EmbryoResidual", "ResidualReport", "analyze_residuals", "held_out_residuals"]
+__all__ = [
+    "EmbryoResidual",
+    "ResidualReport",
+    "analyze_residuals",
+    "gap_budget",
+    "held_out_residuals",
+]

@@ -247,3 +247,27 @@ def _summary(report: ResidualReport) -> list[str]:
             f"of the detrended power)."
         )
     return lines
+
+
+def gap_budget(rows: Sequence[dict]) -> dict:
+    """How much of the held-out error a better model of the *mean* curve could remove.
+
+    Per speed, from a leave-one-out run's fold rows: the model's held-out RMSE, the
+    data-only baseline's (the training mean curve itself: what a perfect model of the mean
+    would score), and the model's distance to its training mean (√ training MSE). Any
+    extension that keeps one parameter set per fold can at best bring the held-out RMSE
+    down to about the baseline's; the rest is embryo-to-embryo variability.
+    """
+    out = {}
+    for speed in sorted({float(r["speed_um_s"]) for r in rows}):
+        group = [r for r in rows if float(r["speed_um_s"]) == speed]
+        model = float(np.mean([r["test_rmse_mN"] for r in group]))
+        base = float(np.mean([r["baseline_rmse_mN"] for r in group]))
+        to_mean = float(np.mean([math.sqrt(r["train_mse_mN2"]) for r in group]))
+        out[f"{speed:g}"] = {
+            "heldout_rmse_mN": model,
+            "baseline_rmse_mN": base,
+            "model_to_training_mean_rmse_mN": to_mean,
+            "max_reduction_pct": 100 * (model - base) / model,
+        }
+    return out

@@ -1,0 +1,220 @@
+"""Validate the gap diagnosis blind on synthetic data whose hidden effect is known.
+
+    python experiments/validate_diagnosis.py --loocv logs/loocv --out logs/validate
+
+Builds datasets in the data schema (torchcell/diagnose/synthetic.py) from the baseline
+fitted to the real data (per speed, the fold fit with the lowest training error), with
+per-embryo scatter and AR(1) noise like the real residuals, and one hidden effect: each
+implemented catalogue effect at a weak and a strong strength, null datasets (no effect),
+and an effect outside the catalogue (softening before penetration). Each CSV then goes
+through experiments/diagnose.py as a user's file would (baseline LOOCV fit, residuals,
+effect refits, verdicts), reading nothing but the CSV. Writes OUT/validation.json and
+OUT/validation.md: the confusion matrix (injected × diagnosed, with `none` and `ambiguous`
+columns), top-1 accuracy per strength, the false-positive rate on nulls, the rate of forced
+attributions on the out-of-catalogue effect, and recovered vs true effect genes.
+Resumable: a dataset whose report exists is not diagnosed again.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import torch
+
+from torchcell.diagnose import effects
+from torchcell.diagnose.report import diagnose
+from torchcell.diagnose.synthetic import make_dataset
+from torchcell.mesh import build_mesh, parse_mesh_spec
+from torchcell.params import GENES
+
+STRENGTHS = {
+    "offset": {"weak": {"d0": 8.0, "F0": 0.015}, "strong": {"d0": 20.0, "F0": 0.04}},
+    "sensor_filter": {"weak": {"tau": 0.05}, "strong": {"tau": 0.2}},
+    "periodic_disturbance": {
+        "weak": {"A": 0.02, "f": 1.5, "phi": 0.5},
+        "strong": {"A": 0.05, "f": 1.5, "phi": 0.5},
+    },
+    "softening": {"strong": {"s": 0.3}},
+}
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--loocv", default="logs/loocv", help="the real data's finished LOOCV fit")
+    p.add_argument("--out", default="logs/validate")
+    p.add_argument("--nulls", type=int, default=2, help="null datasets")
+    p.add_argument("--strengths", default="weak,strong")
+    p.add_argument("--mesh", default="6x12", help="mesh of the truth and of the blind fits")
+    p.add_argument("--population", type=int, default=12)
+    p.add_argument("--baseline-generations", type=int, default=15)
+    p.add_argument("--generations", type=int, default=20, help="GA generations per effect fit")
+    p.add_argument("--noise-mN", type=float, default=0.02)
+    p.add_argument("--scatter", type=float, default=0.15)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--device", default="cpu")
+    args = p.parse_args(argv)
+    args.strength_list = [s.strip() for s in args.strengths.split(",") if s.strip()]
+    if not set(args.strength_list) <= {"weak", "strong"}:
+        p.error(f"--strengths: use weak and/or strong; got {args.strengths!r}")
+    try:
+        parse_mesh_spec(args.mesh)
+    except ValueError as e:
+        p.error(f"--mesh: {e}")
+    if args.nulls < 0:
+        p.error("--nulls must be >= 0")
+    return args
+
+
+def _base_genes(loocv: Path) -> dict[float, torch.Tensor]:
+    rows = json.loads((loocv / "results.json").read_text())["folds"]
+    base = {}
+    for speed in sorted({float(r["speed_um_s"]) for r in rows}):
+        best = min(
+            (r for r in rows if float(r["speed_um_s"]) == speed), key=lambda r: r["train_mse_mN2"]
+        )
+        base[speed] = torch.tensor([best[g] for g in GENES], dtype=torch.float64)
+    return base
+
+
+def _datasets(args):
+    out = [(f"null{k}", None, None, None) for k in range(args.nulls)]
+    for name in effects.implemented() + ["softening"]:
+        for strength in args.strength_list:
+            values = STRENGTHS.get(name, {}).get(strength)
+            if values is not None:
+                out.append((f"{name}_{strength}", name, strength, values))
+    return out
+
+
+def _diagnosed(report: dict) -> str:
+    if report["top_effect"]:
+        return report["top_effect"]
+    if any(r["verdict"] == "ambiguous" for r in report["ranking"]):
+        return "ambiguous"
+    return "none"
+
+
+def main(argv=None) -> int:
+    args = parse_args(argv)
+    out = Path(args.out)
+    (out / "data").mkdir(parents=True, exist_ok=True)
+    base = _base_genes(Path(args.loocv))
+    mesh = build_mesh(*parse_mesh_spec(args.mesh), device=args.device)
+    cases = []
+    for k, (name, effect, strength, values) in enumerate(_datasets(args)):
+        csv = out / "data" / f"{name}.csv"
+        if not csv.exists():
+            frame = make_dataset(
+                base,
+                mesh,
+                effect,
+                values,
+                seed=args.seed * 1000 + k,
+                scatter=args.scatter,
+                noise_mN=args.noise_mN,
+            )
+            frame.to_csv(csv, index=False)
+        diag = out / "diag" / name
+        if not (diag / "report.json").exists():
+            print(f"[{k + 1}] diagnosing {csv} blind ...", flush=True)
+            diagnose.main(
+                [
+                    "--data",
+                    str(csv),
+                    "--out",
+                    str(diag),
+                    "--mesh",
+                    args.mesh,
+                    "--population",
+                    str(args.population),
+                    "--baseline-generations",
+                    str(args.baseline_generations),
+                    "--generations",
+                    str(args.generations),
+                    "--seed",
+                    str(args.seed),
+                    "--device",
+                    args.device,
+                    "--quiet",
+                ]
+            )
+        report = json.loads((diag / "report.json").read_text())
+        found = _diagnosed(report)
+        recovered = next((r["params"] for r in report["ranking"] if r["effect"] == effect), None)
+        cases.append(
+            {
+                "dataset": name,
+                "injected": effect or "none",
+                "strength": strength,
+                "true": values,
+                "diagnosed": found,
+                "recovered": recovered,
+            }
+        )
+        print(f"[{k + 1}] {name}: injected {effect or 'none'} -> diagnosed {found}", flush=True)
+    summary = _score(cases)
+    (out / "validation.json").write_text(json.dumps({"cases": cases, **summary}, indent=2))
+    (out / "validation.md").write_text(_markdown(cases, summary))
+    print((out / "validation.md").read_text())
+    return 0
+
+
+def _score(cases) -> dict:
+    labels = effects.implemented()
+    columns = labels + ["ambiguous", "none"]
+    rows = ["none"] + labels + ["softening"]
+    matrix = {r: {c: 0 for c in columns} for r in rows}
+    for c in cases:
+        matrix[c["injected"]][c["diagnosed"] if c["diagnosed"] in columns else "none"] += 1
+    acc = {}
+    for strength in ("weak", "strong"):
+        sel = [c for c in cases if c["strength"] == strength and c["injected"] in labels]
+        if sel:
+            acc[strength] = sum(c["diagnosed"] == c["injected"] for c in sel) / len(sel)
+    nulls = [c for c in cases if c["injected"] == "none"]
+    ooc = [c for c in cases if c["injected"] == "softening"]
+    return {
+        "confusion": matrix,
+        "top1_accuracy": acc,
+        "false_positive_rate_nulls": (sum(c["diagnosed"] != "none" for c in nulls) / len(nulls))
+        if nulls
+        else None,
+        "forced_attribution_rate_out_of_catalogue": (
+            sum(c["diagnosed"] in labels for c in ooc) / len(ooc)
+        )
+        if ooc
+        else None,
+    }
+
+
+def _markdown(cases, s) -> str:
+    columns = list(next(iter(s["confusion"].values())))
+    lines = [
+        "# Validation of the diagnosis on withheld-effect data",
+        "",
+        "| injected \\ diagnosed | " + " | ".join(columns) + " |",
+        "|---" * (len(columns) + 1) + "|",
+    ]
+    for r, counts in s["confusion"].items():
+        lines.append(f"| {r} | " + " | ".join(str(counts[c]) for c in columns) + " |")
+    lines += [
+        "",
+        f"Top-1 accuracy: {s['top1_accuracy']}",
+        f"False positives on nulls: {s['false_positive_rate_nulls']}",
+        f"Forced attributions on the out-of-catalogue effect: {s['forced_attribution_rate_out_of_catalogue']}",
+        "",
+        "| dataset | true | recovered (median over folds) |",
+        "|---|---|---|",
+    ]
+    for c in cases:
+        lines.append(f"| {c['dataset']} | {c['true']} | {c['recovered']} |")
+    return "\n".join(lines) + "\n"
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,71 @@
+"""Synthetic withheld-effect datasets: in the data schema, cut like real data, effect applied."""
+
+import importlib.util
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from torchcell.data import load_indentation_csv, preprocess, to_series
+from torchcell.diagnose.synthetic import make_dataset
+from torchcell.mesh import build_mesh
+from torchcell.params import make_params
+
+BASE = make_params(m=1e-7, m_c=1e-7, k1=1.0, k2=0.5, b1=1e-3, b2=1e-2, kappa=1.0)
+
+
+def _make(effect, values, **kw):
+    mesh = build_mesh(4, 8)
+    return make_dataset(
+        {100.0: BASE, 120.0: BASE}, mesh, effect, values, seed=3, n_embryos=3, dt=1e-2, **kw
+    )
+
+
+def test_a_synthetic_cohort_loads_and_is_cut_at_its_penetration_like_real_data(tmp_path):
+    frame = _make("offset", {"d0": 10.0, "F0": 0.02})
+    path = tmp_path / "syn.csv"
+    frame.to_csv(path, index=False)
+    loaded = load_indentation_csv(path)
+    assert sorted(loaded.groupby(["speed_um_s", "embryo"]).groups) == [
+        (s, e) for s in (100, 120) for e in (1, 2, 3)
+    ]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        items = preprocess(to_series(loaded))
+    for p in items:
+        assert p.penetration is not None
+        assert p.raw.n_samples - p.n_kept == 6  # the 6 post-penetration samples are cut
+
+
+def test_without_noise_or_scatter_the_hidden_offset_is_exactly_the_catalogue_effect():
+    clean = dict(scatter=0.0, noise_mN=0.0)
+    null = _make(None, None, **clean)
+    shifted = _make("offset", {"d0": 0.0, "F0": 0.05}, **clean)
+    inside = (
+        null.groupby(["speed_um_s", "embryo"]).cumcount()
+        < null.groupby(["speed_um_s", "embryo"])["time_ms"].transform("size") - 6
+    )
+    diff = (shifted["force_mN"] - null["force_mN"])[inside & (null["time_ms"] > 0)]
+    assert np.allclose(diff, 0.05, atol=1e-9)
+
+
+def test_validation_scoring_counts_hits_false_positives_and_forced_attributions():
+    spec = importlib.util.spec_from_file_location(
+        "validate_diagnosis",
+        Path(__file__).resolve().parents[1] / "experiments" / "validate_diagnosis.py",
+    )
+    v = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(v)
+    cases = [
+        {"injected": "none", "strength": None, "diagnosed": "none"},
+        {"injected": "none", "strength": None, "diagnosed": "offset"},
+        {"injected": "offset", "strength": "strong", "diagnosed": "offset"},
+        {"injected": "sensor_filter", "strength": "strong", "diagnosed": "ambiguous"},
+        {"injected": "softening", "strength": "strong", "diagnosed": "periodic_disturbance"},
+    ]
+    s = v._score(cases)
+    assert s["false_positive_rate_nulls"] == pytest.approx(0.5)
+    assert s["top1_accuracy"]["strong"] == pytest.approx(0.5)
+    assert s["forced_attribution_rate_out_of_catalogue"] == 1.0
+    assert s["confusion"]["sensor_filter"]["ambiguous"] == 1

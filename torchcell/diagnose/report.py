@@ -1,0 +1,169 @@
+"""One call for the whole gap diagnosis of a CSV: baseline fit, residuals, effect refits, report."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import torch
+
+from torchcell import figures, ga
+from torchcell.diagnose import effects, gap
+from torchcell.diagnose.residuals import analyze_residuals, gap_budget, held_out_residuals
+from torchcell.loocv import Problem
+from torchcell.mesh import build_mesh, parse_mesh_spec
+from torchcell.runner import RunSettings, file_sha256, load_folds, run
+
+
+def _baseline_fit(
+    data, out: Path, loocv, mesh, population, baseline_generations, seed, device, log
+) -> Path:
+    if loocv:
+        path = Path(loocv)
+        if not (path / "results.json").exists():
+            raise ValueError(f"--loocv: {path / 'results.json'} not found")
+        return path
+    logdir = out / "loocv"
+    if (logdir / "results.json").exists():
+        log(f"reusing the finished baseline fit in {logdir}")
+        return logdir
+    settings = RunSettings(
+        data=str(data),
+        data_sha256=file_sha256(data),
+        mesh=mesh,
+        ga=ga.GAConfig(population=population, max_generations=baseline_generations),
+        seed=seed,
+    )
+    resume = (logdir / "checkpoint.pt").exists()
+    run(settings, logdir, device=device, resume=resume, log=log)
+    return logdir
+
+
+def diagnose(
+    data,
+    out,
+    effect_names=None,
+    *,
+    loocv=None,
+    mesh: str = "12x24",
+    population: int = 20,
+    baseline_generations: int = 60,
+    generations: int = 30,
+    seed: int = 0,
+    device: str = "cpu",
+    log=print,
+) -> dict:
+    """Diagnose the gap of ``data`` (a CSV in the data schema) into folder ``out``; return
+    the payload written to ``out/report.json`` (``out/report.md`` says it in words)."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    names = list(effect_names) if effect_names is not None else effects.implemented()
+    chosen = [effects.get(n) for n in names]
+    t0 = time.perf_counter()
+    loocv_dir = _baseline_fit(
+        data, out, loocv, mesh, population, baseline_generations, seed, device, log
+    )
+    results = json.loads((loocv_dir / "results.json").read_text())
+    s = results["settings"]
+    settings = RunSettings(**{**s, "speeds": tuple(s["speeds"]), "ga": None})
+    folds = load_folds(settings)
+    sim_mesh = build_mesh(
+        *parse_mesh_spec(s["mesh"]),
+        centre=s["centre"],
+        dtype=getattr(torch, s["dtype"]),
+        device=device,
+    )
+    problem = Problem(folds, sim_mesh, dt=s["dt"])
+
+    log("where the gap lies: held-out residuals ...")
+    report = analyze_residuals(held_out_residuals(problem, results["folds"]))
+    figures.residual_figures(report, out / "residuals")
+
+    log("which effect: profile refits of each candidate ...")
+    base = gap.baseline(problem, results["folds"])
+    cfg = ga.GAConfig(population=20, max_generations=generations, tolerance=0.0)
+    fits = [gap.fit_effect(base, e, cfg, seed) for e in chosen]
+    ranking = gap.judge(fits, folds, effects.REGISTRY)
+    accepted = [r for r in ranking if r["verdict"] == "accepted"]
+    not_tested = [
+        {"effect": e.name, "kind": e.kind, "why": "mechanical effect: not implemented yet"}
+        for e in effects.REGISTRY.values()
+        if not e.implemented
+    ]
+    payload = {
+        "data": str(data),
+        "baseline_fit": str(loocv_dir),
+        "top_effect": accepted[0]["effect"] if accepted else None,
+        "ranking": ranking,
+        "not_tested": not_tested,
+        "thresholds": gap.THRESHOLDS,
+        "gap_budget": gap_budget(results["folds"]),
+        "residuals": report.as_dict(),
+        "validation_on_withheld_effect_data": "see experiments/validate_diagnosis.py",
+        "elapsed_s": time.perf_counter() - t0,
+    }
+    (out / "report.json").write_text(json.dumps(payload, indent=2))
+    (out / "report.md").write_text(_markdown(payload, report))
+    return payload
+
+
+def _markdown(payload, report) -> str:
+    lines = [
+        "# Sim-to-real gap diagnosis",
+        "",
+        f"Data: `{payload['data']}`; baseline fit: `{payload['baseline_fit']}`.",
+        "",
+        "## Where the gap lies",
+        "",
+        *[f"- {line}" for line in report.summary],
+        "",
+        "Figures: `residuals/residual_bins.png`, `residual_heatmap.png`, `residual_correlation.png`.",
+        "",
+        "**Gap budget** (inside the training range): what a perfect model of the training mean would score",
+        "is the data-only baseline; the rest is embryo-to-embryo variability, which no extension with one",
+        "parameter set per fold can remove.",
+        "",
+        "| speed | held-out RMSE (mN) | baseline (mN) | model to training mean (mN) | most any such extension can remove |",
+        "|---|---|---|---|---|",
+        *[
+            f"| {s} | {b['heldout_rmse_mN']:.4f} | {b['baseline_rmse_mN']:.4f} | {b['model_to_training_mean_rmse_mN']:.4f} | {b['max_reduction_pct']:.1f} % |"
+            for s, b in payload["gap_budget"].items()
+        ],
+        "",
+        "## Which effect (profile refits; see torchcell/diagnose/gap.py for the criteria)",
+        "",
+        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, signature drop) | ΔBIC < −2 in | fitted (median over folds) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in payload["ranking"]:
+        per = "; ".join(
+            f"{s}: {v['reduction_pct']:.1f} %, {v['signature_drop_pct']:.0f} %"
+            for s, v in r["per_speed"].items()
+        )
+        params = ", ".join(
+            f"{k} {v:.3g} [{r['params_interval'][k][0]:.3g}, {r['params_interval'][k][1]:.3g}]"
+            for k, v in r["params"].items()
+        )
+        verdict = r["verdict"] + (f" — {r['failed']}" if r.get("failed") else "")
+        if r["verdict"] == "ambiguous":
+            verdict += f" — cannot be told from {r['confused_with']}; {r['separating_experiment']}"
+        lines.append(
+            f"| {r['effect']} | {verdict} | {r['heldout_rmse_before_mN']:.4f} → {r['heldout_rmse_after_mN']:.4f} | "
+            f"{r['reduction_pct']:.1f} % | {per} | {r['bic_wins']} folds | {params} |"
+        )
+    top = payload["top_effect"]
+    lines += [
+        "",
+        f"**Top effect: {top}.**"
+        if top
+        else "**No candidate is accepted**: none explains the held-out gap.",
+        "",
+        "Not tested: "
+        + ", ".join(f"`{e['effect']}`" for e in payload["not_tested"])
+        + " (mechanical effects, not implemented yet).",
+        "",
+        f"Validation on withheld-effect data: {payload['validation_on_withheld_effect_data']}.",
+        "",
+    ]
+    return "\n".join(lines)

@@ -1,0 +1,103 @@
+"""Synthetic indentation datasets with one hidden effect, for validating the diagnosis blind.
+
+:func:`make_dataset` simulates a cohort in the data schema (``speed_um_s, embryo, time_ms,
+deformation_um, force_mN``) from baseline genes per speed, with
+
+- per-embryo parameter scatter: the stiffness, damping and compressibility genes of each
+  embryo are the baseline's times ``exp(σ z)``, ``z ~ N(0, 1)``;
+- a penetration depth per embryo drawn like the real ones' (mean ± sd per speed), after
+  which the force collapses (so the pre-processing cuts the curve as it cuts real ones);
+- correlated noise like the real residuals': AR(1) with lag-1 correlation ``phi`` and
+  marginal sd ``noise_mN`` at the samples (~13 Hz, as in the data);
+- one hidden effect applied to the simulated force: a catalogue output effect
+  (:mod:`torchcell.diagnose.effects`) with given gene values, ``"softening"`` (outside the
+  catalogue: the force eased by a fraction ``s`` over the last quarter before
+  penetration), or none.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import torch
+
+from torchcell.diagnose.effects import Curve, get
+from torchcell.mesh import Mesh
+from torchcell.params import B1, B2, K1, K2, KAPPA
+from torchcell.simulate import simulate
+
+DEPTH_UM = {100.0: (444.0, 67.0), 120.0: (380.0, 26.0)}  # the real data's mean ± sd
+SAMPLE_MS = 75.0
+OUT_OF_CATALOGUE = ("softening",)
+
+
+def _softening(d: np.ndarray, force: np.ndarray, depth: float, s: float) -> np.ndarray:
+    ease = 1.0 / (1.0 + np.exp(-(d - 0.75 * depth) / (0.05 * depth)))
+    return force * (1.0 - s * ease)
+
+
+def make_dataset(
+    base_genes: dict[float, torch.Tensor],
+    mesh: Mesh,
+    effect: str | None,
+    values: dict[str, float] | None,
+    seed: int,
+    n_embryos: int = 10,
+    scatter: float = 0.15,
+    noise_mN: float = 0.02,
+    phi: float = 0.7,
+    dt: float = 2.5e-3,
+) -> pd.DataFrame:
+    """A cohort of ``n_embryos`` per speed of ``base_genes`` (``{speed: [7]}``) with the
+    hidden ``effect`` at ``values`` (module docstring)."""
+    rng = np.random.default_rng(seed)
+    speeds = sorted(base_genes)
+    rows, genes, speed_of, depth_of = [], [], [], []
+    for speed in speeds:
+        mean, sd = DEPTH_UM.get(speed, DEPTH_UM[100.0])
+        for _ in range(n_embryos):
+            g = base_genes[speed].clone().double()
+            for j in (K1, K2, B1, B2, KAPPA):
+                g[j] *= math.exp(scatter * rng.standard_normal())
+            genes.append(g)
+            speed_of.append(speed)
+            depth_of.append(float(np.clip(rng.normal(mean, sd), 0.5 * mean, 1.5 * mean)))
+    params = torch.stack(genes)
+    t_end = max(d / s for d, s in zip(depth_of, speed_of, strict=True)) * 1.1
+    t = torch.arange(0, math.ceil(t_end / dt) + 1, dtype=torch.float64) * dt
+    speed_t = torch.tensor(speed_of, dtype=torch.float64)
+    result = simulate(params, speed_t, speed_t[:, None] * t[None, :], mesh, dt=dt)
+    force_all = result.force.double().cpu() / 1000.0
+    for i, (speed, depth) in enumerate(zip(speed_of, depth_of, strict=True)):
+        n_in = int(depth / speed * 1000 / SAMPLE_MS) + 1
+        times = np.arange(n_in + 6) * SAMPLE_MS
+        times[1:] += rng.uniform(-8, 8, len(times) - 1)
+        d = speed * times / 1000.0
+        curve = Curve(speed, t, torch.nan_to_num(force_all[i], nan=0.0), torch.tensor(d))
+        if effect in OUT_OF_CATALOGUE:
+            f = curve_force = np.interp(d, speed * t.numpy(), curve.force_mN.numpy())
+            f = _softening(d, curve_force, depth, values["s"])
+        elif effect is not None:
+            e = get(effect)
+            v = torch.tensor([[values[g.name] for g in e.genes]], dtype=torch.float64)
+            f = e.apply(curve, v)[0].numpy()
+        else:
+            f = np.interp(d, speed * t.numpy(), curve.force_mN.numpy())
+        noise = np.empty(len(d))
+        noise[0] = rng.standard_normal()
+        for k in range(1, len(d)):
+            noise[k] = phi * noise[k - 1] + math.sqrt(1 - phi**2) * rng.standard_normal()
+        f = f + noise_mN * noise
+        f[0] = 0.0
+        peak = f[n_in - 1]
+        f[n_in:] = peak * np.linspace(0.25, 0.1, len(d) - n_in)  # penetration: the force collapses
+        embryo = i % n_embryos + 1
+        for tm, dd, ff in zip(times, d, f, strict=True):
+            rows.append((speed, embryo, round(float(tm)), float(dd), float(ff)))
+    frame = pd.DataFrame(
+        rows, columns=["speed_um_s", "embryo", "time_ms", "deformation_um", "force_mN"]
+    )
+    frame["speed_um_s"] = frame["speed_um_s"].map(lambda s: int(s) if float(s).is_integer() else s)
+    return frame
