@@ -19,9 +19,9 @@ import argparse
 import functools
 import sys
 
+from torchcell.cli import check_mesh, check_minimums
 from torchcell.diagnose import effects
 from torchcell.diagnose.report import diagnose
-from torchcell.mesh import parse_mesh_spec
 
 
 def parse_args(argv=None):
@@ -52,17 +52,15 @@ def parse_args(argv=None):
         except (ValueError, NotImplementedError) as e:
             p.error(f"--effects: {e}")
     args.effect_names = names
-    try:
-        parse_mesh_spec(args.mesh)
-    except ValueError as e:
-        p.error(f"--mesh: {e}")
-    for flag, value, low in (
-        ("--generations", args.generations, 1),
-        ("--baseline-generations", args.baseline_generations, 1),
-        ("--population", args.population, 2),
-    ):
-        if value < low:
-            p.error(f"{flag} must be >= {low}; got {value}")
+    check_mesh(p, "--mesh", args.mesh)
+    check_minimums(
+        p,
+        [
+            ("--generations", args.generations, 1),
+            ("--baseline-generations", args.baseline_generations, 1),
+            ("--population", args.population, 2),
+        ],
+    )
     if args.quick:
         args.generations, args.mesh, args.population, args.baseline_generations = 5, "6x12", 8, 3
     return args

@@ -17,8 +17,8 @@ import time
 
 import torch
 
+from torchcell.cli import check_mesh, check_minimums
 from torchcell.ga import GAConfig
-from torchcell.mesh import parse_mesh_spec
 from torchcell.runner import RunSettings, file_sha256, format_summary, run
 
 QUICK = dict(population=8, max_generations=3, n_points=15, mesh="6x12")
@@ -50,20 +50,17 @@ def parse_args(argv=None):
     if args.quick:
         for k, v in QUICK.items():
             setattr(args, k, v)
-    try:
-        parse_mesh_spec(args.mesh)
-    except ValueError as e:
-        p.error(f"--mesh: {e}")
-    for flag, value, low in (
-        ("--population", args.population, 2),
-        ("--max-generations", args.max_generations, 1),
-        ("--window", args.window, 1),
-        ("--n-points", args.n_points, 2),
-    ):
-        if value < low:
-            p.error(f"{flag} must be >= {low}; got {value}")
-    if not args.tolerance >= 0:
-        p.error(f"--tolerance must be >= 0; got {args.tolerance}")
+    check_mesh(p, "--mesh", args.mesh)
+    check_minimums(
+        p,
+        [
+            ("--population", args.population, 2),
+            ("--max-generations", args.max_generations, 1),
+            ("--window", args.window, 1),
+            ("--n-points", args.n_points, 2),
+            ("--tolerance", args.tolerance, 0),
+        ],
+    )
     if not args.dt > 0:
         p.error(f"--dt must be > 0 s; got {args.dt}")
     if not 0 <= args.elite < args.population:

@@ -33,6 +33,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from torchcell.cli import check_minimums  # noqa: E402
 from torchcell.ga import GAConfig  # noqa: E402
 from torchcell.mesh import build_mesh, parse_mesh_spec  # noqa: E402
 from torchcell.params import log_uniform, make_params  # noqa: E402
@@ -70,8 +71,14 @@ def parse_args(argv=None):
             parse_mesh_spec(m)
     except ValueError as e:
         p.error(f"--meshes: {e}")
-    if args.population < 2 or args.max_generations < 1 or args.cost_batch < 1:
-        p.error("--population must be >= 2, --max-generations and --cost-batch >= 1")
+    check_minimums(
+        p,
+        [
+            ("--population", args.population, 2),
+            ("--max-generations", args.max_generations, 1),
+            ("--cost-batch", args.cost_batch, 1),
+        ],
+    )
     if args.resume and args.force:
         p.error("--resume and --force exclude each other")
     return args

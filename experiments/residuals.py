@@ -16,13 +16,9 @@ import json
 import sys
 from pathlib import Path
 
-import torch
-
 from torchcell import figures
 from torchcell.diagnose import analyze_residuals, held_out_residuals
-from torchcell.loocv import Problem
-from torchcell.mesh import build_mesh, parse_mesh_spec
-from torchcell.runner import RunSettings, load_folds
+from torchcell.runner import load_run
 
 
 def parse_args(argv=None):
@@ -43,23 +39,11 @@ def parse_args(argv=None):
 def main(argv=None) -> int:
     args = parse_args(argv)
     path = Path(args.loocv) / "results.json"
-    if not path.exists():
-        print(
-            f"error: --loocv: {path} not found (run experiments/fit_loocv.py first)",
-            file=sys.stderr,
-        )
+    try:
+        results, problem = load_run(args.loocv, args.device)
+    except ValueError as e:
+        print(f"error: --loocv: {e}", file=sys.stderr)
         return 2
-    results = json.loads(path.read_text())
-    s = results["settings"]
-    settings = RunSettings(**{**s, "speeds": tuple(s["speeds"]), "ga": None})
-    folds = load_folds(settings)
-    mesh = build_mesh(
-        *parse_mesh_spec(s["mesh"]),
-        centre=s["centre"],
-        dtype=getattr(torch, s["dtype"]),
-        device=args.device,
-    )
-    problem = Problem(folds, mesh, dt=s["dt"])
     report = analyze_residuals(
         held_out_residuals(problem, results["folds"]), args.bin_um, args.bin_s
     )

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import torch
 
+from torchcell.cli import check_mesh, check_minimums
 from torchcell.diagnose import effects
 from torchcell.diagnose.report import diagnose
 from torchcell.diagnose.synthetic import make_dataset
@@ -61,12 +62,16 @@ def parse_args(argv=None):
     args.strength_list = [s.strip() for s in args.strengths.split(",") if s.strip()]
     if not set(args.strength_list) <= {"weak", "strong"}:
         p.error(f"--strengths: use weak and/or strong; got {args.strengths!r}")
-    try:
-        parse_mesh_spec(args.mesh)
-    except ValueError as e:
-        p.error(f"--mesh: {e}")
-    if args.nulls < 0:
-        p.error("--nulls must be >= 0")
+    check_mesh(p, "--mesh", args.mesh)
+    check_minimums(
+        p,
+        [
+            ("--nulls", args.nulls, 0),
+            ("--population", args.population, 2),
+            ("--baseline-generations", args.baseline_generations, 1),
+            ("--generations", args.generations, 1),
+        ],
+    )
     return args
 
 

@@ -118,6 +118,22 @@ def load_folds(settings: RunSettings):
     return make_folds(curves, settings.speeds, settings.n_points)
 
 
+def load_run(logdir, device: str = "cpu") -> tuple[dict, Problem]:
+    """A finished run's ``results.json`` and the :class:`Problem` of its settings (its folds
+    and mesh, on ``device``): what an analysis of the fits needs."""
+    path = Path(logdir) / "results.json"
+    if not path.exists():
+        raise ValueError(f"{path} not found (run experiments/fit_loocv.py first)")
+    results = json.loads(path.read_text())
+    s = results["settings"]
+    settings = RunSettings(**{**s, "speeds": tuple(s["speeds"]), "ga": None})
+    rings, per_ring = parse_mesh_spec(s["mesh"])
+    mesh = build_mesh(
+        rings, per_ring, centre=s["centre"], dtype=getattr(torch, s["dtype"]), device=device
+    )
+    return results, Problem(load_folds(settings), mesh, ModelConfig(), s["dt"])
+
+
 def _progress(search: Search, folds, generation_s: float, elapsed: float) -> str:
     parts = []
     for speed in sorted({f.speed for f in folds}):

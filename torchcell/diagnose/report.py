@@ -6,14 +6,10 @@ import json
 import time
 from pathlib import Path
 
-import torch
-
 from torchcell import figures, ga
 from torchcell.diagnose import effects, gap
 from torchcell.diagnose.residuals import analyze_residuals, gap_budget, held_out_residuals
-from torchcell.loocv import Problem
-from torchcell.mesh import build_mesh, parse_mesh_spec
-from torchcell.runner import RunSettings, file_sha256, load_folds, run
+from torchcell.runner import RunSettings, file_sha256, load_run, run
 
 
 def _baseline_fit(
@@ -64,17 +60,8 @@ def diagnose(
     loocv_dir = _baseline_fit(
         data, out, loocv, mesh, population, baseline_generations, seed, device, log
     )
-    results = json.loads((loocv_dir / "results.json").read_text())
-    s = results["settings"]
-    settings = RunSettings(**{**s, "speeds": tuple(s["speeds"]), "ga": None})
-    folds = load_folds(settings)
-    sim_mesh = build_mesh(
-        *parse_mesh_spec(s["mesh"]),
-        centre=s["centre"],
-        dtype=getattr(torch, s["dtype"]),
-        device=device,
-    )
-    problem = Problem(folds, sim_mesh, dt=s["dt"])
+    results, problem = load_run(loocv_dir, device)
+    folds = problem.folds
 
     log("where the gap lies: held-out residuals ...")
     report = analyze_residuals(held_out_residuals(problem, results["folds"]))
