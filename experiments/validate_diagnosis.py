@@ -127,26 +127,16 @@ def main(argv=None) -> int:
         diag = out / "diag" / name
         if not (diag / "report.json").exists():
             print(f"[{k + 1}] diagnosing {csv} blind ...", flush=True)
-            diagnose.main(
-                [
-                    "--data",
-                    str(csv),
-                    "--out",
-                    str(diag),
-                    "--mesh",
-                    args.mesh,
-                    "--population",
-                    str(args.population),
-                    "--baseline-generations",
-                    str(args.baseline_generations),
-                    "--generations",
-                    str(args.generations),
-                    "--seed",
-                    str(args.seed),
-                    "--device",
-                    args.device,
-                    "--quiet",
-                ]
+            diagnose(  # blind: it gets the CSV path and the fitting profile, nothing else
+                csv,
+                diag,
+                mesh=args.mesh,
+                population=args.population,
+                baseline_generations=args.baseline_generations,
+                generations=args.generations,
+                seed=args.seed,
+                device=args.device,
+                log=lambda *_: None,
             )
         report = json.loads((diag / "report.json").read_text())
         found = _diagnosed(report)
