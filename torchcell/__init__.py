@@ -13,13 +13,27 @@ from torchcell.data import *  # noqa: F403
 
 # The simulator API.
 from torchcell.forces import ModelConfig
+
+# The fitting API: the batched GA, leave-one-out folds and the resumable run.
+from torchcell.ga import GAConfig, Search  # noqa: E402
+from torchcell.loocv import Fold, Problem, evaluate_folds, make_folds  # noqa: E402
 from torchcell.mesh import Mesh, build_mesh, parse_mesh_spec
 from torchcell.params import GENES, bounds, log_uniform, make_params
+from torchcell.runner import RunSettings, load_run, run  # noqa: E402
 from torchcell.simulate import SimResult, simulate
 
 __all__ = [
     *data.__all__,
     "GENES",
+    "Fold",
+    "GAConfig",
+    "Problem",
+    "RunSettings",
+    "Search",
+    "evaluate_folds",
+    "load_run",
+    "make_folds",
+    "run",
     "Mesh",
     "ModelConfig",
     "SimResult",

@@ -1,4 +1,8 @@
-"""The thesis's chapter-5 figures from a leave-one-out run (matplotlib, Agg backend)."""
+"""The thesis's chapter-5 figures from a leave-one-out run, and the residual figures.
+
+Built on :class:`matplotlib.figure.Figure` directly, not pyplot: no global backend or
+figure state is touched, so importing torchcell leaves a notebook's matplotlib alone.
+"""
 
 from __future__ import annotations
 
@@ -7,18 +11,22 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import matplotlib
+import numpy as np
+from matplotlib.figure import Figure
 
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
+
+def subplots(*args, figsize=None, **kwargs):
+    """``(figure, axes)`` like ``pyplot.subplots``, without pyplot."""
+    fig = Figure(figsize=figsize)
+    return fig, fig.subplots(*args, **kwargs)
 
 
 def fitness_history(
     best: Sequence[Sequence[float]], mean: Sequence[Sequence[float]], labels, title
 ):
     """Best and mean fitness per generation of each fold (figures 5.1–5.4 in one)."""
-    fig, (ax_all, ax_best) = plt.subplots(1, 2, figsize=(11, 4))
-    colors = plt.cm.tab10(np.linspace(0, 1, 10))
+    fig, (ax_all, ax_best) = subplots(1, 2, figsize=(11, 4))
+    colors = matplotlib.colormaps["tab10"](np.linspace(0, 1, 10))
     for k, (b, m, label) in enumerate(zip(best, mean, labels, strict=True)):
         c = colors[k % 10]
         gens = np.arange(1, len(b) + 1)
@@ -53,7 +61,7 @@ def predictions(folds, tests, title):
     n = len(folds)
     cols = 5
     rows = math.ceil(n / cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(3 * cols, 2.4 * rows), squeeze=False)
+    fig, axes = subplots(rows, cols, figsize=(3 * cols, 2.4 * rows), squeeze=False)
     for ax, fold, test in zip(axes.flat, folds, tests, strict=False):
         fold_prediction(ax, fold, test)
     for ax in axes.flat[n:]:
@@ -70,7 +78,7 @@ def predictions(folds, tests, title):
 
 def mean_curves(grid, measured_mean, measured_sd, predicted_mean, title):
     """Mean of the measured curves (± sd) and mean of the fold predictions (5.7–5.8)."""
-    fig, ax = plt.subplots(figsize=(5.5, 4))
+    fig, ax = subplots(figsize=(5.5, 4))
     ax.fill_between(
         grid, measured_mean - measured_sd, measured_mean + measured_sd, color="tab:blue", alpha=0.2
     )
@@ -93,7 +101,7 @@ def residual_figures(report, out) -> None:
     folder ``out``: residual_bins.png, residual_heatmap.png, residual_correlation.png."""
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    fig, (a, b) = plt.subplots(1, 2, figsize=(11, 4))
+    fig, (a, b) = subplots(1, 2, figsize=(11, 4))
     for speed in report.by_deformation:
         _band(a, report.by_deformation[speed], f"{speed:g} µm/s")
         _band(b, report.by_time[speed], f"{speed:g} µm/s")
@@ -105,10 +113,9 @@ def residual_figures(report, out) -> None:
     b.set_title("Residual along time")
     fig.tight_layout()
     fig.savefig(out / "residual_bins.png", dpi=120)
-    plt.close(fig)
 
     speeds = list(report.by_deformation)
-    fig, axes = plt.subplots(1, len(speeds), figsize=(5.5 * len(speeds), 3.8), squeeze=False)
+    fig, axes = subplots(1, len(speeds), figsize=(5.5 * len(speeds), 3.8), squeeze=False)
     for ax, speed in zip(axes[0], speeds, strict=True):
         binned = report.by_deformation[speed]
         lim = np.nanmax(np.abs(binned.per_embryo))
@@ -124,9 +131,8 @@ def residual_figures(report, out) -> None:
         fig.colorbar(im, ax=ax)
     fig.tight_layout()
     fig.savefig(out / "residual_heatmap.png", dpi=120)
-    plt.close(fig)
 
-    fig, (a, b, c) = plt.subplots(1, 3, figsize=(15, 3.8))
+    fig, (a, b, c) = subplots(1, 3, figsize=(15, 3.8))
     for k, speed in enumerate(speeds):
         group = [e for e in report.embryos if e.speed == speed]
         a.bar(
@@ -152,4 +158,3 @@ def residual_figures(report, out) -> None:
         ax.legend()
     fig.tight_layout()
     fig.savefig(out / "residual_correlation.png", dpi=120)
-    plt.close(fig)

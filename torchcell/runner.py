@@ -240,7 +240,7 @@ def _finish(search, problem, folds, settings, logdir: Path, writers, elapsed) ->
         w = writers[k]
         w.add_scalar("test/rmse_mN", test.test_rmse_mN, row["generations"])
         w.add_scalar("test/baseline_rmse_mN", test.baseline_rmse_mN, row["generations"])
-        fig, ax = figures.plt.subplots(figsize=(5, 3.5))
+        fig, ax = figures.subplots(figsize=(5, 3.5))
         figures.fold_prediction(ax, fold, test)
         ax.set(xlabel="deformation (µm)", ylabel="force (mN)")
         w.add_figure("prediction", fig, row["generations"])
@@ -288,14 +288,12 @@ def _write_figures(logdir: Path, search, folds, tests, settings) -> None:
             f"{tag} µm/s",
         )
         fig.savefig(out / f"fitness_{tag}.png", dpi=120)
-        figures.plt.close(fig)
         fig = figures.predictions(
             [folds[k] for k in idx],
             [tests[k] for k in idx],
             f"Leave-one-out predictions, {tag} µm/s",
         )
         fig.savefig(out / f"predictions_{tag}.png", dpi=120)
-        figures.plt.close(fig)
         # Mean curves on the grid every embryo covers (5.7–5.8).
         series = [folds[k].test for k in idx]
         hi = min(s.deformation_um[-1] for s in series)
@@ -313,7 +311,6 @@ def _write_figures(logdir: Path, search, folds, tests, settings) -> None:
             f"Mean curves, {tag} µm/s",
         )
         fig.savefig(out / f"mean_curves_{tag}.png", dpi=120)
-        figures.plt.close(fig)
 
 
 def format_summary(results: dict) -> str:
