@@ -572,10 +572,9 @@ def semi_implicit_step(state: State, params, speed, geo: Axisym, config: ModelCo
     Floor contact is a velocity constraint inside the solve (an active set): a ring resting
     on the floor and pushed into it ends the step at rest vertically, and a ring that would
     cross the floor during the step is re-solved (that individual alone) to land on it
-    exactly. Either way the
-    impulse reaches its neighbours through the implicit system, so the volume (and with a
-    stiff κ the pressure) sees no jump; a projection after the step instead pumped energy
-    into light, stiff cells until they blew up.
+    exactly. Either way the impulse reaches its neighbours through the implicit system, so
+    the volume (and with a stiff κ the pressure) sees no jump; a projection after the step
+    instead pumped energy into light, stiff cells until they blew up.
     """
     q, qd = state.x, state.v
     force = generalized_force(q, qd, params, geo, config)

@@ -177,6 +177,22 @@ def evaluate_folds(problem: Problem, params: torch.Tensor) -> list[FoldTest]:
     return tests
 
 
+def fitted_params(folds: Sequence[Fold], rows: Sequence[dict]) -> torch.Tensor:
+    """Each fold's fitted genes ``[F, 7]`` (float64) from a run's result rows
+    (``results.json``'s ``folds``), matched by speed and left-out embryo."""
+    by_key = {(float(r["speed_um_s"]), int(r["left_out"])): r for r in rows}
+    params = []
+    for fold in folds:
+        row = by_key.get((fold.speed, fold.left_out))
+        if row is None:
+            raise ValueError(
+                f"no fitted genes for {fold.speed:g} µm/s, embryo {fold.left_out} in the "
+                "results given"
+            )
+        params.append([float(row[g]) for g in GENES])
+    return torch.tensor(params, dtype=torch.float64)
+
+
 def _rmse(a: np.ndarray, b: np.ndarray) -> float:
     if len(a) == 0:
         return math.nan

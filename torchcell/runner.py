@@ -118,6 +118,15 @@ def load_folds(settings: RunSettings):
     return make_folds(curves, settings.speeds, settings.n_points)
 
 
+def problem_of(settings: RunSettings, device: str = "cpu") -> Problem:
+    """The fitness :class:`Problem` of a run's settings: its folds, on its mesh and dtype."""
+    rings, per_ring = parse_mesh_spec(settings.mesh)
+    mesh = build_mesh(
+        rings, per_ring, centre=settings.centre, dtype=getattr(torch, settings.dtype), device=device
+    )
+    return Problem(load_folds(settings), mesh, ModelConfig(), settings.dt)
+
+
 def load_run(logdir, device: str = "cpu") -> tuple[dict, Problem]:
     """A finished run's ``results.json`` and the :class:`Problem` of its settings (its folds
     and mesh, on ``device``): what an analysis of the fits needs."""
@@ -126,12 +135,8 @@ def load_run(logdir, device: str = "cpu") -> tuple[dict, Problem]:
         raise ValueError(f"{path} not found (run experiments/fit_loocv.py first)")
     results = json.loads(path.read_text())
     s = results["settings"]
-    settings = RunSettings(**{**s, "speeds": tuple(s["speeds"]), "ga": None})
-    rings, per_ring = parse_mesh_spec(s["mesh"])
-    mesh = build_mesh(
-        rings, per_ring, centre=s["centre"], dtype=getattr(torch, s["dtype"]), device=device
-    )
-    return results, Problem(load_folds(settings), mesh, ModelConfig(), s["dt"])
+    settings = RunSettings(**{**s, "speeds": tuple(s["speeds"]), "ga": GAConfig(**s["ga"])})
+    return results, problem_of(settings, device)
 
 
 def _progress(search: Search, folds, generation_s: float, elapsed: float) -> str:
@@ -169,12 +174,8 @@ def run(
     logdir = Path(logdir)
     saved = _prepare_logdir(logdir, settings, resume, force)
     logdir.mkdir(parents=True, exist_ok=True)
-    folds = load_folds(settings)
-    rings, per_ring = parse_mesh_spec(settings.mesh)
-    mesh = build_mesh(
-        rings, per_ring, centre=settings.centre, dtype=getattr(torch, settings.dtype), device=device
-    )
-    problem = Problem(folds, mesh, ModelConfig(), settings.dt)
+    problem = problem_of(settings, device)
+    folds = problem.folds
     keys = [f.key for f in folds]
     if saved is None:
         search = Search(len(folds), len(GENES), settings.ga, settings.seed, keys)

@@ -40,8 +40,7 @@ import torch
 from torchcell import ga
 from torchcell.diagnose.effects import Curve, Effect
 from torchcell.diagnose.residuals import _binned
-from torchcell.loocv import Problem
-from torchcell.params import GENES
+from torchcell.loocv import Problem, fitted_params
 
 THRESHOLDS = {
     "min_reduction_pct": 5.0,
@@ -78,11 +77,7 @@ class Baseline:
 
 def baseline(problem: Problem, rows) -> Baseline:
     """Simulate each fold's fitted genes (``rows``: results.json's folds) at every step."""
-    by_key = {(float(r["speed_um_s"]), int(r["left_out"])): r for r in rows}
-    params = torch.tensor(
-        [[float(by_key[(f.speed, f.left_out)][g]) for g in GENES] for f in problem.folds],
-        dtype=torch.float64,
-    )
+    params = fitted_params(problem.folds, rows)
     dt = problem.dt
     t_end = max(max(f.test.deformation_um[-1], f.grid[-1]) / f.speed for f in problem.folds)
     t = torch.arange(0, math.ceil(t_end / dt) + 1, dtype=torch.float64) * dt

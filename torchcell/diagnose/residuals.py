@@ -23,10 +23,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-import torch
 
-from torchcell.loocv import Fold, Problem, evaluate_folds
-from torchcell.params import GENES
+from torchcell.loocv import Fold, Problem, evaluate_folds, fitted_params
 
 _T95 = {1: 12.71, 2: 4.30, 3: 3.18, 4: 2.78, 5: 2.57, 6: 2.45, 7: 2.36, 8: 2.31, 9: 2.26}
 
@@ -60,17 +58,7 @@ class EmbryoResidual:
 def held_out_residuals(problem: Problem, rows: Sequence[dict]) -> list[EmbryoResidual]:
     """The held-out residuals of each fold of ``problem`` from the fitted genes in ``rows``
     (``results.json``'s ``folds``, matched by speed and left-out embryo)."""
-    by_key = {(float(r["speed_um_s"]), int(r["left_out"])): r for r in rows}
-    params = []
-    for fold in problem.folds:
-        row = by_key.get((fold.speed, fold.left_out))
-        if row is None:
-            raise ValueError(
-                f"held_out_residuals: no fitted genes for {fold.speed:g} µm/s, embryo "
-                f"{fold.left_out} in the results given"
-            )
-        params.append([float(row[g]) for g in GENES])
-    tests = evaluate_folds(problem, torch.tensor(params, dtype=torch.float64))
+    tests = evaluate_folds(problem, fitted_params(problem.folds, rows))
     return [_residual(f, t.prediction_mN) for f, t in zip(problem.folds, tests, strict=True)]
 
 
