@@ -47,7 +47,7 @@ SAMPLES = torch.linspace(0.0, TRAVEL_UM, 91)
 NO_FLOOR = ModelConfig(floor=False)
 
 
-def curve(params, mesh, dt=DEFAULT_DT, method="semi_implicit", config=ModelConfig()):
+def curve(params, mesh, dt=DEFAULT_DT, method=None, config=ModelConfig()):
     return simulate(params, SPEED, SAMPLES, mesh, config=config, method=method, dt=dt)
 
 

@@ -117,7 +117,7 @@ def test_axisymmetric_and_full_models_follow_the_same_trajectory_before_any_buck
     assert (fast.positions - full.positions).abs().max() < 1e-5
 
 
-@pytest.mark.parametrize("method, order", [("rk4", 4), ("semi_implicit", 1)])
+@pytest.mark.parametrize("method, order", [("rk4", 4), ("semi_implicit", 1), ("bdf2", 2)])
 def test_measured_convergence_order_matches_the_declared_order(method, order):
     mesh = build_mesh(4, 8, dtype=torch.float64)
     config = ModelConfig(floor=False)
@@ -134,20 +134,21 @@ def test_measured_convergence_order_matches_the_declared_order(method, order):
         return s.x
 
     ref = run(6.25e-5, axisym.rk4_step, t_end=0.05)
-    hs = [0.01, 0.005, 0.0025] if method == "semi_implicit" else [1e-3, 5e-4, 2.5e-4]
+    hs = [1e-3, 5e-4, 2.5e-4] if method == "rk4" else [0.01, 0.005, 0.0025]
     errs = [float((run(h, step, t_end=0.05) - ref).abs().max()) for h in hs]
     slope = math.log(errs[0] / errs[-1]) / math.log(hs[0] / hs[-1])
     assert abs(slope - order) < 0.5, (errs, slope)
 
 
-def test_a_batch_equals_its_individuals_run_alone():
+@pytest.mark.parametrize("method", ["bdf2", "semi_implicit"])
+def test_a_batch_equals_its_individuals_run_alone(method):
     mesh = build_mesh(4, 8, dtype=torch.float64)
     p = torch.stack([_typical(), _typical(k1=0.3, kappa=0.1), _typical(m=1e-9, b2=0.1)])
     speed = torch.tensor([100.0, 120.0, 100.0])
     d = torch.linspace(0.0, 100.0, 11)
-    batch = simulate(p, speed, d, mesh, dt=1e-2)
+    batch = simulate(p, speed, d, mesh, dt=1e-2, method=method)
     for i in range(3):
-        alone = simulate(p[i : i + 1], speed[i : i + 1], d, mesh, dt=1e-2)
+        alone = simulate(p[i : i + 1], speed[i : i + 1], d, mesh, dt=1e-2, method=method)
         assert torch.allclose(batch.force[i], alone.force[0], rtol=1e-10, atol=1e-10)
 
 
@@ -166,10 +167,12 @@ def test_an_exploding_individual_is_frozen_and_flagged_without_touching_its_batc
     assert (mixed.status[:2] == OK).all()
 
 
-def test_floor_is_never_crossed():
+@pytest.mark.parametrize("method", ["bdf2", "semi_implicit"])
+def test_floor_is_never_crossed(method):
     mesh = build_mesh(4, 8, dtype=torch.float64)
     p = _typical(kappa=0.1)[None]
-    r = simulate(p, 100.0, [300.0], mesh, dt=5e-3, position_times=[1.0, 2.0, 3.0])
+    times = [1.0, 2.0, 3.0]
+    r = simulate(p, 100.0, [300.0], mesh, dt=5e-3, method=method, position_times=times)
     assert r.status[0] == OK
     assert r.positions[..., 2].min() >= -mesh.radius
     # ... while the rings do reach it (so the check above is not vacuous).
@@ -210,6 +213,61 @@ def test_step_solves_the_linearised_backward_euler_system(config):
     scale = rhs[:, free].abs().max()
     assert ((lhs - rhs)[:, free].abs().max() / scale) < 1e-10
     assert torch.equal(new.v[:, geo.ztop], -speed)
+
+
+@pytest.mark.parametrize("config", CONFIGS)
+def test_bdf2_step_solves_its_linearised_system(config):
+    # BDF2: M (q̇' − v*) = βh F(q', q̇') with q' = q* + βh q̇', linearised about (q*, q̇):
+    # F(q', q̇') ≈ F(q*, q̇) + K (q' − q*) + D (q̇' − q̇), with K, D assembled separately.
+    cfg = replace(config, floor=False)
+    _, geo, p, q, qd = _random_symmetric_states(cfg, True, seed=6, batch=3, dq=10, dv=30)
+    speed = -qd[:, geo.ztop]
+    h = 1e-3
+    status = torch.zeros(3, dtype=torch.long)
+    q_prev, qd_prev = q - h * qd, qd * 0.9  # a past one step back
+    free = axisym.dof_mask(q, axisym.generalized_force(q, qd, p, geo, cfg), geo, cfg)
+    state = axisym.State(x=q, v=qd, t=0.0, status=status, warm=(q_prev, qd_prev, free, free))
+    new, _ = axisym.bdf2_step(state, p, speed, geo, cfg, h)
+    q_star, v_star, bh = (4 * q - q_prev) / 3, (4 * qd - qd_prev) / 3, 2 * h / 3
+    force, jq, jv = axisym.jacobians(q_star, qd, p, geo, cfg)
+
+    def mv(m, x):
+        return (m @ x[..., None])[..., 0]
+
+    mass = axisym.coordinate_mass(p, geo)
+    lhs = mass * (new.v - v_star)
+    # The solve moves every coordinate by q' − q* = βh q̇' (then the top pole is put on its path).
+    rhs = bh * (force + mv(jq, bh * new.v) + mv(jv, new.v - qd))
+    rows = slice(0, geo.ztop)  # the top pole's row is replaced by its prescribed speed
+    terms = [mass * new.v, mass * v_star, bh * force, bh * mv(jq, bh * new.v), bh * mv(jv, new.v)]
+    scale = max(float(t[:, rows].abs().max()) for t in terms)  # the residual is a difference
+    assert (lhs - rhs)[:, rows].abs().max() / scale < 1e-10
+    assert torch.allclose(new.x[:, rows], q_star[:, rows] + bh * new.v[:, rows], rtol=1e-12)
+    assert torch.allclose(new.x[:, geo.ztop], geo.radius - speed * h, rtol=1e-12)
+
+
+def test_bdf2_restarts_with_an_euler_step_first_and_when_contacts_change():
+    cfg = ModelConfig(floor=False)
+    _, geo, p, q, qd = _random_symmetric_states(cfg, True, seed=7, batch=2, dq=5, dv=10)
+    speed = -qd[:, geo.ztop]
+    start = axisym.State(x=q, v=qd, t=0.0, status=torch.zeros(2, dtype=torch.long))
+    h = 1e-3
+    first, _ = axisym.bdf2_step(start, p, speed, geo, cfg, h)
+    euler, _ = axisym.semi_implicit_step(start, p, speed, geo, cfg, h)
+    assert torch.equal(first.x, euler.x) and torch.equal(first.v, euler.v)
+    # With a smooth past, the second step is BDF2's, not Euler's ...
+    smooth, _ = axisym.bdf2_step(first, p, speed, geo, cfg, h)
+    euler, _ = axisym.semi_implicit_step(replace(first, warm=None), p, speed, geo, cfg, h)
+    assert (smooth.x - euler.x).abs().amax(1).min() > 1e-9
+    # ... but an individual whose held set changed in the last step (a landing) restarts.
+    q_prev, qd_prev, held_start, held_end = first.warm
+    landed = held_end.clone()
+    landed[1, geo.n_rings] = 0.0
+    kicked, _ = axisym.bdf2_step(
+        replace(first, warm=(q_prev, qd_prev, held_start, landed)), p, speed, geo, cfg, h
+    )
+    assert torch.equal(kicked.x[0], smooth.x[0])
+    assert torch.allclose(kicked.x[1], euler.x[1], rtol=1e-13, atol=1e-13)
 
 
 def test_a_light_stiff_cell_landing_on_the_floor_is_not_pumped_to_an_explosion():

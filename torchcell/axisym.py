@@ -370,16 +370,20 @@ class _Assembly:
         self.n, self.layout, self.calls = n_dof, layout, 0
         self.flat = like.new_zeros(batch, n_dof * n_dof + 1)
 
-    def add(self, row: torch.Tensor, col: torch.Tensor, value: torch.Tensor) -> None:
+    def add(self, row, col, value: torch.Tensor, factor: torch.Tensor | None = None) -> None:
+        """Add ``value [B, ...]`` at ``(row, col)``, times ``factor [B]`` if given."""
         if self.calls == len(self.layout):
             row, col = torch.broadcast_tensors(row, col)
             index = torch.where((row < 0) | (col < 0), self.n * self.n, row * self.n + col)
             self.layout.append(index.reshape(-1))
-        self.flat.index_add_(1, self.layout[self.calls], value.reshape(value.shape[0], -1))
+        flat = value.reshape(value.shape[0], -1)
+        self.flat.index_add_(
+            1, self.layout[self.calls], flat if factor is None else flat * factor[:, None]
+        )
         self.calls += 1
 
-    def scaled(self, factor: float) -> _Scaled:
-        """A view whose entries are added multiplied by ``factor``."""
+    def scaled(self, factor: torch.Tensor) -> _Scaled:
+        """A view whose entries are added multiplied by ``factor [B]``."""
         return _Scaled(self, factor)
 
     def matrix(self) -> torch.Tensor:
@@ -389,10 +393,10 @@ class _Assembly:
 @dataclass(frozen=True)
 class _Scaled:
     base: _Assembly
-    factor: float
+    factor: torch.Tensor
 
     def add(self, row, col, value) -> None:
-        self.base.add(row, col, value * self.factor)
+        self.base.add(row, col, value, self.factor)
 
 
 def _add_pair(out, dof_a, dof_b, mult_a, mult_b, s: torch.Tensor) -> None:
@@ -440,15 +444,17 @@ def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
     return force, jq.matrix() + g[:, :, None] * dp_dq[:, None, :], jv.matrix()
 
 
-def step_matrix(q, qd, params, geo: Axisym, config: ModelConfig, h: float) -> torch.Tensor:
-    """``M − h ∂F/∂q̇ − h² ∂F/∂q`` ``[B, D, D]``, the matrix of :func:`semi_implicit_step`,
-    assembled in one scatter (the same entries as :func:`jacobians`)."""
+def step_matrix(q, qd, params, geo: Axisym, config: ModelConfig, h) -> torch.Tensor:
+    """``M − h ∂F/∂q̇ − h² ∂F/∂q`` ``[B, D, D]``, the matrix of the linearly implicit steps,
+    assembled in one scatter (the same entries as :func:`jacobians`); ``h`` a float or one
+    step per individual ``[B]``."""
+    h = torch.as_tensor(h, dtype=q.dtype, device=q.device).expand(q.shape[0])
     layout = geo.jacobian_layout.setdefault(("step", config, q.device), [])
     a = _Assembly(q.shape[1], layout, q.shape[0], q)
     g, dp_dq = _jacobian_terms(q, qd, params, geo, config, a.scaled(-h * h), a.scaled(-h))
     diagonal = torch.arange(q.shape[1], device=q.device)
     a.add(diagonal, diagonal, coordinate_mass(params, geo))
-    return a.matrix().addcmul_(g[:, :, None], dp_dq[:, None, :], value=-h * h)
+    return a.matrix().addcmul_(g[:, :, None] * (-h * h)[:, None, None], dp_dq[:, None, :])
 
 
 def _jacobian_terms(q, qd, params, geo: Axisym, config: ModelConfig, jq, jv):
@@ -567,41 +573,90 @@ def semi_implicit_step(state: State, params, speed, geo: Axisym, config: ModelCo
     reads ``(M − h D − h² K) q̇' = M q̇ + h F(q, 0)``: solved for the new velocity directly,
     with no matrix–vector product. (Reusing the Jacobian for 4 steps was tried and cost
     stability: 4.8 % of 1,000 random in-bound sets failed against 1.2 %; see the README.)
-    The driven top pole and floor contacts are held.
+    The driven top pole and floor contacts are held (:func:`_linearly_implicit`).
+    """
+    return _linearly_implicit(state, params, speed, geo, config, h, bdf=False)
 
-    Floor contact is a velocity constraint inside the solve (an active set): a ring resting
-    on the floor and pushed into it ends the step at rest vertically, and a ring that would
-    cross the floor during the step is re-solved (that individual alone) to land on it
-    exactly. Either way the impulse reaches its neighbours through the implicit system, so
-    the volume (and with a stiff κ the pressure) sees no jump; a projection after the step
+
+semi_implicit_step.order = 1
+
+
+def bdf2_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: float):
+    """Linearly implicit BDF2, order 2, at the cost of :func:`semi_implicit_step`.
+
+    BDF2 reads ``q' = q* + βh q̇'`` and ``M q̇' = M v* + βh F(q', q̇')`` with the history
+    ``q* = (4q − q₋)/3``, ``v* = (4q̇ − q̇₋)/3`` and ``β = 2/3``. One Newton step about
+    ``q*`` — ``F(q', q̇') ≈ F(q*, 0) + K (q' − q*) + D q̇'``, exact Jacobians at ``q*`` — gives
+    ``(M − βh D − β²h² K) q̇' = M v* + βh F(q*, 0)``: the Euler step's system with ``q*``,
+    ``v*`` and ``βh`` in place of ``q``, ``q̇`` and ``h``. The linearisation error is
+    ``O(h²)`` in the force, so the local error stays ``O(h³)``: order 2. BDF2 is A- and
+    L-stable, so the stiff pressure and dashpot modes are damped as by Euler.
+
+    BDF2 needs a smooth past. An individual restarts with one Euler step (``q₋ = q``,
+    ``β = 1``) on the first step and whenever its set of held coordinates changes (a ring
+    lands on the floor or leaves it), since its history then spans a contact impulse; a
+    held ring ends each step at rest. ``state.warm`` carries the history ``(q₋, q̇₋)`` and
+    the last step's held sets (at its start, and after its landings).
+    """
+    return _linearly_implicit(state, params, speed, geo, config, h, bdf=True)
+
+
+bdf2_step.order = 2
+
+
+def _linearly_implicit(state, params, speed, geo: Axisym, config: ModelConfig, h: float, bdf: bool):
+    """One step of :func:`semi_implicit_step` (``bdf`` False) or :func:`bdf2_step`: per
+    individual, solve ``(M − βh D − β²h² K(q*)) q̇' = M v* + βh F(q*, 0)`` and move
+    ``q' = q* + βh q̇'`` (Euler: ``q* = q``, ``v* = q̇``, ``β = 1``).
+
+    Held coordinates: the driven top pole moves at its speed, and a ring resting on the
+    floor and pushed into it ends the step on the floor. A ring that would cross
+    the floor during the step is re-solved (that individual alone) to land on it exactly.
+    Either way the impulse reaches its neighbours through the implicit system, so the
+    volume (and with a stiff κ the pressure) sees no jump; a projection after the step
     instead pumped energy into light, stiff cells until they blew up.
     """
     q, qd = state.x, state.v
     force = generalized_force(q, qd, params, geo, config)
-    a = step_matrix(q, qd, params, geo, config, h)
-    rhs = coordinate_mass(params, geo) * qd + h * generalized_force(
-        q, torch.zeros_like(qd), params, geo, config
-    )
     free = dof_mask(q, force, geo, config)
-    held_qd = torch.zeros_like(qd)  # held coordinates end the step at rest ...
-    held_qd[:, geo.ztop] = qd[:, geo.ztop]  # ... except the top pole, which keeps its speed
-    qd_new = _solve_with_held(a, rhs, free, held_qd)
+    held_start = free.clone()
+    if bdf and state.warm is not None:
+        q_prev, qd_prev, start_prev, end_prev = state.warm
+        # Smooth past: no landing during the last step and no contact made or left since.
+        smooth = ((start_prev == end_prev) & (end_prev == free)).all(1, keepdim=True).to(q.dtype)
+        q_star, v_star = q + smooth / 3 * (q - q_prev), qd + smooth / 3 * (qd - qd_prev)
+        bh = h * (1.0 - smooth[:, 0] / 3)
+    else:  # Euler (and BDF2's start)
+        q_star, v_star, bh = q, qd, torch.full_like(q[:, 0], h)
+    a = step_matrix(q_star, qd, params, geo, config, bh)
+    rhs = coordinate_mass(params, geo) * v_star + bh[:, None] * generalized_force(
+        q_star, torch.zeros_like(qd), params, geo, config
+    )
+    # Held coordinates: the top pole keeps its speed; a ring on the floor ends on it.
     rings_z = slice(geo.n_rings, geo.zc)
+    held_qd = torch.zeros_like(qd)
+    held_qd[:, geo.ztop] = -speed
+    held_qd[:, rings_z] = (-geo.radius - q_star[:, rings_z]) / bh[:, None]
+    qd_new = _solve_with_held(a, rhs, free, held_qd)
     redo = torch.arange(q.shape[0], device=q.device)  # individuals still to settle
     for _ in range(geo.n_rings if config.floor else 0):  # at most one landing per ring
-        z_new = q[redo, rings_z] + h * qd_new[redo, rings_z]
+        z_new = q_star[redo, rings_z] + bh[redo, None] * qd_new[redo, rings_z]
         lands = (z_new < -geo.radius) & (free[redo, rings_z] > 0)
         landed = lands.any(1)
         if not bool(landed.any()):
             break
         redo, lands = redo[landed], lands[landed]
         free[redo, rings_z] = free[redo, rings_z] * (~lands).to(q.dtype)
-        landing = (-geo.radius - q[redo, rings_z]) / h
+        landing = (-geo.radius - q_star[redo, rings_z]) / bh[redo, None]
         held_qd[redo, rings_z] = torch.where(lands, landing, held_qd[redo, rings_z])
         qd_new[redo] = _solve_with_held(a[redo], rhs[redo], free[redo], held_qd[redo])
-    q_new = q + h * qd_new
+    q_new = q_star + bh[:, None] * qd_new
+    warm = None
+    if bdf:  # a held ring ends at rest, not at its held velocity
+        qd_new[:, rings_z] = torch.where(free[:, rings_z] > 0, qd_new[:, rings_z], 0.0)
+        warm = (q, qd, held_start, free)
     q_new, qd_new = enforce_boundary(q_new, qd_new, state.t + h, speed, geo, config)
-    return replace(state, x=q_new, v=qd_new, t=state.t + h), force[:, geo.ztop]
+    return replace(state, x=q_new, v=qd_new, t=state.t + h, warm=warm), force[:, geo.ztop]
 
 
 def _solve_with_held(a, rhs, free, held_value):
@@ -614,6 +669,4 @@ def _solve_with_held(a, rhs, free, held_value):
     return torch.linalg.solve(a_held, b[..., None])[..., 0]
 
 
-semi_implicit_step.order = 1
-
-METHODS = {"rk4": rk4_step, "semi_implicit": semi_implicit_step}
+METHODS = {"rk4": rk4_step, "semi_implicit": semi_implicit_step, "bdf2": bdf2_step}

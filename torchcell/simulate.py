@@ -22,7 +22,10 @@ from torchcell.params import check_params
 
 DEFAULT_DT = 2.5e-3  # s: 1,800 steps for the 4.5 s of a 450 µm curve at 100 µm/s
 MODELS = ("axisymmetric", "full")
-METHODS = ("semi_implicit", "rk4")
+METHODS = {  # per model: its step functions, the default first
+    "axisymmetric": ("bdf2", "semi_implicit", "rk4"),
+    "full": ("semi_implicit", "rk4"),
+}
 
 
 @dataclass(frozen=True)
@@ -56,7 +59,7 @@ def simulate(
     deformation,
     mesh: Mesh,
     config: ModelConfig = ModelConfig(),
-    method: str = "semi_implicit",
+    method: str | None = None,
     dt: float = DEFAULT_DT,
     model: str = "axisymmetric",
     position_times: Sequence[float] | None = None,
@@ -65,18 +68,23 @@ def simulate(
     """Drive the top pole of every individual down to its largest requested deformation.
 
     ``params [B, 7]`` (genes of :mod:`torchcell.params`), ``speed`` scalar or ``[B]`` (µm/s),
-    ``deformation [S]`` or ``[B, S]`` (µm, ≥ 0), ``method`` one of ``"semi_implicit"``
-    (default) or ``"rk4"``, ``dt`` the time step (s). ``model`` picks the state the same
+    ``deformation [S]`` or ``[B, S]`` (µm, ≥ 0), ``method`` the step (:data:`METHODS`; by
+    default the model's first: linearly implicit BDF2, order 2, for the axisymmetric model,
+    linearised backward Euler for the full one), ``dt`` the time step (s). ``model`` picks the state the same
     particle system is stepped in: ``"axisymmetric"`` (default; exact for this centred load,
     see :mod:`torchcell.axisym`) or ``"full"`` (every particle in 3-D). ``step_options`` go
     to the step function (e.g. ``tol``, ``max_iter`` of the full model's CG solver). The
     force at each requested deformation is interpolated linearly in time between steps.
     """
     check_params(params)
-    if method not in METHODS:
-        raise ValueError(f"simulate: method must be one of {METHODS}; got {method!r}")
     if model not in MODELS:
         raise ValueError(f"simulate: model must be one of {MODELS}; got {model!r}")
+    method = METHODS[model][0] if method is None else method
+    if method not in METHODS[model]:
+        raise ValueError(
+            f"simulate: method for the {model} model must be one of {METHODS[model]}; "
+            f"got {method!r}"
+        )
     if not dt > 0:
         raise ValueError(f"simulate: dt must be > 0 s; got {dt}")
     params = params.to(device=mesh.x0.device, dtype=mesh.x0.dtype)
