@@ -1,19 +1,21 @@
 """Benchmark the simulator side by side in one run (a benchmark, not a test).
 
     python experiments/benchmark.py [--quick] [--out logs/bench] [--device cpu|cuda]
-        [--dtype float32|float64] [--seed N]
+        [--dtype float32|float64] [--seed N] [--skip-accuracy] [--skip-throughput]
 
 Writes OUT/benchmark.json and OUT/step_error.png and prints the tables. On the 12 × 24 mesh
 and a full 100 µm/s curve (450 µm of travel, 4.5 s):
 
-1. accuracy: the semi-implicit step against a converged reference on parameter sets drawn
-   log-uniformly inside the GA bounds, RMS over the curve / peak force, for several steps.
+1. accuracy: the linearly implicit steps (BDF2, the default, and Euler) against a converged
+   reference on parameter sets drawn log-uniformly inside the GA bounds, RMS over the curve /
+   peak force, for several steps.
    Most in-bound sets are far too stiff for explicit RK4 (a converged RK4 curve needs up to
    ~1e6-1e10 steps), so the reference is scipy's Radau IIA (an implicit Runge–Kutta method of
    order 5) at rtol 1e-7, itself checked against converged RK4 on slow (heavy) sets.
-   The floor is off in this part (the reference ODE must be smooth); a floor-on
-   self-convergence check (dt against dt/8) follows;
-2. the batched semi-implicit step at batch 1, 20, 200, 1000 (curves/s, peak RSS);
+   The floor is off in this part (the reference ODE must be smooth). Then the real model,
+   floor on, on 40 sets none filtered out, against BDF2 at dt/16 (checked against Euler at
+   dt/32);
+2. the batched default step at batch 1, 20, 200, 1000 (curves/s, peak RSS);
 3. the same step looped over individuals (batch 1 each);
 4. scipy's stiff BDF (analytic Jacobian) on one individual at a time, on the same equations;
 5. the full 3-D model's step (conjugate gradient), timed over a few steps;
@@ -33,6 +35,7 @@ import numpy as np
 import torch
 
 from torchcell import axisym
+from torchcell.figures import subplots
 from torchcell.forces import ModelConfig
 from torchcell.integrate import OK, guard
 from torchcell.integrate import initial_state as full_initial_state
@@ -182,44 +185,80 @@ def accuracy(args, gen, dtype, results):
         f"  Radau vs converged RK4 (dt {h_rk4:.1e} s, {sec:.0f} s) on {len(slow)} slow "
         f"set(s): {100 * radau_vs_rk4:.5f} % RMS/peak"
     )
-    rows = []
-    for dt in [1e-2, 5e-3, DEFAULT_DT, 1.25e-3, 6.25e-4]:
-        res = curve(test_set.to(dtype), mesh, dt=dt, config=NO_FLOOR)
-        err = rms_rel(res.force.double().cpu(), ref)
-        fin = torch.isfinite(err)
-        rows.append(
-            {
-                "dt_s": dt,
-                "steps": math.ceil(TRAVEL_UM / SPEED / dt),
-                "max_rel_error": float(err[fin].max()) if fin.any() else math.nan,
-                "median_rel_error": float(err[fin].median()) if fin.any() else math.nan,
-                "failed": int((~fin).sum()),
-            }
-        )
-    print("  dt (s)   steps   max err   median err   failed")
-    for r in rows:
-        print(
-            f"  {r['dt_s']:.2e}  {r['steps']:6d}  {100 * r['max_rel_error']:7.3f}%  "
-            f"{100 * r['median_rel_error']:8.3f}%  {r['failed']:4d}"
-        )
-    # With the floor: the default step against one eight times smaller.
-    fine = curve(test_set.to(dtype), mesh, dt=DEFAULT_DT / 8).force.double().cpu()
-    coarse = curve(test_set.to(dtype), mesh, dt=DEFAULT_DT).force.double().cpu()
-    floor_err = rms_rel(coarse, fine)
-    floor_err = float(floor_err[torch.isfinite(floor_err)].max())
-    print(f"  with the floor, dt {DEFAULT_DT} vs dt/8: max {100 * floor_err:.3f} % RMS/peak")
+    rows = _error_table(test_set, mesh, ref, NO_FLOOR)
+    floor = _floor_on_accuracy(args, gen, dtype)
     results.update(
         step_error=rows,
-        max_rel_error_vs_reference=next(
-            r["max_rel_error"] for r in rows if r["dt_s"] == DEFAULT_DT
-        ),
         reference="scipy Radau rtol=atol=1e-7, floor off",
         reference_vs_rk4=radau_vs_rk4,
         rk4_steps_needed_range=[float(steps_needed.min()), float(steps_needed.max())],
-        floor_on_self_convergence=floor_err,
         accuracy_sets=len(test_set),
+        **floor,
     )
-    _plot_step_error(rows, Path(args.out) / "step_error.png")
+    _plot_step_error(rows, floor["step_error_floor"], Path(args.out) / "step_error.png")
+
+
+STEPS = [1e-2, 5e-3, DEFAULT_DT, 1.25e-3]
+TABLE_METHODS = ["bdf2", "semi_implicit"]
+
+
+def _error_table(test_set, mesh, ref, config) -> list[dict]:
+    """Error of each method and step against ``ref [N, S]``, one row per (method, dt)."""
+    rows = []
+    for method in TABLE_METHODS:
+        for dt in STEPS:
+            res = curve(test_set.to(mesh.x0.dtype), mesh, dt=dt, method=method, config=config)
+            err = rms_rel(res.force.double().cpu(), ref)
+            fin = torch.isfinite(err)
+            rows.append(
+                {
+                    "method": method,
+                    "dt_s": dt,
+                    "steps": math.ceil(TRAVEL_UM / SPEED / dt),
+                    "max_rel_error": float(err[fin].max()) if fin.any() else math.nan,
+                    "median_rel_error": float(err[fin].median()) if fin.any() else math.nan,
+                    "failed": int((~fin).sum()),
+                }
+            )
+    print("  method         dt (s)   steps   max err   median err   failed")
+    for r in rows:
+        print(
+            f"  {r['method']:13s}  {r['dt_s']:.2e}  {r['steps']:6d}  "
+            f"{100 * r['max_rel_error']:7.3f}%  {100 * r['median_rel_error']:8.3f}%  "
+            f"{r['failed']:4d}"
+        )
+    return rows
+
+
+def _floor_on_accuracy(args, gen, dtype) -> dict:
+    """The real model (floor on) on more random in-bound sets, none filtered out.
+
+    No smooth ODE reference exists with the floor, so the reference is BDF2 in float64 at
+    ``DEFAULT_DT / 16``, itself checked against linearised Euler at ``DEFAULT_DT / 32``
+    (an independent method) on the first sets.
+    """
+    mesh64 = build_mesh(12, 24, dtype=torch.float64)
+    mesh = build_mesh(12, 24, dtype=dtype, device=args.device)
+    test_set = log_uniform(8 if args.quick else 40, gen)
+    ref_res, sec = timed(lambda: curve(test_set, mesh64, dt=DEFAULT_DT / 16, method="bdf2"))
+    ok = ref_res.status == OK
+    n_check = 2 if args.quick else 4
+    check = curve(test_set[:n_check], mesh64, dt=DEFAULT_DT / 32, method="semi_implicit")
+    ref_check = float(rms_rel(check.force, ref_res.force[:n_check]).max())
+    print(
+        f"[accuracy, floor on] {len(test_set)} random in-bound sets ({int((~ok).sum())} fail in "
+        f"the reference); reference BDF2 at dt/16 ({sec:.0f} s); Euler at dt/32 against it on "
+        f"{n_check} sets: {100 * ref_check:.4f} % RMS/peak"
+    )
+    rows = _error_table(test_set[ok], mesh, ref_res.force[ok], ModelConfig())
+    default = next(r for r in rows if r["method"] == "bdf2" and r["dt_s"] == DEFAULT_DT)
+    return {
+        "step_error_floor": rows,
+        "max_rel_error_vs_reference": default["max_rel_error"],
+        "floor_reference": "BDF2 float64 at dt/16, floor on",
+        "floor_reference_vs_euler": ref_check,
+        "floor_accuracy_sets": int(ok.sum()),
+    }
 
 
 def throughput(args, gen, dtype, results):
@@ -311,6 +350,7 @@ def main(argv=None) -> None:
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--skip-accuracy", action="store_true", help="throughput only")
+    ap.add_argument("--skip-throughput", action="store_true", help="accuracy only")
     args = ap.parse_args(argv)
     if args.device == "cuda" and not torch.cuda.is_available():
         raise SystemExit("--device cuda: no CUDA device is available here")
@@ -328,31 +368,41 @@ def main(argv=None) -> None:
     }
     if not args.skip_accuracy:
         accuracy(args, gen, dtype, results)
-    throughput(args, gen, dtype, results)
+    if not args.skip_throughput:
+        throughput(args, gen, dtype, results)
     path = Path(args.out) / "benchmark.json"
     path.write_text(json.dumps(results, indent=2))
     print(f"wrote {path}")
 
 
-def _plot_step_error(rows, path: Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    dts = np.array([r["dt_s"] for r in rows])
-    fig, ax = plt.subplots(figsize=(5, 4))
-    ax.loglog(dts, [100 * r["max_rel_error"] for r in rows], "o-", label="max over test set")
-    ax.loglog(dts, [100 * r["median_rel_error"] for r in rows], "s-", label="median")
-    ax.loglog(dts, 100 * rows[-1]["median_rel_error"] * dts / dts[-1], "k:", label="slope 1")
-    ax.axhline(1.0, color="grey", lw=0.8)
-    ax.set_xlabel("time step (s)")
-    ax.set_ylabel("RMS error / peak force (%)")
-    ax.set_title("semi-implicit vs converged reference, 12x24")
-    ax.legend()
+def _plot_step_error(rows_off, rows_on, path: Path) -> None:
+    """Error against step, per method: floor off (Radau reference), floor on (fine BDF2)."""
+    fig, axes = subplots(1, 2, figsize=(10, 4))
+    for ax, rows, title in [
+        (axes[0], rows_off, "floor off, vs Radau"),
+        (axes[1], rows_on, "floor on, vs BDF2 at dt/16"),
+    ]:
+        for method, colour in zip(TABLE_METHODS, ["C0", "C1"], strict=True):
+            own = [r for r in rows if r["method"] == method]
+            dts = np.array([r["dt_s"] for r in own])
+            ax.loglog(
+                dts, [100 * r["max_rel_error"] for r in own], "o-", c=colour, label=f"{method}: max"
+            )
+            ax.loglog(
+                dts,
+                [100 * r["median_rel_error"] for r in own],
+                "s--",
+                c=colour,
+                label=f"{method}: median",
+            )
+        ax.loglog(dts, 0.01 * dts / dts[-1], "k:", lw=0.8, label="slope 1")
+        ax.loglog(dts, 0.01 * (dts / dts[-1]) ** 2, "k-.", lw=0.8, label="slope 2")
+        ax.axhline(1.0, color="grey", lw=0.8)
+        ax.set(xlabel="time step (s)", ylabel="RMS error / peak force (%)", title=title)
+    axes[0].legend(fontsize=7)
+    fig.suptitle("linearly implicit steps on 12x24, random in-bound sets")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
-    plt.close(fig)
 
 
 if __name__ == "__main__":
