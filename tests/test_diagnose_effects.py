@@ -107,6 +107,41 @@ def test_a_planted_touch_point_offset_is_recovered_accepted_and_a_wrong_effect_r
     assert verdicts["offset"]["params"]["d0"] == pytest.approx(12.0, abs=1.0)
 
 
+def test_ar1_replicates_have_the_residuals_autocorrelation_and_mean_square():
+    gen = np.random.default_rng(0)
+    x = np.zeros(400)
+    for i in range(1, 400):
+        x[i] = 0.8 * x[i - 1] + gen.normal(0.0, 0.01)
+    reps = gap._ar1_replicates(x, 2000, np.random.default_rng(1))
+    phi = np.mean([gap._lag1(r) for r in reps])
+    assert phi == pytest.approx(gap._lag1(x), abs=0.02)
+    assert np.mean(reps**2) == pytest.approx(np.mean(x**2), rel=0.05)
+
+
+def test_the_bootstrap_finds_no_offset_in_correlated_noise_but_a_planted_one():
+    gen = np.random.default_rng(3)
+    noisy = []
+    for k in range(1, 7):
+        fold = _fold(k, d0=0.0, f0=0.0)
+        noise = np.zeros_like(fold.target)
+        for i in range(1, len(noise)):  # AR(1), phi 0.7: residuals like the real ones
+            noise[i] = 0.7 * noise[i - 1] + gen.normal(0.0, 0.004)
+        noisy.append(Fold(SPEED, k, (), fold.grid, fold.target + noise, fold.target_sd, fold.test))
+    cfg = ga.GAConfig(population=20, max_generations=25, tolerance=0.0)
+
+    def fit(folds):
+        base = gap.Baseline(
+            SimpleNamespace(folds=folds), None, T, _quadratic(SPEED * T).expand(len(folds), -1)
+        )
+        return gap.fit_effect(base, effects.get("offset"), cfg, seed=2)
+
+    null = fit(noisy)
+    assert (null.lr > 0).all()  # the offset does fit some of the noise ...
+    assert (null.p_value <= gap.THRESHOLDS["alpha"]).sum() <= 1  # ... but no more than chance
+    planted = fit([_fold(k, d0=8.0, f0=0.01) for k in range(1, 7)])
+    assert (planted.p_value <= gap.THRESHOLDS["alpha"]).all()
+
+
 def test_two_effects_with_close_gains_are_ambiguous_and_name_each_other():
     folds = [_fold(k, d0=0.0, f0=0.0) for k in range(1, 5)]
     d = np.linspace(0.0, 300.0, 30)
@@ -121,7 +156,8 @@ def test_two_effects_with_close_gains_are_ambiguous_and_name_each_other():
             train_mse_after=np.full(4, 1e-5),
             test_rmse_before=np.full(4, 0.1),
             test_rmse_after=np.full(4, after),
-            delta_bic=np.full(4, -50.0),
+            lr=np.full(4, 50.0),
+            p_value=np.full(4, 0.025),
             residual_before=bumpy,
             residual_after=flat,
         )

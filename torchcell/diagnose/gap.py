@@ -12,12 +12,16 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
 
 (a) held-out gain: mean over folds of the left-out RMSE before and after, per speed; the
     effect must reduce it by at least ``min_reduction_pct`` at every speed;
-(b) a comparison that pays for the extra genes: ΔBIC on the training target with the
-    *effective* number of points ``n_eff = n (1 − ρ) / (1 + ρ)`` (ρ the lag-1
-    autocorrelation of the fold's baseline training residual: the residuals are far from
-    independent), ``ΔBIC = n_eff ln(MSE_after / MSE_before) + g ln(n_eff)``; the effect
-    must reach ``ΔBIC < −2`` in a majority of folds. Several nulls sit on a bound, where
-    the χ² calibration of likelihood-ratio tests fails; BIC is used as a ranking score;
+(b) a comparison that pays for the extra genes: a parametric bootstrap of the likelihood
+    ratio. The statistic is ``LR = n ln(MSE_before / MSE_after)`` on the fold's training
+    target. Its null distribution comes from replicates of that target made of the
+    baseline prediction plus AR(1) noise with the lag-1 autocorrelation and mean square of
+    the fold's baseline residual (the residuals are strongly correlated; white noise would
+    make any smooth correction look significant), each refitted the same way (all
+    replicates of all folds in one batched GA). The fold's p-value is
+    ``(1 + #{LR_rep ≥ LR}) / (1 + n_rep)``; the effect must reach ``p ≤ alpha`` in a
+    majority of folds. The bootstrap needs no χ² calibration, which fails where a null
+    sits on a bound (as several do);
 (c) residual signature: the held-out residual's structure across embryos (mean absolute
     bin-mean residual along deformation) must fall by at least ``min_signature_drop_pct``.
 
@@ -44,7 +48,7 @@ from torchcell.loocv import Problem, fitted_params
 
 THRESHOLDS = {
     "min_reduction_pct": 5.0,
-    "bic_margin": -2.0,
+    "alpha": 0.05,
     "min_signature_drop_pct": 20.0,
     "ambiguity_ratio": 0.25,
 }
@@ -110,35 +114,73 @@ class EffectFit:
     train_mse_after: np.ndarray
     test_rmse_before: np.ndarray
     test_rmse_after: np.ndarray
-    delta_bic: np.ndarray
+    lr: np.ndarray  # [F] the likelihood-ratio statistic on the training target
+    p_value: np.ndarray  # [F] its parametric-bootstrap p-value
     residual_before: list
     residual_after: list
 
 
-def fit_effect(base: Baseline, effect: Effect, config: ga.GAConfig, seed: int) -> EffectFit:
-    """Profile-fit ``effect`` on every fold of ``base`` (module docstring)."""
-    folds = base.problem.folds
-    n = len(folds)
-    train = [base.curve(k, f.grid) for k, f in enumerate(folds)]
-    targets = [torch.as_tensor(f.target, dtype=torch.float64) for f in folds]
+def _profile_fit(train, targets, owner, effect: Effect, config, seed: int, keys):
+    """Fit ``effect``'s genes to each target ``[T, S]`` on top of the baseline curve
+    ``train[owner[t]]``, every target its own GA fold; return the winners' unit genes
+    ``[T, g]``, the MSE after ``[T]`` and at the null ``[T]``."""
+    n = len(targets)
 
     def objective(u, fold):
         out = torch.empty(len(u), dtype=torch.float64)
-        for k in fold.unique().tolist():
-            rows = (fold == k).nonzero()[:, 0]
+        for k in owner[fold].unique().tolist():  # one effect evaluation per baseline curve
+            rows = (owner[fold] == k).nonzero()[:, 0]
             pred = effect.apply(train[k], effect.decode(u[rows]))
-            out[rows] = ((pred - targets[k]) ** 2).mean(1)
+            out[rows] = ((pred - targets[fold[rows]]) ** 2).mean(1)
         return out
 
-    keys = [f.key for f in folds]
     search = ga.Search(n, len(effect.genes), config, seed, keys)
     search.u[:, 0] = _unit_null(effect)  # the baseline itself competes
     search.run(objective)
     u, after = search.winners()
-    values = effect.decode(u)
-    null = effect.null(n)
     before = objective(_unit_null(effect).expand(n, -1), torch.arange(n))
-    test_before, test_after, dbic, res_b, res_a = [], [], [], [], []
+    return u, after, before
+
+
+def _ar1_replicates(residual: np.ndarray, n_rep: int, gen: np.random.Generator) -> np.ndarray:
+    """``[n_rep, S]`` AR(1) series with ``residual``'s lag-1 autocorrelation and mean square."""
+    phi = min(max(_lag1(residual), 0.0), 0.95)
+    sigma = math.sqrt(float(np.mean(residual**2)))
+    out = np.empty((n_rep, len(residual)))
+    out[:, 0] = gen.normal(0.0, sigma, n_rep)
+    innovation = sigma * math.sqrt(1.0 - phi * phi)
+    for i in range(1, len(residual)):
+        out[:, i] = phi * out[:, i - 1] + gen.normal(0.0, innovation, n_rep)
+    return out
+
+
+def fit_effect(
+    base: Baseline, effect: Effect, config: ga.GAConfig, seed: int, n_rep: int = 39
+) -> EffectFit:
+    """Profile-fit ``effect`` on every fold of ``base`` and bootstrap its likelihood ratio
+    with ``n_rep`` replicates per fold (module docstring)."""
+    folds = base.problem.folds
+    n = len(folds)
+    train = [base.curve(k, f.grid) for k, f in enumerate(folds)]
+    targets = torch.stack([torch.as_tensor(f.target, dtype=torch.float64) for f in folds])
+    null = effect.null(n)
+    null_pred = torch.stack([effect.apply(train[k], null[k : k + 1])[0] for k in range(n)])
+    # Replicates under the null: the baseline prediction plus correlated noise like its misfit.
+    gen = np.random.default_rng(seed)
+    residual = (targets - null_pred).numpy()
+    noise = np.concatenate([_ar1_replicates(r, n_rep, gen) for r in residual])
+    all_targets = torch.cat(
+        [targets, null_pred.repeat_interleave(n_rep, 0) + torch.from_numpy(noise)]
+    )
+    owner = torch.cat([torch.arange(n), torch.arange(n).repeat_interleave(n_rep)])
+    keys = [f.key for f in folds] + [f.key * 100 + j + 1 for f in folds for j in range(n_rep)]
+    u, after, before = _profile_fit(train, all_targets, owner, effect, config, seed, keys)
+    n_pts = targets.shape[1]
+    lr_all = n_pts * torch.log(before.clamp_min(1e-300) / after.clamp_min(1e-300))
+    lr, lr_rep = lr_all[:n].numpy(), lr_all[n:].reshape(n, n_rep).numpy()
+    p_value = (1 + (lr_rep >= lr[:, None]).sum(1)) / (1 + n_rep)
+    values = effect.decode(u[:n])
+    test_before, test_after, res_b, res_a = [], [], [], []
     for k, f in enumerate(folds):
         d, measured = f.test.deformation_um, f.test.force_mN
         inside = (d >= f.grid[0]) & (d <= f.grid[-1])
@@ -149,19 +191,15 @@ def fit_effect(base: Baseline, effect: Effect, config: ga.GAConfig, seed: int) -
         test_after.append(float(np.sqrt(np.mean((pa - measured)[inside] ** 2))))
         res_b.append((d[inside], (measured - pb)[inside]))
         res_a.append((d[inside], (measured - pa)[inside]))
-        train_res = (targets[k] - effect.apply(train[k], null[k : k + 1])[0]).numpy()
-        rho = min(max(_lag1(train_res), 0.0), 0.95)
-        n_eff = len(f.grid) * (1 - rho) / (1 + rho)
-        ratio = float(after[k]) / max(float(before[k]), 1e-300)
-        dbic.append(n_eff * math.log(max(ratio, 1e-300)) + len(effect.genes) * math.log(n_eff))
     return EffectFit(
         effect=effect.name,
         params=values.numpy(),
-        train_mse_before=before.numpy(),
-        train_mse_after=after.numpy(),
+        train_mse_before=before[:n].numpy(),
+        train_mse_after=after[:n].numpy(),
         test_rmse_before=np.array(test_before),
         test_rmse_after=np.array(test_after),
-        delta_bic=np.array(dbic),
+        lr=lr,
+        p_value=p_value,
         residual_before=res_b,
         residual_after=res_a,
     )
@@ -196,7 +234,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "signature_drop_pct": float(100 * (sig_b - sig_a) / sig_b) if sig_b > 0 else 0.0,
             }
         before, after = fit.test_rmse_before.mean(), fit.test_rmse_after.mean()
-        bic_wins = int((fit.delta_bic < thresholds["bic_margin"]).sum())
+        lr_wins = int((fit.p_value <= thresholds["alpha"]).sum())
         checks = [
             (
                 all(
@@ -206,8 +244,9 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 f"(a) held-out gain below {thresholds['min_reduction_pct']:g} % at some speed",
             ),
             (
-                bic_wins > len(folds) / 2,
-                f"(b) ΔBIC < {thresholds['bic_margin']:g} in only {bic_wins} of {len(folds)} folds",
+                lr_wins > len(folds) / 2,
+                f"(b) bootstrap p ≤ {thresholds['alpha']:g} in only {lr_wins} of "
+                f"{len(folds)} folds",
             ),
             (
                 all(
@@ -227,8 +266,8 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "heldout_rmse_after_mN": float(after),
                 "reduction_pct": float(100 * (before - after) / before),
                 "per_speed": per_speed,
-                "bic_wins": bic_wins,
-                "delta_bic_median": float(np.median(fit.delta_bic)),
+                "lr_wins": lr_wins,
+                "p_value_median": float(np.median(fit.p_value)),
                 "params": {
                     g.name: float(np.median(fit.params[:, i]))
                     for i, g in enumerate(effects[fit.effect].genes)

@@ -120,7 +120,7 @@ def _markdown(payload, report) -> str:
         "",
         "## Which effect (profile refits; see torchcell/diagnose/gap.py for the criteria)",
         "",
-        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, signature drop) | ΔBIC < −2 in | fitted (median over folds) |",
+        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, signature drop) | bootstrap p ≤ 0.05 in | fitted (median over folds) |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in payload["ranking"]:
@@ -137,7 +137,7 @@ def _markdown(payload, report) -> str:
             verdict += f" — cannot be told from {r['confused_with']}; {r['separating_experiment']}"
         lines.append(
             f"| {r['effect']} | {verdict} | {r['heldout_rmse_before_mN']:.4f} → {r['heldout_rmse_after_mN']:.4f} | "
-            f"{r['reduction_pct']:.1f} % | {per} | {r['bic_wins']} folds | {params} |"
+            f"{r['reduction_pct']:.1f} % | {per} | {r['lr_wins']} folds | {params} |"
         )
     top = payload["top_effect"]
     lines += [
