@@ -156,6 +156,7 @@ def test_two_effects_with_close_gains_are_ambiguous_and_name_each_other():
             train_mse_after=np.full(4, 1e-5),
             test_rmse_before=np.full(4, 0.1),
             test_rmse_after=np.full(4, after),
+            test_transfer=np.full(4, after),
             lr=np.full(4, 50.0),
             p_value=np.full(4, 0.025),
             residual_before=bumpy,

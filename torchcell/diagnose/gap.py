@@ -11,7 +11,10 @@ judges it.
 Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
 
 (a) held-out gain: mean over folds of the left-out RMSE before and after, per speed; the
-    effect must reduce it by at least ``min_reduction_pct`` at every speed;
+    effect must reduce it by at least ``min_reduction_pct`` at every speed. Reported with
+    it, not a criterion: the gain when the effect's genes come from the other speed (the
+    median over its folds), both directions. An effect whose genes do not transfer (a
+    disturbance's phase, an embryo's own offset) can be real and still fail that;
 (b) a comparison that pays for the extra genes: a parametric bootstrap of the likelihood
     ratio. The statistic is ``LR = n ln(MSE_before / MSE_after)`` on the fold's training
     target. Its null distribution comes from replicates of that target made of the
@@ -114,6 +117,7 @@ class EffectFit:
     train_mse_after: np.ndarray
     test_rmse_before: np.ndarray
     test_rmse_after: np.ndarray
+    test_transfer: np.ndarray  # [F] held-out RMSE with the other speed's median effect genes
     lr: np.ndarray  # [F] the likelihood-ratio statistic on the training target
     p_value: np.ndarray  # [F] its parametric-bootstrap p-value
     residual_before: list
@@ -154,6 +158,18 @@ def _ar1_replicates(residual: np.ndarray, n_rep: int, gen: np.random.Generator) 
     return out
 
 
+def _other_speed_genes(values: torch.Tensor, speeds: list[float]) -> torch.Tensor:
+    """Per fold, the median effect genes of the folds at the other speed (fit one speed,
+    predict the other); a fold's own genes where there is no other speed."""
+    out = values.clone()
+    speeds_t = torch.tensor(speeds)
+    for s in speeds_t.unique():
+        other = speeds_t != s
+        if other.any():
+            out[speeds_t == s] = values[other].median(0).values
+    return out
+
+
 def fit_effect(
     base: Baseline, effect: Effect, config: ga.GAConfig, seed: int, n_rep: int = 39
 ) -> EffectFit:
@@ -180,15 +196,16 @@ def fit_effect(
     lr, lr_rep = lr_all[:n].numpy(), lr_all[n:].reshape(n, n_rep).numpy()
     p_value = (1 + (lr_rep >= lr[:, None]).sum(1)) / (1 + n_rep)
     values = effect.decode(u[:n])
-    test_before, test_after, res_b, res_a = [], [], [], []
+    transferred = _other_speed_genes(values, [f.speed for f in folds])
+    test_before, test_after, test_transfer, res_b, res_a = [], [], [], [], []
     for k, f in enumerate(folds):
         d, measured = f.test.deformation_um, f.test.force_mN
         inside = (d >= f.grid[0]) & (d <= f.grid[-1])
         curve = base.curve(k, d)
-        pb = effect.apply(curve, null[k : k + 1])[0].numpy()
-        pa = effect.apply(curve, values[k : k + 1])[0].numpy()
+        pb, pa, pt = effect.apply(curve, torch.stack([null[k], values[k], transferred[k]])).numpy()
         test_before.append(float(np.sqrt(np.mean((pb - measured)[inside] ** 2))))
         test_after.append(float(np.sqrt(np.mean((pa - measured)[inside] ** 2))))
+        test_transfer.append(float(np.sqrt(np.mean((pt - measured)[inside] ** 2))))
         res_b.append((d[inside], (measured - pb)[inside]))
         res_a.append((d[inside], (measured - pa)[inside]))
     return EffectFit(
@@ -198,6 +215,7 @@ def fit_effect(
         train_mse_after=after[:n].numpy(),
         test_rmse_before=np.array(test_before),
         test_rmse_after=np.array(test_after),
+        test_transfer=np.array(test_transfer),
         lr=lr,
         p_value=p_value,
         residual_before=res_b,
@@ -229,6 +247,8 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "heldout_rmse_before_mN": float(b),
                 "heldout_rmse_after_mN": float(a),
                 "reduction_pct": float(100 * (b - a) / b),
+                "transfer_rmse_after_mN": float(fit.test_transfer[idx].mean()),
+                "transfer_reduction_pct": float(100 * (b - fit.test_transfer[idx].mean()) / b),
                 "signature_before_mN": sig_b,
                 "signature_after_mN": sig_a,
                 "signature_drop_pct": float(100 * (sig_b - sig_a) / sig_b) if sig_b > 0 else 0.0,

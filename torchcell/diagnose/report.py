@@ -120,12 +120,13 @@ def _markdown(payload, report) -> str:
         "",
         "## Which effect (profile refits; see torchcell/diagnose/gap.py for the criteria)",
         "",
-        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, signature drop) | bootstrap p ≤ 0.05 in | fitted (median over folds) |",
+        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, with the other speed's genes, signature drop) | bootstrap p ≤ 0.05 in | fitted (median over folds) |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in payload["ranking"]:
         per = "; ".join(
-            f"{s}: {v['reduction_pct']:.1f} %, {v['signature_drop_pct']:.0f} %"
+            f"{s}: {v['reduction_pct']:.1f} % ({v['transfer_reduction_pct']:.1f} % with the "
+            f"other speed's genes), {v['signature_drop_pct']:.0f} %"
             for s, v in r["per_speed"].items()
         )
         params = ", ".join(
