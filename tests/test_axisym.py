@@ -193,14 +193,19 @@ def test_analytic_jacobians_equal_the_autodiff_ones(config, centre):
         assert ((jv - jv_ad).abs() / scale_v).max() < 1e-12
 
 
+def _moving_state(config, seed):
+    """A random symmetric state of 3 individuals, floor off, the top pole at its speed."""
+    cfg = replace(config, floor=False)
+    _, geo, p, q, qd = _random_symmetric_states(cfg, True, seed=seed, batch=3, dq=10, dv=30)
+    return cfg, geo, p, q, qd, -qd[:, geo.ztop]
+
+
 @pytest.mark.parametrize("config", CONFIGS)
 def test_step_solves_the_linearised_backward_euler_system(config):
     # The step solves for the new velocity, (M − hD − h²K) q̇' = M q̇ + h F(q, 0); that is the
     # textbook (M − hD − h²K) Δq̇ = h (F + h K q̇) only because F is affine in q̇. Check the
     # textbook residual with the separately assembled Jacobians (no floor, top pole held).
-    cfg = replace(config, floor=False)
-    _, geo, p, q, qd = _random_symmetric_states(cfg, True, seed=5, batch=3, dq=10, dv=30)
-    speed = -qd[:, geo.ztop]
+    cfg, geo, p, q, qd, speed = _moving_state(config, seed=5)
     h = 1e-3
     state = axisym.State(x=q, v=qd, t=0.0, status=torch.zeros(3, dtype=torch.long))
     new, _ = axisym.semi_implicit_step(state, p, speed, geo, cfg, h)
@@ -219,9 +224,7 @@ def test_step_solves_the_linearised_backward_euler_system(config):
 def test_bdf2_step_solves_its_linearised_system(config):
     # BDF2: M (q̇' − v*) = βh F(q', q̇') with q' = q* + βh q̇', linearised about (q*, q̇):
     # F(q', q̇') ≈ F(q*, q̇) + K (q' − q*) + D (q̇' − q̇), with K, D assembled separately.
-    cfg = replace(config, floor=False)
-    _, geo, p, q, qd = _random_symmetric_states(cfg, True, seed=6, batch=3, dq=10, dv=30)
-    speed = -qd[:, geo.ztop]
+    cfg, geo, p, q, qd, speed = _moving_state(config, seed=6)
     h = 1e-3
     status = torch.zeros(3, dtype=torch.long)
     q_prev, qd_prev = q - h * qd, qd * 0.9  # a past one step back
