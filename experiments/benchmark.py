@@ -186,7 +186,7 @@ def accuracy(args, gen, dtype, results):
         f"set(s): {100 * radau_vs_rk4:.5f} % RMS/peak"
     )
     rows = _error_table(test_set, mesh, ref, NO_FLOOR)
-    floor = _floor_on_accuracy(args, gen, dtype)
+    floor = _floor_on_accuracy(args, gen, mesh64, mesh)
     results.update(
         step_error=rows,
         reference="scipy Radau rtol=atol=1e-7, floor off",
@@ -230,15 +230,13 @@ def _error_table(test_set, mesh, ref, config) -> list[dict]:
     return rows
 
 
-def _floor_on_accuracy(args, gen, dtype) -> dict:
+def _floor_on_accuracy(args, gen, mesh64, mesh) -> dict:
     """The real model (floor on) on more random in-bound sets, none filtered out.
 
     No smooth ODE reference exists with the floor, so the reference is BDF2 in float64 at
     ``DEFAULT_DT / 16``, itself checked against linearised Euler at ``DEFAULT_DT / 32``
     (an independent method) on the first sets.
     """
-    mesh64 = build_mesh(12, 24, dtype=torch.float64)
-    mesh = build_mesh(12, 24, dtype=dtype, device=args.device)
     test_set = log_uniform(8 if args.quick else 40, gen)
     ref_res, sec = timed(lambda: curve(test_set, mesh64, dt=DEFAULT_DT / 16, method="bdf2"))
     ok = ref_res.status == OK

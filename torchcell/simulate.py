@@ -22,10 +22,8 @@ from torchcell.params import check_params
 
 DEFAULT_DT = 2.5e-3  # s: 1,800 steps for the 4.5 s of a 450 µm curve at 100 µm/s
 MODELS = ("axisymmetric", "full")
-METHODS = {  # per model: its step functions, the default first
-    "axisymmetric": ("bdf2", "semi_implicit", "rk4"),
-    "full": ("semi_implicit", "rk4"),
-}
+METHODS = {"axisymmetric": tuple(axisym.METHODS), "full": tuple(integrate.METHODS)}
+DEFAULT_METHOD = {"axisymmetric": "bdf2", "full": "semi_implicit"}
 
 
 @dataclass(frozen=True)
@@ -69,9 +67,9 @@ def simulate(
 
     ``params [B, 7]`` (genes of :mod:`torchcell.params`), ``speed`` scalar or ``[B]`` (µm/s),
     ``deformation [S]`` or ``[B, S]`` (µm, ≥ 0), ``method`` the step (:data:`METHODS`; by
-    default the model's first: linearly implicit BDF2, order 2, for the axisymmetric model,
-    linearised backward Euler for the full one), ``dt`` the time step (s). ``model`` picks the state the same
-    particle system is stepped in: ``"axisymmetric"`` (default; exact for this centred load,
+    default :data:`DEFAULT_METHOD`: linearly implicit BDF2, order 2, for the axisymmetric
+    model, linearised backward Euler for the full one), ``dt`` the time step (s). ``model``
+    picks the state the same particle system is stepped in: ``"axisymmetric"`` (default; exact for this centred load,
     see :mod:`torchcell.axisym`) or ``"full"`` (every particle in 3-D). ``step_options`` go
     to the step function (e.g. ``tol``, ``max_iter`` of the full model's CG solver). The
     force at each requested deformation is interpolated linearly in time between steps.
@@ -79,7 +77,7 @@ def simulate(
     check_params(params)
     if model not in MODELS:
         raise ValueError(f"simulate: model must be one of {MODELS}; got {model!r}")
-    method = METHODS[model][0] if method is None else method
+    method = DEFAULT_METHOD[model] if method is None else method
     if method not in METHODS[model]:
         raise ValueError(
             f"simulate: method for the {model} model must be one of {METHODS[model]}; "
