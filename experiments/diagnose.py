@@ -6,7 +6,9 @@
 
 Steps: the baseline leave-one-out fit (experiments/fit_loocv.py's, into OUT/loocv, unless
 --loocv names a finished one); its held-out residuals located (OUT/residuals/); each
-candidate effect fitted on top of every fold's baseline and judged on the left-out embryos
+candidate effect refitted on every fold, jointly with the baseline genes (--refit joint,
+torchcell/diagnose/joint.py; checkpointed in OUT/joint_checkpoint.pt, resumed on a rerun)
+or on top of the fold's fit (--refit profile), and judged on the left-out embryos
 (torchcell/diagnose/gap.py). Writes OUT/report.md and OUT/report.json.
 
 Only the output effects (offset, sensor_filter, periodic_disturbance) are implemented; the
@@ -35,6 +37,14 @@ def parse_args(argv=None):
     )
     p.add_argument("--loocv", default=None, help="a finished fit_loocv.py logdir to reuse")
     p.add_argument("--generations", type=int, default=30, help="GA generations per effect fit")
+    p.add_argument(
+        "--refit",
+        choices=("joint", "profile"),
+        default="joint",
+        help="joint: refit the baseline genes with each effect; profile: hold them",
+    )
+    p.add_argument("--joint-population", type=int, default=12, help="joint refit's outer GA")
+    p.add_argument("--joint-generations", type=int, default=10, help="joint refit's outer GA")
     p.add_argument("--mesh", default="12x24", help="baseline fit's mesh (RINGSxPER_RING)")
     p.add_argument("--population", type=int, default=20, help="baseline fit's GA population")
     p.add_argument(
@@ -59,10 +69,13 @@ def parse_args(argv=None):
             ("--generations", args.generations, 1),
             ("--baseline-generations", args.baseline_generations, 1),
             ("--population", args.population, 2),
+            ("--joint-population", args.joint_population, 3),
+            ("--joint-generations", args.joint_generations, 1),
         ],
     )
     if args.quick:
         args.generations, args.mesh, args.population, args.baseline_generations = 5, "6x12", 8, 3
+        args.joint_population, args.joint_generations = 4, 2
     return args
 
 
@@ -79,6 +92,9 @@ def main(argv=None) -> int:
             population=args.population,
             baseline_generations=args.baseline_generations,
             generations=args.generations,
+            refit=args.refit,
+            joint_population=args.joint_population,
+            joint_generations=args.joint_generations,
             seed=args.seed,
             device=args.device,
             log=log,

@@ -54,6 +54,9 @@ def parse_args(argv=None):
     p.add_argument("--population", type=int, default=12)
     p.add_argument("--baseline-generations", type=int, default=15)
     p.add_argument("--generations", type=int, default=20, help="GA generations per effect fit")
+    p.add_argument("--refit", choices=("joint", "profile"), default="joint")
+    p.add_argument("--joint-population", type=int, default=12)
+    p.add_argument("--joint-generations", type=int, default=10)
     p.add_argument("--noise-mN", type=float, default=0.02)
     p.add_argument("--scatter", type=float, default=0.15)
     p.add_argument("--seed", type=int, default=0)
@@ -70,6 +73,8 @@ def parse_args(argv=None):
             ("--population", args.population, 2),
             ("--baseline-generations", args.baseline_generations, 1),
             ("--generations", args.generations, 1),
+            ("--joint-population", args.joint_population, 3),
+            ("--joint-generations", args.joint_generations, 1),
         ],
     )
     return args
@@ -134,6 +139,9 @@ def main(argv=None) -> int:
                 population=args.population,
                 baseline_generations=args.baseline_generations,
                 generations=args.generations,
+                refit=args.refit,
+                joint_population=args.joint_population,
+                joint_generations=args.joint_generations,
                 seed=args.seed,
                 device=args.device,
                 log=lambda *_: None,

@@ -169,3 +169,15 @@ def test_two_effects_with_close_gains_are_ambiguous_and_name_each_other():
     assert by["offset"]["confused_with"] == "sensor_filter"
     assert by["sensor_filter"]["confused_with"] == "offset"
     assert "speed" in by["offset"]["separating_experiment"]
+
+
+def test_the_filter_is_causal_a_failed_simulation_spoils_only_what_follows():
+    force = 0.002 * SPEED * T + 0.05 * torch.sin(3 * T)
+    broken = force.clone()
+    broken[300:] = math.nan  # the simulation failed at 3 s
+    d = torch.tensor([100.0, 250.0, 350.0], dtype=torch.float64)
+    tau = torch.tensor([[0.05]], dtype=torch.float64)
+    f = effects.get("sensor_filter")
+    clean, spoiled = f.apply(_curve(d, force), tau), f.apply(_curve(d, broken), tau)
+    assert torch.allclose(spoiled[0, :2], clean[0, :2], atol=1e-12, rtol=0)
+    assert math.isnan(spoiled[0, 2])

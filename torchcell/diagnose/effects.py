@@ -85,16 +85,28 @@ def _offset(curve: Curve, values: torch.Tensor) -> torch.Tensor:
 def _sensor_filter(curve: Curve, values: torch.Tensor) -> torch.Tensor:
     """A first-order low-pass ``τ y' = x − y`` of the simulated force (the load cell's 20 Hz
     filter and the acquisition chain), stepped exactly for an input linear between the
-    fine samples; ``τ = 0`` is the identity."""
-    tau = values[:, 0]
+    fine samples; ``τ = 0`` is the identity.
+
+    The exact step is the recursion ``y_k = α y_{k−1} + u_k`` with ``α = exp(−h/τ)`` and
+    ``u_k = x_k − α x_{k−1} − (1 − α) τ (x_k − x_{k−1}) / h`` (``u_0 = x_0``), so
+    ``y = u ∗ α^m``: evaluated as one causal convolution by FFT, not a loop over samples.
+    """
+    tau = values[:, :1]
     h = float(curve.t_s[1] - curve.t_s[0])
-    alpha = torch.exp(-h / tau.clamp_min(1e-300))  # 0 where tau = 0
-    x = curve.force_mN
-    y = [x[0].expand_as(tau)]
-    for k in range(1, len(x)):
-        lag = tau * (x[k] - x[k - 1]) / h  # slope × tau
-        y.append(x[k] - lag + (y[-1] - x[k - 1] + lag) * alpha)
-    filtered = torch.stack(y, 1)  # [n, T]
+    # A failed simulation is NaN from some sample on; the filter is causal, so the samples
+    # before stay exact (the FFT would spread a NaN over the whole curve).
+    bad = ~torch.isfinite(curve.force_mN)
+    x = torch.where(bad, 0.0, curve.force_mN)
+    alpha = torch.exp(-h / tau.clamp_min(1e-300))  # [n, 1]; 0 where tau = 0
+    slope = torch.diff(x) / h
+    u = torch.cat(
+        [x[:1].expand_as(tau), x[1:] - alpha * x[:-1] - (1 - alpha) * tau * slope], 1
+    )  # [n, T]
+    m = torch.arange(len(x), dtype=x.dtype, device=x.device)
+    kernel = torch.exp(-m * (h / tau.clamp_min(1e-300)))  # α^m, exactly [1, 0, …] at τ = 0
+    size = 2 * len(x)
+    filtered = torch.fft.irfft(torch.fft.rfft(u, size) * torch.fft.rfft(kernel, size), size)
+    filtered = torch.where(bad.cumsum(0) > 0, math.nan, filtered[:, : len(x)])
     return _interp(curve.query_t[None, :].expand(len(tau), -1), curve.t_s, filtered)
 
 

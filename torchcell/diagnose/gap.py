@@ -84,13 +84,28 @@ class Baseline:
 
 def baseline(problem: Problem, rows) -> Baseline:
     """Simulate each fold's fitted genes (``rows``: results.json's folds) at every step."""
-    params = fitted_params(problem.folds, rows)
+    return predict(problem, fitted_params(problem.folds, rows))
+
+
+def predict(problem: Problem, params: torch.Tensor) -> Baseline:
+    """The :class:`Baseline` of genes ``params [F, 7]``, one row per fold, on a time grid of
+    the problem's step that covers every fold's training grid and left-out embryo."""
     dt = problem.dt
     t_end = max(max(f.test.deformation_um[-1], f.grid[-1]) / f.speed for f in problem.folds)
     t = torch.arange(0, math.ceil(t_end / dt) + 1, dtype=torch.float64) * dt
     d = torch.stack([f.speed * t for f in problem.folds])
     force = problem.force_mN(params, torch.arange(len(problem.folds)), d).double().cpu()
     return Baseline(problem, params, t, force)
+
+
+def training_mse(base: Baseline) -> torch.Tensor:
+    """``[F]`` training MSE (mN²) of each fold's ``base`` curve on its target."""
+    out = []
+    for k, f in enumerate(base.problem.folds):
+        c = base.curve(k, f.grid)
+        pred = np.interp(f.grid, c.t_s.numpy() * c.speed, c.force_mN.numpy())
+        out.append(float(np.mean((pred - f.target) ** 2)))
+    return torch.tensor(out, dtype=torch.float64)
 
 
 def _unit_null(effect: Effect) -> torch.Tensor:
@@ -124,10 +139,11 @@ class EffectFit:
     residual_after: list
 
 
-def _profile_fit(train, targets, owner, effect: Effect, config, seed: int, keys):
+def _profile_fit(train, targets, owner, effect: Effect, config, seed: int, keys, start=None):
     """Fit ``effect``'s genes to each target ``[T, S]`` on top of the baseline curve
     ``train[owner[t]]``, every target its own GA fold; return the winners' unit genes
-    ``[T, g]``, the MSE after ``[T]`` and at the null ``[T]``."""
+    ``[T, g]``, the MSE after ``[T]`` and at the null ``[T]``. The null competes in every
+    first population, and so do the unit genes ``start [T, g]`` if given."""
     n = len(targets)
 
     def objective(u, fold):
@@ -140,10 +156,25 @@ def _profile_fit(train, targets, owner, effect: Effect, config, seed: int, keys)
 
     search = ga.Search(n, len(effect.genes), config, seed, keys)
     search.u[:, 0] = _unit_null(effect)  # the baseline itself competes
+    if start is not None:
+        search.u[:, 1] = start
     search.run(objective)
     u, after = search.winners()
     before = objective(_unit_null(effect).expand(n, -1), torch.arange(n))
     return u, after, before
+
+
+def profile_fit(base: Baseline, effect: Effect, config: ga.GAConfig, seed: int):
+    """Fit ``effect``'s genes on top of every fold's ``base`` curve, the baseline genes held:
+    the effect genes ``[F, g]`` and the training MSE after and at the null ``[F]``."""
+    folds = base.problem.folds
+    train = [base.curve(k, f.grid) for k, f in enumerate(folds)]
+    targets = torch.stack([torch.as_tensor(f.target, dtype=torch.float64) for f in folds])
+    owner = torch.arange(len(folds))
+    u, after, before = _profile_fit(
+        train, targets, owner, effect, config, seed, [f.key for f in folds]
+    )
+    return effect.decode(u), after, before
 
 
 def _ar1_replicates(residual: np.ndarray, n_rep: int, gen: np.random.Generator) -> np.ndarray:
@@ -173,36 +204,66 @@ def _other_speed_genes(values: torch.Tensor, speeds: list[float]) -> torch.Tenso
 def fit_effect(
     base: Baseline, effect: Effect, config: ga.GAConfig, seed: int, n_rep: int = 39
 ) -> EffectFit:
-    """Profile-fit ``effect`` on every fold of ``base`` and bootstrap its likelihood ratio
-    with ``n_rep`` replicates per fold (module docstring)."""
-    folds = base.problem.folds
+    """Profile-fit ``effect`` on every fold of ``base`` and judge it (:func:`assess`)."""
+    values, after, before = profile_fit(base, effect, config, seed)
+    return assess(base, base, effect, values, before, after, config, seed, n_rep)
+
+
+def _bootstrap_lr(before: Baseline, effect: Effect, config, seed: int, n_rep: int) -> np.ndarray:
+    """``[F, n_rep]`` likelihood ratios of ``effect`` profile-fitted to replicates made of
+    each fold's ``before`` prediction plus AR(1) noise like its misfit (module docstring)."""
+    folds = before.problem.folds
     n = len(folds)
-    train = [base.curve(k, f.grid) for k, f in enumerate(folds)]
+    train = [before.curve(k, f.grid) for k, f in enumerate(folds)]
     targets = torch.stack([torch.as_tensor(f.target, dtype=torch.float64) for f in folds])
     null = effect.null(n)
     null_pred = torch.stack([effect.apply(train[k], null[k : k + 1])[0] for k in range(n)])
-    # Replicates under the null: the baseline prediction plus correlated noise like its misfit.
     gen = np.random.default_rng(seed)
     residual = (targets - null_pred).numpy()
     noise = np.concatenate([_ar1_replicates(r, n_rep, gen) for r in residual])
-    all_targets = torch.cat(
-        [targets, null_pred.repeat_interleave(n_rep, 0) + torch.from_numpy(noise)]
-    )
-    owner = torch.cat([torch.arange(n), torch.arange(n).repeat_interleave(n_rep)])
-    keys = [f.key for f in folds] + [f.key * 100 + j + 1 for f in folds for j in range(n_rep)]
-    u, after, before = _profile_fit(train, all_targets, owner, effect, config, seed, keys)
-    n_pts = targets.shape[1]
-    lr_all = n_pts * torch.log(before.clamp_min(1e-300) / after.clamp_min(1e-300))
-    lr, lr_rep = lr_all[:n].numpy(), lr_all[n:].reshape(n, n_rep).numpy()
+    replicates = null_pred.repeat_interleave(n_rep, 0) + torch.from_numpy(noise)
+    owner = torch.arange(n).repeat_interleave(n_rep)
+    keys = [f.key * 100 + j + 1 for f in folds for j in range(n_rep)]
+    _, after, null_mse = _profile_fit(train, replicates, owner, effect, config, seed, keys)
+    lr = targets.shape[1] * torch.log(null_mse.clamp_min(1e-300) / after.clamp_min(1e-300))
+    return lr.reshape(n, n_rep).numpy()
+
+
+def assess(
+    before: Baseline,
+    after: Baseline,
+    effect: Effect,
+    values: torch.Tensor,
+    mse_before: torch.Tensor,
+    mse_after: torch.Tensor,
+    config: ga.GAConfig,
+    seed: int,
+    n_rep: int = 39,
+) -> EffectFit:
+    """The evidence for ``effect`` on each fold: the model without it is ``before`` (its
+    training MSE ``mse_before [F]``), with it ``after``'s genes plus the effect genes
+    ``values [F, g]`` (``mse_after [F]``). A profile fit has ``after`` = ``before``; a
+    joint refit (:mod:`torchcell.diagnose.joint`) its own baseline genes.
+
+    The likelihood ratio's null distribution is bootstrapped about ``before``, with the
+    effect genes profile-fitted to each replicate (module docstring). For a joint refit
+    that is an approximation: the replicates do not refit the baseline genes too (that
+    would cost a baseline fit per replicate), so the test is exact only where the effect
+    and the baseline genes are fitted independently of each other.
+    """
+    folds = before.problem.folds
+    n_pts = len(folds[0].grid)
+    lr = (n_pts * torch.log(mse_before.clamp_min(1e-300) / mse_after.clamp_min(1e-300))).numpy()
+    lr_rep = _bootstrap_lr(before, effect, config, seed, n_rep)
     p_value = (1 + (lr_rep >= lr[:, None]).sum(1)) / (1 + n_rep)
-    values = effect.decode(u[:n])
+    null = effect.null(len(folds))
     transferred = _other_speed_genes(values, [f.speed for f in folds])
     test_before, test_after, test_transfer, res_b, res_a = [], [], [], [], []
     for k, f in enumerate(folds):
         d, measured = f.test.deformation_um, f.test.force_mN
         inside = (d >= f.grid[0]) & (d <= f.grid[-1])
-        curve = base.curve(k, d)
-        pb, pa, pt = effect.apply(curve, torch.stack([null[k], values[k], transferred[k]])).numpy()
+        (pb,) = effect.apply(before.curve(k, d), null[k : k + 1]).numpy()
+        pa, pt = effect.apply(after.curve(k, d), torch.stack([values[k], transferred[k]])).numpy()
         test_before.append(float(np.sqrt(np.mean((pb - measured)[inside] ** 2))))
         test_after.append(float(np.sqrt(np.mean((pa - measured)[inside] ** 2))))
         test_transfer.append(float(np.sqrt(np.mean((pt - measured)[inside] ** 2))))
@@ -211,8 +272,8 @@ def fit_effect(
     return EffectFit(
         effect=effect.name,
         params=values.numpy(),
-        train_mse_before=before[:n].numpy(),
-        train_mse_after=after[:n].numpy(),
+        train_mse_before=mse_before.numpy(),
+        train_mse_after=mse_after.numpy(),
         test_rmse_before=np.array(test_before),
         test_rmse_after=np.array(test_after),
         test_transfer=np.array(test_transfer),

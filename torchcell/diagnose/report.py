@@ -7,7 +7,7 @@ import time
 from pathlib import Path
 
 from torchcell import figures, ga
-from torchcell.diagnose import effects, gap
+from torchcell.diagnose import effects, gap, joint
 from torchcell.diagnose.residuals import analyze_residuals, gap_budget, held_out_residuals
 from torchcell.runner import RunSettings, file_sha256, load_run, run
 
@@ -46,12 +46,23 @@ def diagnose(
     population: int = 20,
     baseline_generations: int = 60,
     generations: int = 30,
+    refit: str = "joint",
+    joint_population: int = 12,
+    joint_generations: int = 10,
     seed: int = 0,
     device: str = "cpu",
     log=print,
 ) -> dict:
     """Diagnose the gap of ``data`` (a CSV in the data schema) into folder ``out``; return
-    the payload written to ``out/report.json`` (``out/report.md`` says it in words)."""
+    the payload written to ``out/report.json`` (``out/report.md`` says it in words).
+
+    ``refit`` is how each effect is fitted: ``"joint"`` (default; the baseline genes
+    refitted with it, :mod:`torchcell.diagnose.joint`, an outer GA of
+    ``joint_population × joint_generations`` per arm) or ``"profile"`` (the baseline genes
+    held at the fold's fit: cheaper, blind to effects the baseline fit absorbed).
+    ``generations`` is the effect GA's (profile fits, inner fits' budget and bootstrap)."""
+    if refit not in REFITS:
+        raise ValueError(f"diagnose: refit must be one of {REFITS}; got {refit!r}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     names = list(effect_names) if effect_names is not None else effects.implemented()
@@ -67,10 +78,43 @@ def diagnose(
     report = analyze_residuals(held_out_residuals(problem, results["folds"]))
     figures.residual_figures(report, out / "residuals")
 
-    log("which effect: profile refits of each candidate ...")
+    log(f"which effect: {refit} refits of each candidate ...")
     base = gap.baseline(problem, results["folds"])
     cfg = ga.GAConfig(population=20, max_generations=generations, tolerance=0.0)
-    fits = [gap.fit_effect(base, e, cfg, seed) for e in chosen]
+    refit_summary = {"mode": refit}
+    if refit == "profile":
+        fits = [gap.fit_effect(base, e, cfg, seed) for e in chosen]
+    else:
+        outer = ga.GAConfig(
+            population=joint_population, max_generations=joint_generations, tolerance=0.0
+        )
+        inner = ga.GAConfig(population=16, max_generations=max(1, generations // 2), tolerance=0.0)
+        jf = joint.joint_refit(
+            base, chosen, outer, inner, seed, checkpoint=out / "joint_checkpoint.pt", log=log
+        )
+        fits = [
+            gap.assess(
+                jf.before,
+                jf.after[e.name],
+                e,
+                jf.values[e.name],
+                jf.mse[None],
+                jf.mse[e.name],
+                cfg,
+                seed,
+            )  # fmt: skip
+            for e in chosen
+        ]
+        refit_summary.update(
+            {
+                "outer_population": joint_population,
+                "outer_generations": joint_generations,
+                "inner_population": inner.population,
+                "inner_generations": inner.max_generations,
+                "train_mse_loocv_fit_mN2": float(gap.training_mse(base).mean()),
+                "train_mse_mN2": {n or "baseline": float(m.mean()) for n, m in jf.mse.items()},
+            }
+        )
     ranking = gap.judge(fits, folds, effects.REGISTRY)
     accepted = [r for r in ranking if r["verdict"] == "accepted"]
     not_tested = [
@@ -84,6 +128,7 @@ def diagnose(
         "top_effect": accepted[0]["effect"] if accepted else None,
         "ranking": ranking,
         "not_tested": not_tested,
+        "refit": refit_summary,
         "thresholds": gap.THRESHOLDS,
         "gap_budget": gap_budget(results["folds"]),
         "residuals": report.as_dict(),
@@ -93,6 +138,24 @@ def diagnose(
     (out / "report.json").write_text(json.dumps(payload, indent=2))
     (out / "report.md").write_text(_markdown(payload, report))
     return payload
+
+
+REFITS = ("joint", "profile")
+
+
+def _refit_lines(refit: dict) -> list[str]:
+    if refit["mode"] != "joint":
+        return ["The baseline genes are held at each fold's fit (a profile fit).", ""]
+    mse = ", ".join(f"{k} {v:.3g}" for k, v in refit["train_mse_mN2"].items())
+    return [
+        f"Joint refits: an outer GA of {refit['outer_population']} × "
+        f"{refit['outer_generations']} generations over the baseline genes per effect, and "
+        "for the baseline alone (the 'before'), each from the fold's fit; inner GAs of "
+        f"{refit['inner_population']} × {refit['inner_generations']} over the effect genes. "
+        f"Mean training MSE (mN²): LOOCV fit {refit['train_mse_loocv_fit_mN2']:.3g}; "
+        f"after refit {mse}.",
+        "",
+    ]
 
 
 def _markdown(payload, report) -> str:
@@ -118,8 +181,9 @@ def _markdown(payload, report) -> str:
             for s, b in payload["gap_budget"].items()
         ],
         "",
-        "## Which effect (profile refits; see torchcell/diagnose/gap.py for the criteria)",
+        f"## Which effect ({payload['refit']['mode']} refits; see torchcell/diagnose/gap.py for the criteria)",
         "",
+        *_refit_lines(payload["refit"]),
         "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, with the other speed's genes, signature drop) | bootstrap p ≤ 0.05 in | fitted (median over folds) |",
         "|---|---|---|---|---|---|---|",
     ]

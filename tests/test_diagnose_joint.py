@@ -1,0 +1,113 @@
+"""Joint refits: an effect the baseline genes absorbed is found again; checkpoints resume."""
+
+import numpy as np
+import pytest
+import torch
+
+from torchcell import ga
+from torchcell.data import IndentationSeries
+from torchcell.diagnose import effects, gap, joint
+from torchcell.loocv import Fold
+
+SPEED = 100.0
+TRUE_A, TRUE_P = 0.3, 2.0  # force = a (d / 100 µm)^p mN
+D0, F0 = 20.0, 0.03  # the planted touch-point offset
+
+
+class PowerLaw:
+    """A stand-in for :class:`torchcell.loocv.Problem` whose model is a power law in the
+    deformation, genes ``(a, p)``: cheap, and a shifted power law is not a power law."""
+
+    def __init__(self, folds):
+        self.folds, self.dt = folds, 0.01
+        self.lower = torch.tensor([0.01, 1.0], dtype=torch.float64)
+        self.upper = torch.tensor([1.0, 3.0], dtype=torch.float64)
+
+    def params(self, u):
+        return ga.decode(u.to(torch.float64), self.lower, self.upper)
+
+    def force_mN(self, params, fold, deformation):
+        return params[:, :1] * (deformation / 100.0) ** params[:, 1:]
+
+
+def _truth(d):
+    shifted = np.clip(d - D0, 0.0, None)
+    return TRUE_A * (shifted / 100.0) ** TRUE_P + F0  # the effect's F0: a zero error
+
+
+def _folds(n=4):
+    grid = np.linspace(0.0, 300.0, 40)
+    d = np.linspace(0.0, 320.0, 60)
+    out = []
+    for k in range(1, n + 1):
+        test = IndentationSeries(SPEED, k, d / SPEED * 1000, d, _truth(d))
+        out.append(Fold(SPEED, k, (), grid, _truth(grid), np.zeros_like(grid), test))
+    return out
+
+
+def _absorbed_baseline(folds):
+    """The best power law without an offset (what a blind baseline fit returns): it has
+    absorbed what it can of the offset into a and p."""
+    problem = PowerLaw(folds)
+    a, p = np.meshgrid(np.linspace(0.2, 0.6, 201), np.linspace(1.0, 2.5, 151))
+    genes = torch.tensor(np.stack([a.ravel(), p.ravel()], 1))
+    grid = torch.tensor(folds[0].grid).expand(len(genes), -1)
+    mse = ((problem.force_mN(genes, None, grid) - torch.tensor(folds[0].target)) ** 2).mean(1)
+    best = genes[mse.argmin()].expand(len(folds), -1).clone()
+    return gap.predict(problem, best)
+
+
+def test_a_joint_refit_finds_an_offset_the_baseline_absorbed_where_a_profile_fit_cannot():
+    folds = _folds()
+    base = _absorbed_baseline(folds)
+    offset = effects.get("offset")
+    inner = ga.GAConfig(population=16, max_generations=12, tolerance=0.0)
+    profile_values, profile_after, start = gap.profile_fit(base, offset, inner, seed=0)
+    outer = ga.GAConfig(population=12, max_generations=12, tolerance=0.0)
+    fit = joint.joint_refit(base, [offset], outer, inner, seed=0, spread=0.1, log=lambda *_: None)
+    # The baseline arm starts from the absorbed fit, so it can only improve on it ...
+    assert (fit.mse[None] <= start + 1e-15).all()
+    # ... but the joint fit explains far more, and recovers the planted offset (in most
+    # folds: a short outer search can stay in the absorbed fit's basin).
+    assert (fit.mse["offset"] < 0.5 * profile_after).sum() >= 3
+    assert (fit.mse["offset"] < 0.5 * fit.mse[None]).sum() >= 3
+    assert ((fit.values["offset"][:, 0] - D0).abs() < 6.0).sum() >= 3
+    assert ((fit.after["offset"].params[:, 1] - TRUE_P).abs() < 0.1).sum() >= 3
+    # The profile fit, held at the absorbed genes, finds a shift far from the true one.
+    assert (profile_values[:, 0] < 0.5 * D0).all()
+    # Judged like a profile fit: held out, the joint model beats the refitted baseline.
+    cfg = ga.GAConfig(population=16, max_generations=8, tolerance=0.0)
+    mse_before, mse_after = fit.mse[None], fit.mse["offset"]
+    judged = gap.assess(
+        fit.before, fit.after["offset"], offset, fit.values["offset"], mse_before, mse_after,
+        cfg, seed=0, n_rep=9,
+    )  # fmt: skip
+    assert (judged.test_rmse_after < 0.5 * judged.test_rmse_before).sum() >= 3
+    assert (judged.lr > 0).all()
+
+
+def test_an_interrupted_joint_refit_resumes_to_the_same_result(tmp_path):
+    folds = _folds(2)
+    base = _absorbed_baseline(folds)
+    offset = effects.get("offset")
+    outer = ga.GAConfig(population=6, max_generations=4, tolerance=0.0)
+    inner = ga.GAConfig(population=8, max_generations=4, tolerance=0.0)
+    whole = joint.joint_refit(base, [offset], outer, inner, seed=3, log=lambda *_: None)
+
+    def stop_after_two(line):
+        if "generation 2/" in line:
+            raise KeyboardInterrupt
+
+    path = tmp_path / "joint.pt"
+    with pytest.raises(KeyboardInterrupt):
+        joint.joint_refit(base, [offset], outer, inner, seed=3, checkpoint=path, log=stop_after_two)
+    lines = []
+    resumed = joint.joint_refit(
+        base, [offset], outer, inner, seed=3, checkpoint=path, log=lines.append
+    )
+    assert "resumed at generation 2" in lines[0]
+    assert torch.equal(resumed.mse["offset"], whole.mse["offset"])
+    assert torch.equal(resumed.values["offset"], whole.values["offset"])
+    assert torch.equal(resumed.before.params, whole.before.params)
+    with pytest.raises(ValueError, match="different joint refit"):
+        joint.joint_refit(base, [offset], outer, inner, seed=4, checkpoint=path)
