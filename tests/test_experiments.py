@@ -56,3 +56,27 @@ def test_mesh_study_refuses_bad_meshes(capsys):
     with pytest.raises(SystemExit):
         study.parse_args(["--meshes", "12x24,abc"])
     assert "--meshes" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--refit", "both"], "--refit"),
+        (["--joint-population", "2"], "--joint-population"),
+        (["--joint-generations", "0"], "--joint-generations"),
+        (["--effects", "offset,stiffening"], "--effects"),
+    ],
+)
+def test_diagnose_refuses_bad_flags_naming_them(argv, message, capsys):
+    with pytest.raises(SystemExit) as stop:
+        _script("diagnose").parse_args(argv)
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_diagnose_defaults_to_joint_refits_and_quick_shrinks_them():
+    diagnose = _script("diagnose")
+    args = diagnose.parse_args([])
+    assert (args.refit, args.joint_population, args.joint_generations) == ("joint", 12, 10)
+    quick = diagnose.parse_args(["--quick"])
+    assert (quick.joint_population, quick.joint_generations) == (4, 2)

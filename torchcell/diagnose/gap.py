@@ -2,15 +2,21 @@
 
 For every leave-one-out fold the baseline model's prediction (its fitted genes) is
 simulated once on a fine time grid. Each output effect (:mod:`torchcell.diagnose.effects`)
-is then fitted on top of it — its extra genes only, the baseline genes held at the fold's
-fit (a *profile* fit: the gain it shows is a lower bound on a joint refit's) — by the
-batched GA, all folds at once, on the fold's training target; the null individual is in
-the initial population, so the training error never rises. The fold's left-out embryo then
-judges it.
+is then refitted on every fold's training target, in one of two ways:
+
+- a *profile* fit (:func:`profile_fit`): its extra genes only, the baseline genes held at
+  the fold's fit, by the batched GA, all folds at once; the null individual is in the
+  initial population, so the training error never rises. Cheap, but blind to an effect
+  the baseline genes have absorbed;
+- a *joint* refit (:mod:`torchcell.diagnose.joint`): the baseline genes refitted with it,
+  against the baseline refitted alone with the same search.
+
+Either way :func:`assess` judges the result on the fold's left-out embryo.
 
 Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
 
-(a) held-out gain: mean over folds of the left-out RMSE before and after, per speed; the
+(a) held-out gain: mean over folds of the left-out RMSE before and after (before: the
+    baseline alone, as fitted or refitted), per speed; the
     effect must reduce it by at least ``min_reduction_pct`` at every speed. Reported with
     it, not a criterion: the gain when the effect's genes come from the other speed (the
     median over its folds), both directions. An effect whose genes do not transfer (a
@@ -20,8 +26,9 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     target. Its null distribution comes from replicates of that target made of the
     baseline prediction plus AR(1) noise with the lag-1 autocorrelation and mean square of
     the fold's baseline residual (the residuals are strongly correlated; white noise would
-    make any smooth correction look significant), each refitted the same way (all
-    replicates of all folds in one batched GA). The fold's p-value is
+    make any smooth correction look significant), each refitted by a profile fit (all
+    replicates of all folds in one batched GA; for a joint refit an approximation, see
+    :func:`assess`). The fold's p-value is
     ``(1 + #{LR_rep ≥ LR}) / (1 + n_rep)``; the effect must reach ``p ≤ alpha`` in a
     majority of folds. The bootstrap needs no χ² calibration, which fails where a null
     sits on a bound (as several do);

@@ -34,8 +34,6 @@ from torchcell import ga
 from torchcell.diagnose.effects import Curve, Effect, _interp
 from torchcell.diagnose.gap import Baseline, _profile_fit, _unit_null
 
-_SHIFT_UM = 30.0  # the largest touch-point shift of the offset effect (its d0 bound)
-
 
 @dataclass(frozen=True)
 class JointFit:
@@ -106,8 +104,10 @@ def joint_refit(
         found, generation = state["found"], state["generation"]
         log(f"joint refit: resumed at generation {generation}")
     targets = torch.stack([torch.as_tensor(f.target, dtype=torch.float64) for f in folds])
-    # The search needs the curves up to the training grids' end (and a shift d0 beyond it).
-    t_fit = max((f.grid[-1] + _SHIFT_UM) / f.speed for f in folds)
+    # The search needs the curves up to the training grids' end, and a touch-point shift
+    # (the offset's d0) beyond it.
+    shift = max([max(-g.lower, g.upper) for e in effects for g in e.genes if g.name == "d0"] + [0])
+    t_fit = max((f.grid[-1] + shift) / f.speed for f in folds)
     t = base.t_s[base.t_s <= t_fit + problem.dt]
 
     while not all(s.done for s in searches):
