@@ -181,3 +181,33 @@ def test_the_filter_is_causal_a_failed_simulation_spoils_only_what_follows():
     clean, spoiled = f.apply(_curve(d, force), tau), f.apply(_curve(d, broken), tau)
     assert torch.allclose(spoiled[0, :2], clean[0, :2], atol=1e-12, rtol=0)
     assert math.isnan(spoiled[0, 2])
+
+
+def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected():
+    folds = [_fold(k, 0.0, 0.0) for k in range(1, 5)]
+    folds += [
+        Fold(120.0, k, (), f.grid, f.target, f.target_sd, f.test) for k, f in enumerate(folds)
+    ]
+    d = np.linspace(0.0, 300.0, 30)
+    bumpy, flat = (d, 0.05 * np.sin(d / 30.0)), (d, 0.001 * np.sin(d / 30.0))
+
+    def fit(transfer):
+        return gap.EffectFit(
+            effect="offset",
+            params=np.zeros((8, 2)),
+            train_mse_before=np.full(8, 1e-3),
+            train_mse_after=np.full(8, 1e-5),
+            test_rmse_before=np.full(8, 0.1),
+            test_rmse_after=np.full(8, 0.05),
+            test_transfer=np.array(transfer),
+            lr=np.full(8, 50.0),
+            p_value=np.full(8, 0.025),
+            residual_before=[bumpy] * 8,
+            residual_after=[flat] * 8,
+        )
+
+    carries = gap.judge([fit([0.06] * 8)], folds, effects.REGISTRY)[0]
+    assert carries["verdict"] == "accepted"
+    patch = gap.judge([fit([0.06] * 4 + [0.12] * 4)], folds, effects.REGISTRY)[0]
+    assert patch["verdict"] == "rejected" and "other speed" in patch["failed"]
+    assert patch["per_speed"]["120"]["transfer_reduction_pct"] == pytest.approx(-20.0)

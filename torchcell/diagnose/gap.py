@@ -16,11 +16,15 @@ Either way :func:`assess` judges the result on the fold's left-out embryo.
 Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
 
 (a) held-out gain: mean over folds of the left-out RMSE before and after (before: the
-    baseline alone, as fitted or refitted), per speed; the
-    effect must reduce it by at least ``min_reduction_pct`` at every speed. Reported with
-    it, not a criterion: the gain when the effect's genes come from the other speed (the
-    median over its folds), both directions. An effect whose genes do not transfer (a
-    disturbance's phase, an embryo's own offset) can be real and still fail that;
+    baseline alone, as fitted or refitted), per speed; the effect must reduce it by at
+    least ``min_reduction_pct`` at every speed. And fitting one speed while predicting
+    the other, both directions: with each fold's effect genes replaced by the median of
+    the other speed's folds, the held-out RMSE must not rise (``min_transfer_pct``) at any
+    speed. Every effect's genes are in units that do not depend on the speed (µm of shift,
+    s of lag, Hz and phase at contact), and each fold fits a mean over nine embryos, so a
+    real instrument or contact effect carries over; genes that only patch one speed's
+    baseline misfit do not (on a null cohort, a joint refit's offset gained 25 % held out
+    at one speed and lost 25 % when transferred to it);
 (b) a comparison that pays for the extra genes: a parametric bootstrap of the likelihood
     ratio. The statistic is ``LR = n ln(MSE_before / MSE_after)`` on the fold's training
     target. Its null distribution comes from replicates of that target made of the
@@ -58,6 +62,7 @@ from torchcell.loocv import Problem, fitted_params
 
 THRESHOLDS = {
     "min_reduction_pct": 5.0,
+    "min_transfer_pct": 0.0,
     "alpha": 0.05,
     "min_signature_drop_pct": 20.0,
     "ambiguity_ratio": 0.25,
@@ -330,6 +335,14 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                     for v in per_speed.values()
                 ),
                 f"(a) held-out gain below {thresholds['min_reduction_pct']:g} % at some speed",
+            ),
+            (
+                all(
+                    v["transfer_reduction_pct"] >= thresholds["min_transfer_pct"]
+                    for v in per_speed.values()
+                ),
+                "(a) with the other speed's effect genes the held-out gain falls below "
+                f"{thresholds['min_transfer_pct']:g} % at some speed",
             ),
             (
                 lr_wins > len(folds) / 2,
