@@ -1,0 +1,54 @@
+"""The whole diagnosis of a CSV, end to end on a tiny cohort: the report and its resume."""
+
+import json
+
+import pytest
+
+from torchcell.diagnose.report import diagnose
+from torchcell.diagnose.synthetic import make_dataset
+from torchcell.mesh import build_mesh
+from torchcell.params import make_params
+
+BASE = make_params(m=1e-7, m_c=1e-7, k1=1.0, k2=0.5, b1=1e-3, b2=1e-2, kappa=1.0)
+TINY = dict(mesh="4x8", population=4, baseline_generations=1, generations=2, log=lambda *_: None)
+
+
+@pytest.fixture(scope="module")
+def cohort(tmp_path_factory):
+    frame = make_dataset(
+        {100.0: BASE, 120.0: BASE}, build_mesh(4, 8), "offset", {"d0": 10.0, "F0": 0.02},
+        seed=5, n_embryos=3, dt=1e-2,
+    )  # fmt: skip
+    path = tmp_path_factory.mktemp("data") / "cohort.csv"
+    frame.to_csv(path, index=False)
+    return path
+
+
+def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_path):
+    out = tmp_path / "diag"
+    payload = diagnose(cohort, out, ["offset"], joint_population=3, joint_generations=1, **TINY)
+    saved = json.loads((out / "report.json").read_text())
+    assert saved["top_effect"] == payload["top_effect"]
+    (row,) = saved["ranking"]
+    assert row["effect"] == "offset" and row["verdict"] in ("accepted", "rejected", "ambiguous")
+    assert set(row["params"]) == {"d0", "F0"}
+    refit = saved["refit"]
+    assert refit["mode"] == "joint" and set(refit["train_mse_mN2"]) == {"baseline", "offset"}
+    # The refitted baseline starts from the LOOCV fit, so it cannot be worse on training.
+    assert refit["train_mse_mN2"]["baseline"] <= refit["train_mse_loocv_fit_mN2"] * (1 + 1e-6)
+    assert "joint refits" in (out / "report.md").read_text()
+    lines = []
+    again = diagnose(
+        cohort, out, ["offset"], joint_population=3, joint_generations=1,
+        **{**TINY, "log": lines.append},
+    )  # fmt: skip
+    assert any("reusing the finished baseline fit" in x for x in lines)
+    assert any("resumed at generation 1" in x for x in lines)
+    assert again["ranking"][0]["params"] == row["params"]
+    with pytest.raises(ValueError, match="joint_checkpoint.pt: a checkpoint of a different"):
+        diagnose(cohort, out, ["offset"], joint_population=4, joint_generations=1, **TINY)
+
+
+def test_an_unknown_refit_mode_is_refused(cohort, tmp_path):
+    with pytest.raises(ValueError, match="refit must be one of"):
+        diagnose(cohort, tmp_path, ["offset"], refit="both", **TINY)
