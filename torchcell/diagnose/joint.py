@@ -20,6 +20,11 @@ the same start), so the gain an effect shows is not a luckier search. All arms' 
 individuals of a generation are simulated in one batch.
 
 A refit writes a checkpoint after every generation and resumes from it.
+
+Limits (measured, see the README): the outer GA is a local search from the fold's fit. On
+a cohort whose converged blind fit had absorbed an injected 20 µm offset, it stayed at the
+absorbed fit (d0 ≈ 0): where an effect and the baseline genes are nearly exchangeable at
+the data's noise level, several starts or a global search would be needed.
 """
 
 from __future__ import annotations
