@@ -12,7 +12,8 @@ effect refits — joint by default, --refit profile for the cheaper ones — and
 reading nothing but the CSV. Writes OUT/validation.json and
 OUT/validation.md: the confusion matrix (injected × diagnosed, with `none` and `ambiguous`
 columns), top-1 accuracy per strength, the false-positive rate on nulls, the rate of forced
-attributions on the out-of-catalogue effect, and recovered vs true effect genes.
+attributions on the out-of-catalogue effect, recovered vs true effect genes, and how
+converged each blind fit is (its training MSE against that of the generating genes).
 Resumable: a dataset whose report exists is not diagnosed again, and a finished blind
 baseline fit (DIR/diag/NAME/loocv) is reused.
 """
@@ -27,11 +28,12 @@ from pathlib import Path
 import torch
 
 from torchcell.cli import check_mesh, check_minimums
-from torchcell.diagnose import effects
+from torchcell.diagnose import effects, gap
 from torchcell.diagnose.report import diagnose
 from torchcell.diagnose.synthetic import make_dataset
 from torchcell.mesh import build_mesh, parse_mesh_spec
 from torchcell.params import GENES
+from torchcell.runner import load_run
 
 STRENGTHS = {
     "offset": {"weak": {"d0": 8.0, "F0": 0.015}, "strong": {"d0": 20.0, "F0": 0.04}},
@@ -103,6 +105,16 @@ def _datasets(args):
     return out
 
 
+def _convergence(loocv: Path, base: dict[float, torch.Tensor], device: str):
+    """Mean training MSE (mN²) over the folds of the blind baseline fit in ``loocv``, and of
+    the genes that generated the cohort (per speed, no scatter, no effect): how far the
+    blind fit is from converged."""
+    results, problem = load_run(loocv, device)
+    truth = torch.stack([base[f.speed] for f in problem.folds])
+    blind = gap.training_mse(gap.baseline(problem, results["folds"]))
+    return float(blind.mean()), float(gap.training_mse(gap.predict(problem, truth)).mean())
+
+
 def _diagnosed(report: dict) -> str:
     if report["top_effect"]:
         return report["top_effect"]
@@ -149,6 +161,7 @@ def main(argv=None) -> int:
                 log=lambda *_: None,
             )
         report = json.loads((diag / "report.json").read_text())
+        fit_mse, truth_mse = _convergence(diag / "loocv", base, args.device)
         found = _diagnosed(report)
         recovered = next((r["params"] for r in report["ranking"] if r["effect"] == effect), None)
         cases.append(
@@ -159,6 +172,8 @@ def main(argv=None) -> int:
                 "true": values,
                 "diagnosed": found,
                 "recovered": recovered,
+                "train_mse_blind_fit_mN2": fit_mse,
+                "train_mse_generating_genes_mN2": truth_mse,
             }
         )
         print(f"[{k + 1}] {name}: injected {effect or 'none'} -> diagnosed {found}", flush=True)
@@ -213,11 +228,14 @@ def _markdown(cases, s) -> str:
         f"False positives on nulls: {s['false_positive_rate_nulls']}",
         f"Forced attributions on the out-of-catalogue effect: {s['forced_attribution_rate_out_of_catalogue']}",
         "",
-        "| dataset | true | recovered (median over folds) |",
-        "|---|---|---|",
+        "| dataset | true | recovered (median over folds) | training MSE (mN²): blind fit / generating genes |",
+        "|---|---|---|---|",
     ]
     for c in cases:
-        lines.append(f"| {c['dataset']} | {c['true']} | {c['recovered']} |")
+        lines.append(
+            f"| {c['dataset']} | {c['true']} | {c['recovered']} | "
+            f"{c['train_mse_blind_fit_mN2']:.3g} / {c['train_mse_generating_genes_mN2']:.3g} |"
+        )
     return "\n".join(lines) + "\n"
 
 
