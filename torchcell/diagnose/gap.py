@@ -56,7 +56,7 @@ import numpy as np
 import torch
 
 from torchcell import ga
-from torchcell.diagnose.effects import Curve, Effect
+from torchcell.diagnose.effects import Curve, Effect, _interp
 from torchcell.diagnose.residuals import _binned
 from torchcell.loocv import Problem, fitted_params
 
@@ -87,6 +87,10 @@ class Baseline:
     t_s: torch.Tensor
     force_mN: torch.Tensor
 
+    def grid_curves(self) -> list[Curve]:
+        """Each fold's curve read at its training grid."""
+        return [self.curve(k, f.grid) for k, f in enumerate(self.problem.folds)]
+
     def curve(self, k: int, query_d) -> Curve:
         fold = self.problem.folds[k]
         return Curve(
@@ -105,19 +109,32 @@ def predict(problem: Problem, params: torch.Tensor) -> Baseline:
     dt = problem.dt
     t_end = max(max(f.test.deformation_um[-1], f.grid[-1]) / f.speed for f in problem.folds)
     t = torch.arange(0, math.ceil(t_end / dt) + 1, dtype=torch.float64) * dt
-    d = torch.stack([f.speed * t for f in problem.folds])
-    force = problem.force_mN(params, torch.arange(len(problem.folds)), d).double().cpu()
+    force = simulate_folds(problem, params, torch.arange(len(problem.folds)), t)
     return Baseline(problem, params, t, force)
+
+
+def simulate_folds(problem: Problem, params: torch.Tensor, fold: torch.Tensor, t) -> torch.Tensor:
+    """Force ``[n, T]`` (mN, float64, CPU; NaN after a failure) of genes ``params [n, 7]``
+    at the speeds of ``fold [n]``, at times ``t [T]`` (s)."""
+    d = torch.stack([problem.folds[k].speed * t for k in fold.tolist()])
+    return problem.force_mN(params, fold, d).double().cpu()
+
+
+def fold_targets(folds) -> torch.Tensor:
+    """The folds' training targets ``[F, S]`` (mN, float64)."""
+    return torch.stack([torch.as_tensor(f.target, dtype=torch.float64) for f in folds])
+
+
+def grid_mse(curves: list[Curve], targets: torch.Tensor) -> torch.Tensor:
+    """``[n]`` MSE (mN²) of each curve, read at its query points, against ``targets [n, S]``
+    (NaN where the curve is)."""
+    at_grid = torch.stack([_interp(c.query_t[None, :], c.t_s, c.force_mN)[0] for c in curves])
+    return ((at_grid - targets) ** 2).mean(1)
 
 
 def training_mse(base: Baseline) -> torch.Tensor:
     """``[F]`` training MSE (mN²) of each fold's ``base`` curve on its target."""
-    out = []
-    for k, f in enumerate(base.problem.folds):
-        c = base.curve(k, f.grid)
-        pred = np.interp(f.grid, c.t_s.numpy() * c.speed, c.force_mN.numpy())
-        out.append(float(np.mean((pred - f.target) ** 2)))
-    return torch.tensor(out, dtype=torch.float64)
+    return grid_mse(base.grid_curves(), fold_targets(base.problem.folds))
 
 
 def _unit_null(effect: Effect) -> torch.Tensor:
@@ -180,8 +197,7 @@ def profile_fit(base: Baseline, effect: Effect, config: ga.GAConfig, seed: int):
     """Fit ``effect``'s genes on top of every fold's ``base`` curve, the baseline genes held:
     the effect genes ``[F, g]`` and the training MSE after and at the null ``[F]``."""
     folds = base.problem.folds
-    train = [base.curve(k, f.grid) for k, f in enumerate(folds)]
-    targets = torch.stack([torch.as_tensor(f.target, dtype=torch.float64) for f in folds])
+    train, targets = base.grid_curves(), fold_targets(folds)
     owner = torch.arange(len(folds))
     u, after, before = _profile_fit(
         train, targets, owner, effect, config, seed, [f.key for f in folds]
@@ -226,8 +242,7 @@ def _bootstrap_lr(before: Baseline, effect: Effect, config, seed: int, n_rep: in
     each fold's ``before`` prediction plus AR(1) noise like its misfit (module docstring)."""
     folds = before.problem.folds
     n = len(folds)
-    train = [before.curve(k, f.grid) for k, f in enumerate(folds)]
-    targets = torch.stack([torch.as_tensor(f.target, dtype=torch.float64) for f in folds])
+    train, targets = before.grid_curves(), fold_targets(folds)
     null = effect.null(n)
     null_pred = torch.stack([effect.apply(train[k], null[k : k + 1])[0] for k in range(n)])
     gen = np.random.default_rng(seed)

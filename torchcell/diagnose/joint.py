@@ -36,8 +36,15 @@ from pathlib import Path
 import torch
 
 from torchcell import ga
-from torchcell.diagnose.effects import Curve, Effect, _interp
-from torchcell.diagnose.gap import Baseline, _profile_fit, _unit_null
+from torchcell.diagnose.effects import Curve, Effect
+from torchcell.diagnose.gap import (
+    Baseline,
+    _profile_fit,
+    _unit_null,
+    fold_targets,
+    grid_mse,
+    simulate_folds,
+)
 
 
 @dataclass(frozen=True)
@@ -108,7 +115,7 @@ def joint_refit(
         searches = [ga.Search.from_state_dict(st, outer, seed) for st in state["searches"]]
         found, generation = state["found"], state["generation"]
         log(f"joint refit: resumed at generation {generation}")
-    targets = torch.stack([torch.as_tensor(f.target, dtype=torch.float64) for f in folds])
+    targets = fold_targets(folds)
     # The search needs the curves up to the training grids' end, and a touch-point shift
     # (the offset's d0) beyond it.
     shift = max([max(-g.lower, g.upper) for e in effects for g in e.genes if g.name == "d0"] + [0])
@@ -119,38 +126,23 @@ def joint_refit(
         pending = [s.pending() for s in searches]
         rows = [s.u[fo, me] for s, (fo, me) in zip(searches, pending, strict=True)]
         fold_all = torch.cat([fo for fo, _ in pending])
-        u_all = torch.cat(rows)
-        fitness = []
-        if len(u_all):
-            d = torch.stack([folds[k].speed * t for k in fold_all.tolist()])
-            force = problem.force_mN(problem.params(u_all), fold_all, d).double().cpu()
-            start_row = 0
-            for a, (arm, (fo, _), u) in enumerate(zip(arms, pending, rows, strict=True)):
-                f_arm = force[start_row : start_row + len(u)]
-                start_row += len(u)
-                curves = [
-                    Curve(folds[k].speed, t, f_arm[i], torch.as_tensor(folds[k].grid))
-                    for i, k in enumerate(fo.tolist())
-                ]
-                incumbent = _incumbents(searches[a], found[a], arm)
-                fitness.append(
-                    _evaluate(
-                        arm,
-                        curves,
-                        targets[fo],
-                        u,
-                        fo,
-                        found[a],
-                        incumbent,
-                        inner,
-                        seed,
-                        generation,
-                    )
-                )
-        for s, f in zip(searches, fitness or [None] * len(searches), strict=True):
-            if s.done:
+        # Every search still running has unevaluated children, so the batch is not empty.
+        force = simulate_folds(problem, problem.params(torch.cat(rows)), fold_all, t)
+        start_row = 0
+        for a, (arm, (fo, _), u) in enumerate(zip(arms, pending, rows, strict=True)):
+            f_arm = force[start_row : start_row + len(u)]
+            start_row += len(u)
+            if searches[a].done:
                 continue
-            s.generation(lambda u, fold, f=f: f)
+            curves = [
+                Curve(folds[k].speed, t, f_arm[i], torch.as_tensor(folds[k].grid))
+                for i, k in enumerate(fo.tolist())
+            ]
+            incumbent = _incumbents(searches[a], found[a], arm)
+            f = _evaluate(
+                arm, curves, targets[fo], u, fo, found[a], incumbent, inner, seed, generation
+            )
+            searches[a].generation(lambda u, fold, f=f: f)
         generation += 1
         if checkpoint is not None:
             tmp = checkpoint.with_suffix(".tmp")
@@ -172,9 +164,7 @@ def joint_refit(
 
     winners = [s.winners() for s in searches]
     params = torch.cat([problem.params(u) for u, _ in winners])  # every arm's, one batch
-    fold_all = torch.arange(n_folds).repeat(len(arms))
-    d = torch.stack([folds[k].speed * base.t_s for k in fold_all.tolist()])
-    force = problem.force_mN(params, fold_all, d).double().cpu()
+    force = simulate_folds(problem, params, torch.arange(n_folds).repeat(len(arms)), base.t_s)
     per_arm = [
         Baseline(
             problem,
@@ -226,8 +216,7 @@ def _evaluate(
     n = len(curves)
     # As it is (the baseline, or an effect at its null): NaN where the simulation failed
     # before the end of the training grid.
-    at_grid = torch.stack([_interp(c.query_t[None, :], c.t_s, c.force_mN)[0] for c in curves])
-    mse = ((at_grid - targets) ** 2).mean(1)
+    mse = grid_mse(curves, targets)
     ok = torch.isfinite(mse)
     mse = torch.where(ok, mse, math.inf)
     if arm is None:
