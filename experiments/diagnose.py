@@ -23,7 +23,7 @@ import sys
 
 from torchcell.cli import check_mesh, check_minimums
 from torchcell.diagnose import effects
-from torchcell.diagnose.report import diagnose
+from torchcell.diagnose.report import REFITS, diagnose
 
 
 def parse_args(argv=None):
@@ -39,7 +39,7 @@ def parse_args(argv=None):
     p.add_argument("--generations", type=int, default=30, help="GA generations per effect fit")
     p.add_argument(
         "--refit",
-        choices=("joint", "profile"),
+        choices=REFITS,
         default="joint",
         help="joint: refit the baseline genes with each effect; profile: hold them",
     )

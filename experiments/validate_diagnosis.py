@@ -29,7 +29,7 @@ import torch
 
 from torchcell.cli import check_mesh, check_minimums
 from torchcell.diagnose import effects, gap
-from torchcell.diagnose.report import diagnose
+from torchcell.diagnose.report import REFITS, diagnose
 from torchcell.diagnose.synthetic import make_dataset
 from torchcell.mesh import build_mesh, parse_mesh_spec
 from torchcell.params import GENES
@@ -58,7 +58,7 @@ def parse_args(argv=None):
     p.add_argument("--population", type=int, default=12)
     p.add_argument("--baseline-generations", type=int, default=15)
     p.add_argument("--generations", type=int, default=20, help="GA generations per effect fit")
-    p.add_argument("--refit", choices=("joint", "profile"), default="joint")
+    p.add_argument("--refit", choices=REFITS, default="joint")
     p.add_argument("--joint-population", type=int, default=12)
     p.add_argument("--joint-generations", type=int, default=10)
     p.add_argument("--noise-mN", type=float, default=0.02)
