@@ -43,12 +43,19 @@ def parse_args(argv=None):
         default="joint",
         help="joint: refit the baseline genes with each effect; profile: hold them",
     )
-    p.add_argument("--joint-population", type=int, default=12, help="joint refit's outer GA")
-    p.add_argument("--joint-generations", type=int, default=10, help="joint refit's outer GA")
+    p.add_argument("--joint-population", type=int, default=8, help="joint refit's outer GA")
+    p.add_argument("--joint-generations", type=int, default=4, help="joint refit's outer GA")
     p.add_argument("--mesh", default="12x24", help="baseline fit's mesh (RINGSxPER_RING)")
-    p.add_argument("--population", type=int, default=20, help="baseline fit's GA population")
+    p.add_argument("--population", type=int, default=12, help="baseline fit's GA population")
     p.add_argument(
-        "--baseline-generations", type=int, default=60, help="baseline fit's GA maximum generations"
+        "--baseline-generations", type=int, default=12, help="baseline fit's GA maximum generations"
+    )
+    p.add_argument("--restarts", type=int, default=4, help="baseline fit's GA runs per fold")
+    p.add_argument(
+        "--polish",
+        type=int,
+        default=10,
+        help="Levenberg–Marquardt iterations after the baseline fit and after each joint refit",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
@@ -71,11 +78,14 @@ def parse_args(argv=None):
             ("--population", args.population, 2),
             ("--joint-population", args.joint_population, 3),
             ("--joint-generations", args.joint_generations, 1),
+            ("--restarts", args.restarts, 1),
+            ("--polish", args.polish, 0),
         ],
     )
     if args.quick:
         args.generations, args.mesh, args.population, args.baseline_generations = 5, "6x12", 8, 3
         args.joint_population, args.joint_generations = 4, 2
+        args.restarts, args.polish = 1, 2
     return args
 
 
@@ -91,6 +101,8 @@ def main(argv=None) -> int:
             mesh=args.mesh,
             population=args.population,
             baseline_generations=args.baseline_generations,
+            restarts=args.restarts,
+            polish=args.polish,
             generations=args.generations,
             refit=args.refit,
             joint_population=args.joint_population,

@@ -56,11 +56,13 @@ def parse_args(argv=None):
     p.add_argument("--strengths", default="weak,strong")
     p.add_argument("--mesh", default="6x12", help="mesh of the truth and of the blind fits")
     p.add_argument("--population", type=int, default=12)
-    p.add_argument("--baseline-generations", type=int, default=15)
+    p.add_argument("--baseline-generations", type=int, default=12)
+    p.add_argument("--restarts", type=int, default=4, help="baseline fit's GA runs per fold")
+    p.add_argument("--polish", type=int, default=10, help="Levenberg–Marquardt iterations")
     p.add_argument("--generations", type=int, default=20, help="GA generations per effect fit")
     p.add_argument("--refit", choices=REFITS, default="joint")
-    p.add_argument("--joint-population", type=int, default=12)
-    p.add_argument("--joint-generations", type=int, default=10)
+    p.add_argument("--joint-population", type=int, default=8)
+    p.add_argument("--joint-generations", type=int, default=4)
     p.add_argument("--noise-mN", type=float, default=0.02)
     p.add_argument("--scatter", type=float, default=0.15)
     p.add_argument("--seed", type=int, default=0)
@@ -79,6 +81,8 @@ def parse_args(argv=None):
             ("--generations", args.generations, 1),
             ("--joint-population", args.joint_population, 3),
             ("--joint-generations", args.joint_generations, 1),
+            ("--restarts", args.restarts, 1),
+            ("--polish", args.polish, 0),
         ],
     )
     return args
@@ -152,6 +156,8 @@ def main(argv=None) -> int:
                 mesh=args.mesh,
                 population=args.population,
                 baseline_generations=args.baseline_generations,
+                restarts=args.restarts,
+                polish=args.polish,
                 generations=args.generations,
                 refit=args.refit,
                 joint_population=args.joint_population,

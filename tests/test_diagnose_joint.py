@@ -111,3 +111,24 @@ def test_an_interrupted_joint_refit_resumes_to_the_same_result(tmp_path):
     assert torch.equal(resumed.before.params, whole.before.params)
     with pytest.raises(ValueError, match="different joint refit"):
         joint.joint_refit(base, [offset], outer, inner, seed=4, checkpoint=path)
+
+
+def test_the_polish_takes_every_arm_to_its_own_optimum():
+    folds = _folds(3)
+    base = _absorbed_baseline(folds)
+    offset = effects.get("offset")
+    outer = ga.GAConfig(population=6, max_generations=3, tolerance=0.0)
+    inner = ga.GAConfig(population=8, max_generations=4, tolerance=0.0)
+    quiet = dict(seed=1, spread=0.1, log=lambda *_: None)
+    rough = joint.joint_refit(base, [offset], outer, inner, **quiet)
+    fine = joint.joint_refit(base, [offset], outer, inner, polish=15, **quiet)
+    for arm in (None, "offset"):
+        assert (fine.mse[arm] <= rough.mse[arm]).all()
+    # Noise-free data from a shifted power law: the joint polish recovers it exactly ...
+    assert (fine.mse["offset"] < 1e-8).all()
+    assert torch.allclose(fine.values["offset"], torch.tensor([[D0, F0]] * 3).double(), atol=0.05)
+    assert torch.allclose(
+        fine.after["offset"].params[:, 1], torch.tensor(TRUE_P).double(), atol=1e-3
+    )
+    # ... while the baseline alone stays at the best unshifted power law's error.
+    assert (fine.mse[None] > 1e3 * fine.mse["offset"]).all()

@@ -10,7 +10,10 @@ from torchcell.mesh import build_mesh
 from torchcell.params import make_params
 
 BASE = make_params(m=1e-7, m_c=1e-7, k1=1.0, k2=0.5, b1=1e-3, b2=1e-2, kappa=1.0)
-TINY = dict(mesh="4x8", population=4, baseline_generations=1, generations=2, log=lambda *_: None)
+TINY = dict(
+    mesh="4x8", population=4, baseline_generations=1, restarts=2, polish=2, generations=2,
+    log=lambda *_: None,
+)  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -34,6 +37,7 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
     assert set(row["params"]) == {"d0", "F0"}
     refit = saved["refit"]
     assert refit["mode"] == "joint" and set(refit["train_mse_mN2"]) == {"baseline", "offset"}
+    assert refit["polish_iterations"] == 2
     # The refitted baseline starts from the LOOCV fit, so it cannot be worse on training.
     assert refit["train_mse_mN2"]["baseline"] <= refit["train_mse_loocv_fit_mN2"] * (1 + 1e-6)
     assert "joint refits" in (out / "report.md").read_text()

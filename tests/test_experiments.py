@@ -74,9 +74,28 @@ def test_diagnose_refuses_bad_flags_naming_them(argv, message, capsys):
     assert message in capsys.readouterr().err
 
 
-def test_diagnose_defaults_to_joint_refits_and_quick_shrinks_them():
+SIZES = (
+    "population",
+    "baseline_generations",
+    "restarts",
+    "polish",
+    "generations",
+    "joint_population",
+    "joint_generations",
+)
+
+
+def test_diagnose_flags_default_to_the_library_and_quick_shrinks_them():
+    import inspect
+
+    from torchcell.diagnose.report import diagnose as library
+
+    defaults = {k: v.default for k, v in inspect.signature(library).parameters.items()}
     diagnose = _script("diagnose")
     args = diagnose.parse_args([])
-    assert (args.refit, args.joint_population, args.joint_generations) == ("joint", 12, 10)
+    assert args.refit == defaults["refit"] == "joint"
+    for name in (*SIZES, "mesh", "seed"):
+        assert getattr(args, name) == defaults[name], name
     quick = diagnose.parse_args(["--quick"])
-    assert (quick.joint_population, quick.joint_generations) == (4, 2)
+    assert all(getattr(quick, n) <= getattr(args, n) for n in SIZES)
+    assert quick.polish > 0 and quick.mesh == "6x12"

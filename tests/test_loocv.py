@@ -128,3 +128,32 @@ def test_an_interrupted_run_resumes_to_exactly_the_uninterrupted_result(tmp_path
         runner.run(_settings(seed=1), tmp_path / "cut", resume=True, log=_quiet)
     resumed = runner.run(_settings(), tmp_path / "cut", resume=True, log=_quiet)
     assert resumed["folds"] == full["folds"]
+
+
+def test_restarts_and_polish_never_fit_worse_than_the_single_ga(tmp_path, monkeypatch):
+    single = runner.run(_settings(), tmp_path / "single", log=_quiet)["folds"]
+    both = runner.run(_settings(restarts=2, polish=2), tmp_path / "both", log=_quiet)["folds"]
+    for one, two in zip(single, both, strict=True):
+        # Restart 0 is the single run's GA, so the best GA winner can only improve on it,
+        # and the polish only lowers the training MSE of the winner it starts from.
+        assert two["train_mse_ga_mN2"] <= one["train_mse_mN2"]
+        assert two["train_mse_mN2"] <= two["train_mse_ga_mN2"]
+        assert two["restart"] in (0, 1)
+    assert (
+        sum(t["train_mse_mN2"] < o["train_mse_mN2"] for o, t in zip(single, both, strict=True)) >= 5
+    )
+
+    # The polish is in the checkpoint: a resumed finished run does not polish again.
+    def refuse(*_, **__):
+        raise AssertionError("polished again")
+
+    monkeypatch.setattr(runner, "levenberg_marquardt", refuse)
+    again = runner.run(_settings(restarts=2, polish=2), tmp_path / "both", resume=True, log=_quiet)
+    assert again["folds"] == both
+
+
+def test_bad_restarts_or_polish_are_refused():
+    with pytest.raises(ValueError, match="restarts >= 1 and polish >= 0"):
+        _settings(restarts=0)
+    with pytest.raises(ValueError, match="restarts >= 1 and polish >= 0"):
+        _settings(polish=-1)

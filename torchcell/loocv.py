@@ -126,12 +126,16 @@ class Problem:
         result = simulate(params, self.speed[fold], deformation, self.mesh, self.config, dt=self.dt)
         return result.force / 1000.0
 
+    def residual(self, u: torch.Tensor, fold: torch.Tensor) -> torch.Tensor:
+        """Simulated minus target force (mN) ``[n, S]`` of unit genes ``u [n, 7]`` on the
+        grids of ``fold [n]`` (float64, CPU; NaN where the simulation failed)."""
+        fold = fold.to(self.grid.device)
+        force = self.force_mN(self.params(u), fold, self.grid[fold])
+        return (force - self.target[fold]).to(torch.float64).cpu()
+
     def __call__(self, u: torch.Tensor, fold: torch.Tensor) -> torch.Tensor:
         """MSE (mN²) ``[n]`` of unit genes ``u [n, 7]`` on the targets of ``fold [n]``."""
-        dev = self.grid.device
-        fold = fold.to(dev)
-        force = self.force_mN(self.params(u), fold, self.grid[fold])
-        return ((force - self.target[fold]) ** 2).mean(1).to(torch.float64).cpu()
+        return (self.residual(u, fold) ** 2).mean(1)
 
 
 @dataclass(frozen=True)

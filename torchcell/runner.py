@@ -2,7 +2,8 @@
 
 Everything is written under one ``logdir``::
 
-    checkpoint.pt            after every generation (atomic: written aside, then renamed)
+    checkpoint.pt            after every generation and after the polish (atomic: written
+                             aside, then renamed)
     tb/speed100/fold03/ …    TensorBoard, one run per fold: fitness/best, fitness/mean per
                              generation; test/rmse_mN, test/baseline_rmse_mN and an image
                              of the prediction at the end
@@ -12,6 +13,18 @@ A run refuses a ``logdir`` that holds a previous run unless asked to ``resume`` 
 settings must match the checkpoint's) or ``force`` (which deletes only the files above).
 Ctrl-C saves the last complete generation and says how to resume; a resumed run ends
 exactly where an uninterrupted one would (the GA's generators are in the checkpoint).
+
+Two settings go beyond the thesis's single GA per fold (both off by default, so the
+thesis preset is unchanged):
+
+- ``restarts``: independent GA runs per fold (each its own generator; restart 0 is the
+  run the default gives). A GA population collapses into one basin; on synthetic cohorts
+  a 12 × 15 GA put about half the folds in a basin whose training MSE is 100× that of the
+  best one, and the restarts of a fold land in different basins;
+- ``polish``: Levenberg–Marquardt iterations (:mod:`torchcell.polish`) from every
+  restart's winner, all in one batch. Each fold keeps the restart whose polished genes fit
+  its training target best. Every start comes from the fold's own data, so the held-out
+  embryo stays out of its fit.
 """
 
 from __future__ import annotations
@@ -37,6 +50,7 @@ from torchcell.ga import GAConfig, Search
 from torchcell.loocv import Problem, evaluate_folds, make_folds, summarize_speed
 from torchcell.mesh import build_mesh, parse_mesh_spec
 from torchcell.params import GENES
+from torchcell.polish import levenberg_marquardt
 
 OUTPUTS = ("checkpoint.pt", "results.csv", "results.json", "tb", "figures")
 
@@ -56,6 +70,15 @@ class RunSettings:
     n_points: int = 40
     dt: float = 2.5e-3
     dtype: str = "float32"
+    restarts: int = 1
+    polish: int = 0
+
+    def __post_init__(self):
+        if self.restarts < 1 or self.polish < 0:
+            raise ValueError(
+                f"RunSettings: need restarts >= 1 and polish >= 0; got {self.restarts}, "
+                f"{self.polish}"
+            )
 
     def as_dict(self) -> dict:
         d = dataclasses.asdict(self)
@@ -77,8 +100,12 @@ def _atomic_write(path: Path, write) -> None:
     os.replace(tmp, path)
 
 
-def _save_checkpoint(path: Path, settings: RunSettings, state: dict, elapsed: float) -> None:
+def _save_checkpoint(
+    path: Path, settings: RunSettings, state: dict, elapsed: float, polish=None
+) -> None:
     payload = {"settings": settings.as_dict(), "search": state, "elapsed_s": elapsed}
+    if polish is not None:
+        payload["polish"] = polish
     _atomic_write(path, lambda f: torch.save(payload, f))
 
 
@@ -92,7 +119,9 @@ def _prepare_logdir(logdir: Path, settings: RunSettings, resume: bool, force: bo
         if not checkpoint.exists():
             raise ValueError(f"--resume: no checkpoint at {checkpoint}")
         saved = torch.load(checkpoint, weights_only=False)
-        theirs, ours = saved["settings"], settings.as_dict()
+        # A setting added after the checkpoint was written has its default there.
+        theirs = {**RunSettings(data="", data_sha256="").as_dict(), **saved["settings"]}
+        ours = settings.as_dict()
         diff = [k for k in ours if theirs.get(k) != ours[k]]
         if diff:
             detail = "; ".join(f"{k}: checkpoint {theirs.get(k)!r}, now {ours[k]!r}" for k in diff)
@@ -139,16 +168,38 @@ def load_run(logdir, device: str = "cpu") -> tuple[dict, Problem]:
     return results, problem_of(settings, device)
 
 
+RESTART_KEY = 1_000_000  # restart r of a fold searches with key fold.key + r · RESTART_KEY
+
+
+def _fold_history(search: Search, n_folds: int) -> tuple[list[list[float]], list[list[float]]]:
+    """Per fold, the best (over its restarts) and the mean (of its restarts' means) fitness
+    per generation; a restart that stopped early keeps its last value."""
+    best, mean = [], []
+    for k in range(n_folds):
+        runs = [i for i in range(k, search.n_folds, n_folds) if search.best[i]]
+        length = max((len(search.best[i]) for i in runs), default=0)
+
+        def at(history, g):
+            return history[min(g, len(history) - 1)]
+
+        best.append([min(at(search.best[i], g) for i in runs) for g in range(length)])
+        mean.append([float(np.mean([at(search.mean[i], g) for i in runs])) for g in range(length)])
+    return best, mean
+
+
 def _progress(search: Search, folds, generation_s: float, elapsed: float) -> str:
+    best_h, mean_h = _fold_history(search, len(folds))
     parts = []
     for speed in sorted({f.speed for f in folds}):
         idx = [k for k, f in enumerate(folds) if f.speed == speed]
-        best = [search.best[k][-1] for k in idx if search.best[k]]
-        mean = [search.mean[k][-1] for k in idx if search.mean[k]]
-        running = sum(search.reason[k] is None for k in idx)
+        best = [best_h[k][-1] for k in idx if best_h[k]]
+        mean = [mean_h[k][-1] for k in idx if mean_h[k]]
+        running = sum(
+            search.reason[i] is None for i in range(search.n_folds) if i % len(folds) in idx
+        )
         parts.append(
             f"{speed:g} µm/s best {np.median(best):.3e} mean {np.median(mean):.3e} "
-            f"running {running}/{len(idx)}"
+            f"running {running}/{search.n_folds // len(folds) * len(idx)}"
         )
     gen = max(len(b) for b in search.best)
     return (
@@ -176,27 +227,32 @@ def run(
     logdir.mkdir(parents=True, exist_ok=True)
     problem = problem_of(settings, device)
     folds = problem.folds
-    keys = [f.key for f in folds]
+    n_folds = len(folds)
+    owner = torch.arange(n_folds).repeat(settings.restarts)  # the fold of each restart
+    keys = [f.key + r * RESTART_KEY for r in range(settings.restarts) for f in folds]
     if saved is None:
-        search = Search(len(folds), len(GENES), settings.ga, settings.seed, keys)
+        search = Search(len(keys), len(GENES), settings.ga, settings.seed, keys)
         elapsed = 0.0
     else:
         search = Search.from_state_dict(saved["search"], settings.ga, settings.seed)
         elapsed = float(saved["elapsed_s"])
         log(f"resuming {logdir} at generation {max(len(b) for b in search.best)}")
+    logged = [len(b) for b in _fold_history(search, n_folds)[0]]
     writers = {
-        k: SummaryWriter(
-            str(logdir / "tb" / f.name), purge_step=len(search.best[k]) + 1 if saved else None
-        )
+        k: SummaryWriter(str(logdir / "tb" / f.name), purge_step=logged[k] + 1 if saved else None)
         for k, f in enumerate(folds)
     }
     checkpoint = logdir / "checkpoint.pt"
+
+    def objective(u, fold):
+        return problem(u, owner[fold])
+
     try:
         while not search.done:
             snapshot = search.state_dict()
             t0 = time.perf_counter()
             try:
-                ran = search.generation(problem)
+                search.generation(objective)
             except KeyboardInterrupt:
                 _save_checkpoint(checkpoint, settings, snapshot, elapsed)
                 gen = max(len(b) for b in snapshot["best"])
@@ -208,37 +264,77 @@ def run(
             took = time.perf_counter() - t0
             elapsed += took
             _save_checkpoint(checkpoint, settings, search.state_dict(), elapsed)
-            for k in ran:
-                step = len(search.best[k])
-                writers[k].add_scalar("fitness/best", search.best[k][-1], step)
-                writers[k].add_scalar("fitness/mean", search.mean[k][-1], step)
+            best, mean = _fold_history(search, n_folds)
+            for k in range(n_folds):
+                for step in range(logged[k] + 1, len(best[k]) + 1):
+                    writers[k].add_scalar("fitness/best", best[k][step - 1], step)
+                    writers[k].add_scalar("fitness/mean", mean[k][step - 1], step)
+                logged[k] = len(best[k])
             log(_progress(search, folds, took, elapsed))
-        results = _finish(search, problem, folds, settings, logdir, writers, elapsed)
+        polished = saved.get("polish") if saved is not None else None
+        if polished is None:
+            t0 = time.perf_counter()
+            polished = _polish(search, problem, owner, settings.polish, log)
+            elapsed += time.perf_counter() - t0
+            _save_checkpoint(checkpoint, settings, search.state_dict(), elapsed, polished)
+        results = _finish(search, polished, problem, folds, settings, logdir, writers, elapsed)
     finally:
         for w in writers.values():
             w.close()
     return results
 
 
-def _finish(search, problem, folds, settings, logdir: Path, writers, elapsed) -> dict:
+def _polish(search: Search, problem: Problem, owner, iterations: int, log) -> dict:
+    """Every restart's GA winner, polished by ``iterations`` of Levenberg–Marquardt (none:
+    as the GA left it), then each fold's best restart: ``u [F, 7]``, its training MSE and
+    the GA's, which restart, and the polish's cost history and stopping reason."""
     u, fitness = search.winners()
-    params = problem.params(u)
+    n_folds = int(owner.max()) + 1
+    if iterations > 0:
+        log(f"polishing {len(u)} GA winners ({iterations} Levenberg–Marquardt iterations) ...")
+        result = levenberg_marquardt(
+            lambda x, fold: problem.residual(x, owner[fold]), u, iterations=iterations, log=log
+        )
+        u, cost, history, reason = result.u, result.cost, result.history, result.reason
+    else:
+        cost, history, reason = fitness, [[float(c)] for c in fitness], ["off"] * len(u)
+    pick = cost.reshape(-1, n_folds).argmin(0)  # the restart that fits each fold best
+    rows = pick * n_folds + torch.arange(n_folds)
+    ga_best = fitness.reshape(-1, n_folds).min(0).values
+    return {
+        "u": u[rows],
+        "train_mse": cost[rows],
+        "train_mse_ga": ga_best,
+        "restart": pick,
+        "history": [history[i] for i in rows.tolist()],
+        "reason": [reason[i] for i in rows.tolist()],
+    }
+
+
+def _finish(search, polished, problem, folds, settings, logdir: Path, writers, elapsed) -> dict:
+    params = problem.params(polished["u"])
     tests = evaluate_folds(problem, params)
+    best, mean = _fold_history(search, len(folds))
     rows = []
     for k, (fold, test) in enumerate(zip(folds, tests, strict=True)):
         row = {
             "speed_um_s": fold.speed,
             "left_out": fold.left_out,
             **{g: float(params[k, j]) for j, g in enumerate(GENES)},
-            "train_mse_mN2": float(fitness[k]),
+            "train_mse_mN2": float(polished["train_mse"][k]),
             "test_rmse_mN": test.test_rmse_mN,
             "baseline_rmse_mN": test.baseline_rmse_mN,
             "test_rmse_full_mN": test.test_rmse_full_mN,
-            "generations": len(search.best[k]),
+            "generations": len(best[k]),
             "stopped_by": search.reason[k],
+            "train_mse_ga_mN2": float(polished["train_mse_ga"][k]),
+            "restart": int(polished["restart"][k]),
+            "polish_stopped_by": polished["reason"][k],
         }
         rows.append(row)
         w = writers[k]
+        for i, c in enumerate(polished["history"][k]):
+            w.add_scalar("polish/train_mse", c, i)
         w.add_scalar("test/rmse_mN", test.test_rmse_mN, row["generations"])
         w.add_scalar("test/baseline_rmse_mN", test.baseline_rmse_mN, row["generations"])
         fig, ax = figures.subplots(figsize=(5, 3.5))
@@ -256,7 +352,7 @@ def _finish(search, problem, folds, settings, logdir: Path, writers, elapsed) ->
         "summary": summary,
     }
     _write_results(logdir, rows, results)
-    _write_figures(logdir, search, folds, tests, settings)
+    _write_figures(logdir, best, mean, folds, tests, settings)
     return results
 
 
@@ -276,15 +372,15 @@ def _json_default(value):
     raise TypeError(f"not JSON serialisable: {type(value)}")
 
 
-def _write_figures(logdir: Path, search, folds, tests, settings) -> None:
+def _write_figures(logdir: Path, best, mean, folds, tests, settings) -> None:
     out = logdir / "figures"
     out.mkdir(exist_ok=True)
     for speed in settings.speeds:
         idx = [k for k, f in enumerate(folds) if f.speed == speed]
         tag = f"{speed:g}"
         fig = figures.fitness_history(
-            [search.best[k] for k in idx],
-            [search.mean[k] for k in idx],
+            [best[k] for k in idx],
+            [mean[k] for k in idx],
             [f"embryo {folds[k].left_out} out" for k in idx],
             f"{tag} µm/s",
         )

@@ -125,10 +125,15 @@ def fold_targets(folds) -> torch.Tensor:
     return torch.stack([torch.as_tensor(f.target, dtype=torch.float64) for f in folds])
 
 
+def grid_curve(curve: Curve) -> torch.Tensor:
+    """The force ``[Q]`` (mN) of ``curve`` read at its query points."""
+    return _interp(curve.query_t[None, :], curve.t_s, curve.force_mN)[0]
+
+
 def grid_mse(curves: list[Curve], targets: torch.Tensor) -> torch.Tensor:
     """``[n]`` MSE (mN²) of each curve, read at its query points, against ``targets [n, S]``
     (NaN where the curve is)."""
-    at_grid = torch.stack([_interp(c.query_t[None, :], c.t_s, c.force_mN)[0] for c in curves])
+    at_grid = torch.stack([grid_curve(c) for c in curves])
     return ((at_grid - targets) ** 2).mean(1)
 
 

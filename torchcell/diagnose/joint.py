@@ -19,7 +19,13 @@ and a cloud around them, and the arms share their random numbers (the same GA ke
 the same start), so the gain an effect shows is not a luckier search. All arms' pending
 individuals of a generation are simulated in one batch.
 
-A refit writes a checkpoint after every generation and resumes from it.
+With ``polish > 0`` every arm's GA winner is then polished by Levenberg–Marquardt over
+all its genes, the baseline's and the effect's together (:func:`polish_arms`), the same
+number of iterations for every arm: the GA alone leaves the arms unequally converged (an
+effect arm gets an inner fit for every outer individual, the baseline arm none).
+
+A refit writes a checkpoint after every generation and after the polish, and resumes
+from it.
 
 Limits (measured, see the README): the outer GA is a local search from the fold's fit. On
 a cohort whose converged blind fit had absorbed an injected 20 µm offset, it stayed at the
@@ -42,9 +48,11 @@ from torchcell.diagnose.gap import (
     _profile_fit,
     _unit_null,
     fold_targets,
+    grid_curve,
     grid_mse,
     simulate_folds,
 )
+from torchcell.polish import levenberg_marquardt
 
 
 @dataclass(frozen=True)
@@ -81,9 +89,11 @@ def joint_refit(
     spread: float = 0.03,
     checkpoint: Path | None = None,
     log=print,
+    polish: int = 0,
 ) -> JointFit:
     """Refit the baseline alone and jointly with each of ``effects`` on every fold of
-    ``base`` (module docstring); ``outer`` and ``inner`` configure the two GAs."""
+    ``base`` (module docstring); ``outer`` and ``inner`` configure the two GAs, ``polish``
+    is the number of Levenberg–Marquardt iterations after them."""
     problem = base.problem
     folds = problem.folds
     n_folds = len(folds)
@@ -97,6 +107,7 @@ def joint_refit(
         "seed": seed,
         "spread": spread,
         "params": base.params.tolist(),
+        "polish": polish,
     }
     searches = [ga.Search(n_folds, base.params.shape[1], outer, seed, keys) for _ in arms]
     start = _start(base, searches[0], spread, seed)
@@ -105,6 +116,7 @@ def joint_refit(
     # Inner-fit unit genes of every evaluated individual, by arm, fold and its unit genes.
     found: list[dict] = [{} for _ in arms]
     generation = 0
+    polished = None
     if checkpoint is not None and checkpoint.exists():
         state = torch.load(checkpoint, weights_only=False)
         if state["settings"] != settings:
@@ -114,6 +126,7 @@ def joint_refit(
             )
         searches = [ga.Search.from_state_dict(st, outer, seed) for st in state["searches"]]
         found, generation = state["found"], state["generation"]
+        polished = state.get("polished")
         log(f"joint refit: resumed at generation {generation}")
     targets = fold_targets(folds)
     # The search needs the curves up to the training grids' end, and a touch-point shift
@@ -144,18 +157,7 @@ def joint_refit(
             )
             searches[a].generation(lambda u, fold, f=f: f)
         generation += 1
-        if checkpoint is not None:
-            tmp = checkpoint.with_suffix(".tmp")
-            torch.save(
-                {
-                    "settings": settings,
-                    "searches": [s.state_dict() for s in searches],
-                    "found": found,
-                    "generation": generation,
-                },
-                tmp,
-            )
-            tmp.replace(checkpoint)
+        _save(checkpoint, settings, searches, found, generation, None)
         best = [sum(s.best[k][-1] for k in range(n_folds)) / n_folds for s in searches]
         log(
             f"joint refit: generation {generation}/{outer.max_generations}; mean best training MSE "
@@ -163,6 +165,18 @@ def joint_refit(
         )
 
     winners = [s.winners() for s in searches]
+    u_eff = [None] + [
+        torch.stack([found[a][(k, _key(winners[a][0][k]))] for k in range(n_folds)])
+        for a in range(1, len(arms))
+    ]
+    if polish > 0 and polished is None:
+        polished = polish_arms(
+            problem, arms, [u for u, _ in winners], u_eff, t, targets, polish, log
+        )
+        _save(checkpoint, settings, searches, found, generation, polished)
+    if polished is not None:
+        winners = [(u, m) for u, m in zip(polished["u"], polished["mse"], strict=True)]
+        u_eff = polished["u_eff"]
     params = torch.cat([problem.params(u) for u, _ in winners])  # every arm's, one batch
     force = simulate_folds(problem, params, torch.arange(n_folds).repeat(len(arms)), base.t_s)
     per_arm = [
@@ -174,11 +188,7 @@ def joint_refit(
         )
         for a in range(len(arms))
     ]
-    values = {}
-    for a, arm in enumerate(arms[1:], start=1):
-        u_best = winners[a][0]
-        unit = torch.stack([found[a][(k, _key(u_best[k]))] for k in range(n_folds)])
-        values[arm.name] = arm.decode(unit)
+    values = {arm.name: arm.decode(u_eff[a]) for a, arm in enumerate(arms) if arm is not None}
     return JointFit(
         before=per_arm[0],
         after={arm.name: per_arm[a] for a, arm in enumerate(arms) if arm is not None},
@@ -186,6 +196,71 @@ def joint_refit(
         mse={n: w[1] for n, w in zip(names, winners, strict=True)},
         best={n: s.best for n, s in zip(names, searches, strict=True)},
     )
+
+
+def _save(checkpoint, settings, searches, found, generation, polished) -> None:
+    if checkpoint is None:
+        return
+    tmp = checkpoint.with_suffix(".tmp")
+    state = {
+        "settings": settings,
+        "searches": [s.state_dict() for s in searches],
+        "found": found,
+        "generation": generation,
+        "polished": polished,
+    }
+    torch.save(state, tmp)
+    tmp.replace(checkpoint)
+
+
+def polish_arms(problem, arms, u_base, u_eff, t, targets, iterations: int, log=print) -> dict:
+    """Levenberg–Marquardt over each arm's baseline and effect genes together, every arm
+    and fold one problem of one batched polish (:func:`torchcell.polish.levenberg_marquardt`).
+
+    ``u_base``: per arm the baseline unit genes ``[F, 7]``; ``u_eff``: per arm the effect's
+    unit genes ``[F, g]`` (``None`` for the baseline arm); the curves are simulated at
+    times ``t`` and compared with ``targets [F, S]``. Candidates that share baseline genes
+    (the effect genes' Jacobian columns, arms at the same point) share one simulation.
+    Returns per arm the polished ``u`` and ``u_eff`` and the training ``mse [F]``.
+    """
+    folds = problem.folds
+    n_folds, n_arms = len(folds), len(arms)
+    n_base = u_base[0].shape[1]
+    width = max(len(a.genes) if a is not None else 0 for a in arms)
+    x0 = torch.zeros(n_arms * n_folds, n_base + width, dtype=torch.float64)
+    for a, arm in enumerate(arms):
+        rows = slice(a * n_folds, (a + 1) * n_folds)
+        x0[rows, :n_base] = u_base[a]
+        if arm is not None:
+            x0[rows, n_base : n_base + len(arm.genes)] = u_eff[a]
+    arm_of = torch.arange(n_arms).repeat_interleave(n_folds)
+    fold_of = torch.arange(n_folds).repeat(n_arms)
+    grids = [torch.as_tensor(f.grid, dtype=torch.float64) for f in folds]
+
+    def residual(x, row):
+        fold = fold_of[row]
+        key = torch.cat([x[:, :n_base], fold[:, None].to(x)], 1)
+        unique, inverse = torch.unique(key, dim=0, return_inverse=True)
+        force = simulate_folds(problem, problem.params(unique[:, :n_base]), unique[:, -1].long(), t)
+        out = torch.empty(len(x), targets.shape[1], dtype=torch.float64)
+        for i, (k, a) in enumerate(zip(fold.tolist(), arm_of[row].tolist(), strict=True)):
+            curve = Curve(folds[k].speed, t, force[inverse[i]], grids[k])
+            arm = arms[a]
+            genes = x[i : i + 1, n_base : n_base + (len(arm.genes) if arm else 0)]
+            values = arm.decode(genes) if arm is not None else None
+            out[i] = (arm.apply(curve, values)[0] if arm else grid_curve(curve)) - targets[k]
+        return out
+
+    result = levenberg_marquardt(residual, x0, iterations=iterations, log=log)
+    u = result.u.reshape(n_arms, n_folds, -1)
+    return {
+        "u": [u[a, :, :n_base] for a in range(n_arms)],
+        "u_eff": [
+            u[a, :, n_base : n_base + len(arm.genes)] if arm is not None else None
+            for a, arm in enumerate(arms)
+        ],
+        "mse": list(result.cost.reshape(n_arms, n_folds)),
+    }
 
 
 def _key(u: torch.Tensor) -> bytes:

@@ -13,7 +13,7 @@ from torchcell.runner import RunSettings, file_sha256, load_run, run
 
 
 def _baseline_fit(
-    data, out: Path, loocv, mesh, population, baseline_generations, seed, device, log
+    data, out: Path, loocv, mesh, ga_config, restarts, polish, seed, device, log
 ) -> Path:
     if loocv:
         path = Path(loocv)
@@ -28,8 +28,10 @@ def _baseline_fit(
         data=str(data),
         data_sha256=file_sha256(data),
         mesh=mesh,
-        ga=ga.GAConfig(population=population, max_generations=baseline_generations),
+        ga=ga_config,
         seed=seed,
+        restarts=restarts,
+        polish=polish,
     )
     resume = (logdir / "checkpoint.pt").exists()
     run(settings, logdir, device=device, resume=resume, log=log)
@@ -43,12 +45,14 @@ def diagnose(
     *,
     loocv=None,
     mesh: str = "12x24",
-    population: int = 20,
-    baseline_generations: int = 60,
+    population: int = 12,
+    baseline_generations: int = 12,
+    restarts: int = 4,
+    polish: int = 10,
     generations: int = 30,
     refit: str = "joint",
-    joint_population: int = 12,
-    joint_generations: int = 10,
+    joint_population: int = 8,
+    joint_generations: int = 4,
     seed: int = 0,
     device: str = "cpu",
     log=print,
@@ -60,7 +64,13 @@ def diagnose(
     refitted with it, :mod:`torchcell.diagnose.joint`, an outer GA of
     ``joint_population × joint_generations`` per arm) or ``"profile"`` (the baseline genes
     held at the fold's fit: cheaper, blind to effects the baseline fit absorbed).
-    ``generations`` is the effect GA's (profile fits, inner fits' budget and bootstrap)."""
+    ``generations`` is the effect GA's (profile fits, inner fits' budget and bootstrap).
+
+    The baseline fit (unless ``loocv`` names a finished one) is ``restarts`` GAs of
+    ``population × baseline_generations`` per fold, each winner polished by ``polish``
+    Levenberg–Marquardt iterations (:mod:`torchcell.runner`); a joint refit polishes every
+    arm by as many. A diagnosis is only as good as the baseline fit's convergence: an
+    unconverged fit leaves a misfit that any effect can patch."""
     if refit not in REFITS:
         raise ValueError(f"diagnose: refit must be one of {REFITS}; got {refit!r}")
     out = Path(out)
@@ -68,8 +78,9 @@ def diagnose(
     names = list(effect_names) if effect_names is not None else effects.implemented()
     chosen = [effects.get(n) for n in names]
     t0 = time.perf_counter()
+    baseline_ga = ga.GAConfig(population=population, max_generations=baseline_generations)
     loocv_dir = _baseline_fit(
-        data, out, loocv, mesh, population, baseline_generations, seed, device, log
+        data, out, loocv, mesh, baseline_ga, restarts, polish, seed, device, log
     )
     results, problem = load_run(loocv_dir, device)
     folds = problem.folds
@@ -90,7 +101,14 @@ def diagnose(
         )
         inner = ga.GAConfig(population=16, max_generations=max(1, generations // 2), tolerance=0.0)
         jf = joint.joint_refit(
-            base, chosen, outer, inner, seed, checkpoint=out / "joint_checkpoint.pt", log=log
+            base,
+            chosen,
+            outer,
+            inner,
+            seed,
+            checkpoint=out / "joint_checkpoint.pt",
+            log=log,
+            polish=polish,
         )
         fits = [
             gap.assess(
@@ -109,6 +127,7 @@ def diagnose(
             {
                 "outer_population": joint_population,
                 "outer_generations": joint_generations,
+                "polish_iterations": polish,
                 "inner_population": inner.population,
                 "inner_generations": inner.max_generations,
                 "train_mse_loocv_fit_mN2": float(gap.training_mse(base).mean()),
@@ -151,7 +170,9 @@ def _refit_lines(refit: dict) -> list[str]:
         f"Joint refits: an outer GA of {refit['outer_population']} × "
         f"{refit['outer_generations']} generations over the baseline genes per effect, and "
         "for the baseline alone (the 'before'), each from the fold's fit; inner GAs of "
-        f"{refit['inner_population']} × {refit['inner_generations']} over the effect genes. "
+        f"{refit['inner_population']} × {refit['inner_generations']} over the effect genes; "
+        f"then {refit.get('polish_iterations', 0)} Levenberg–Marquardt iterations over all "
+        "genes of every arm. "
         f"Mean training MSE (mN²): LOOCV fit {refit['train_mse_loocv_fit_mN2']:.3g}; "
         f"after refit {mse}.",
         "",

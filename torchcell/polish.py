@@ -1,0 +1,141 @@
+"""A batched local polish of GA winners: Levenberg–Marquardt in unit coordinates.
+
+The GA finds the basin; it is slow to reach the bottom of it (a 12 × 15 GA left blind fits
+of synthetic cohorts 4–10× above the training MSE of the genes that made them). A
+least-squares method that uses the residual's shape converges there in a few iterations.
+
+Every fold is its own problem, all stepped together. Per iteration and fold:
+
+1. the Jacobian of the residual ``r [S]`` by forward differences in the unit coordinates
+   ``u [G]`` (a step ``h``, taken backwards at the upper bound): ``G`` evaluations;
+2. Marquardt steps ``(JᵀJ + λ (D + εI)) δ = −Jᵀ r`` with ``D = diag(JᵀJ)``, for several
+   damping values ``λ`` at once (``λ`` times :data:`DAMPING_TRIALS`), each clipped to the
+   unit box: ``len(DAMPING_TRIALS)`` evaluations;
+3. the best trial is taken if it lowers the cost (then ``λ`` becomes the damping that won,
+   divided by 3), otherwise the fold stays and ``λ`` grows 100×.
+
+All evaluations of all folds in an iteration form one batch. A fold stops when an accepted
+step improves its cost by less than ``tolerance`` (relative), when ``λ`` exceeds
+``max_damping`` (no descent direction left), or after ``iterations``. The cost never rises:
+the start is kept unless a trial beats it. A failed evaluation (NaN residual) is a rejected
+trial; a Jacobian column that cannot be formed is zero (that gene is held this iteration).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import torch
+
+DAMPING_TRIALS = (0.1, 1.0, 10.0)
+
+
+@dataclass(frozen=True)
+class PolishResult:
+    """The polished unit genes ``u [F, G]``, their cost (mean squared residual) ``[F]``,
+    the cost before ``[F]``, each fold's cost per iteration and why it stopped."""
+
+    u: torch.Tensor
+    cost: torch.Tensor
+    cost_before: torch.Tensor
+    history: list[list[float]]
+    reason: list[str]
+
+
+def levenberg_marquardt(
+    residual: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    u0: torch.Tensor,
+    iterations: int = 10,
+    h: float = 1e-3,
+    damping: float = 1e-2,
+    tolerance: float = 1e-4,
+    max_damping: float = 1e6,
+    log=None,
+) -> PolishResult:
+    """Polish ``u0 [F, G]`` (unit coordinates in ``[0, 1]``) to lower each fold's mean
+    squared residual. ``residual(u [n, G], fold [n]) -> [n, S]`` evaluates a batch of
+    candidates of the given folds (NaN where one failed). See the module docstring."""
+    if u0.ndim != 2:
+        raise ValueError(f"levenberg_marquardt: u0 must be [folds, genes]; got {tuple(u0.shape)}")
+    if iterations < 0 or h <= 0 or damping <= 0:
+        raise ValueError(
+            f"levenberg_marquardt: need iterations >= 0, h > 0, damping > 0; got "
+            f"{iterations}, {h}, {damping}"
+        )
+    n_folds, n_genes = u0.shape
+    u = u0.to(torch.float64).clamp(0.0, 1.0).clone()
+    r = residual(u, torch.arange(n_folds)).to(torch.float64)
+    cost = _cost(r)
+    cost_before = cost.clone()
+    lam = torch.full((n_folds,), float(damping), dtype=torch.float64)
+    history = [[float(c)] for c in cost]
+    reason = [None if math.isfinite(float(c)) else "start failed" for c in cost]
+    jac: dict[int, torch.Tensor] = {}
+    trials = torch.tensor(DAMPING_TRIALS, dtype=torch.float64)
+    for it in range(iterations):
+        active = [k for k in range(n_folds) if reason[k] is None]
+        if not active:
+            break
+        # One batch: the Jacobian columns of folds that moved, then every active fold's trials.
+        need = [k for k in active if k not in jac]
+        steps = torch.where(u[need] + h > 1.0, -h, h)  # [n, G]
+        probes = u[need][:, None, :] + torch.diag_embed(steps)  # [n, G, G]
+        a = torch.tensor(active)
+        jtj = torch.zeros(len(active), n_genes, n_genes, dtype=torch.float64)
+        jtr = torch.zeros(len(active), n_genes, dtype=torch.float64)
+        n_probe = len(need) * n_genes
+        if need:
+            r_probe = residual(
+                probes.reshape(-1, n_genes), torch.tensor(need).repeat_interleave(n_genes)
+            ).to(torch.float64)
+            r_probe = r_probe.reshape(len(need), n_genes, -1)
+            for i, k in enumerate(need):
+                j = (r_probe[i] - r[k]) / steps[i][:, None]  # [G, S]
+                jac[k] = torch.nan_to_num(j, nan=0.0, posinf=0.0, neginf=0.0).T  # [S, G]
+        for i, k in enumerate(active):
+            jtj[i] = jac[k].T @ jac[k]
+            jtr[i] = jac[k].T @ r[k]
+        scale = torch.diagonal(jtj, dim1=1, dim2=2)  # [n, G]
+        eps = (1e-9 * scale.amax(1, keepdim=True)).clamp_min(1e-30)
+        lams = lam[a][:, None] * trials  # [n, K]
+        system = jtj[:, None] + lams[..., None, None] * torch.diag_embed(scale + eps)[:, None]
+        delta = torch.linalg.solve(system, -jtr[:, None, :, None])[..., 0]
+        cand = (u[a][:, None, :] + delta).clamp(0.0, 1.0)  # [n, K, G]
+        r_cand = residual(cand.reshape(-1, n_genes), a.repeat_interleave(len(trials))).to(
+            torch.float64
+        )
+        c_cand = _cost(r_cand).reshape(len(active), len(trials))
+        best = c_cand.argmin(1)
+        for i, k in enumerate(active):
+            c_new = float(c_cand[i, best[i]])
+            if c_new < float(cost[k]):
+                gain = (float(cost[k]) - c_new) / float(cost[k])
+                u[k] = cand[i, best[i]]
+                r[k] = r_cand.reshape(len(active), len(trials), -1)[i, best[i]]
+                cost[k] = c_new
+                lam[k] = lams[i, best[i]] / 3.0
+                jac.pop(k)
+                if gain < tolerance:
+                    reason[k] = "tolerance"
+            else:
+                lam[k] = lam[k] * 100.0
+                if lam[k] > max_damping:
+                    reason[k] = "no descent"
+            history[k].append(float(cost[k]))
+        if log is not None:
+            finite = cost[torch.isfinite(cost)]
+            med = float(finite.median()) if finite.numel() else math.inf
+            log(
+                f"polish: iteration {it + 1}/{iterations}, {n_probe + cand.shape[0] * len(trials)} "
+                f"evaluations, median cost {med:.4g}, running {sum(x is None for x in reason)}"
+            )
+    reason = [x if x is not None else "iterations" for x in reason]
+    return PolishResult(u=u, cost=cost, cost_before=cost_before, history=history, reason=reason)
+
+
+def _cost(r: torch.Tensor) -> torch.Tensor:
+    """Mean squared residual per row; ``inf`` where a row is not finite."""
+    c = (r * r).mean(-1)
+    return torch.where(torch.isfinite(c), c, math.inf)
