@@ -37,6 +37,15 @@ def parse_args(argv=None):
     p.add_argument("--tolerance", type=float, default=1e-5, help="stall tolerance (thesis: 1e-5)")
     p.add_argument("--window", type=int, default=10, help="stall window (generations)")
     p.add_argument("--elite", type=int, default=2)
+    p.add_argument(
+        "--restarts", type=int, default=1, help="independent GA runs per fold (thesis: 1)"
+    )
+    p.add_argument(
+        "--polish",
+        type=int,
+        default=0,
+        help="Levenberg–Marquardt iterations on every restart's winner (thesis: 0)",
+    )
     p.add_argument("--n-points", type=int, default=40, help="training grid points per fold")
     p.add_argument("--dt", type=float, default=2.5e-3, help="time step (s)")
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
@@ -59,6 +68,8 @@ def parse_args(argv=None):
             ("--window", args.window, 1),
             ("--n-points", args.n_points, 2),
             ("--tolerance", args.tolerance, 0),
+            ("--restarts", args.restarts, 1),
+            ("--polish", args.polish, 0),
         ],
     )
     if not args.dt > 0:
@@ -95,6 +106,8 @@ def main(argv=None) -> int:
         n_points=args.n_points,
         dt=args.dt,
         dtype=args.dtype,
+        restarts=args.restarts,
+        polish=args.polish,
     )
     t0 = time.perf_counter()
     try:

@@ -211,3 +211,16 @@ def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected(
     patch = gap.judge([fit([0.06] * 4 + [0.12] * 4)], folds, effects.REGISTRY)[0]
     assert patch["verdict"] == "rejected" and "other speed" in patch["failed"]
     assert patch["per_speed"]["120"]["transfer_reduction_pct"] == pytest.approx(-20.0)
+
+
+def test_a_phase_gene_has_a_circular_median_and_interval():
+    phi = effects.get("periodic_disturbance").genes[2]
+    assert phi.circular
+    values = torch.tensor([6.2, 0.1, 0.2, 6.1, 0.05, 0.15])
+    mid, lo, hi = phi.summary(values)
+    # A linear median of phases either side of 0 = 2π would be ~3.1 rad, opposite to all.
+    assert min(mid, 2 * math.pi - mid) < 0.2
+    assert lo == pytest.approx(6.1 - 2 * math.pi, abs=0.05) and hi == pytest.approx(0.2, abs=0.05)
+    # A linear gene keeps the ordinary median and 5–95 % percentiles.
+    amp = effects.get("periodic_disturbance").genes[0]
+    assert amp.summary(torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0]))[0] == 3.0

@@ -132,3 +132,21 @@ def test_the_polish_takes_every_arm_to_its_own_optimum():
     )
     # ... while the baseline alone stays at the best unshifted power law's error.
     assert (fine.mse[None] > 1e3 * fine.mse["offset"]).all()
+
+
+def test_a_finished_polish_is_kept_in_the_checkpoint(tmp_path, monkeypatch):
+    folds = _folds(2)
+    base = _absorbed_baseline(folds)
+    offset = effects.get("offset")
+    outer = ga.GAConfig(population=4, max_generations=2, tolerance=0.0)
+    inner = ga.GAConfig(population=6, max_generations=2, tolerance=0.0)
+    kw = dict(seed=2, checkpoint=tmp_path / "joint.pt", log=lambda *_: None, polish=3)
+    first = joint.joint_refit(base, [offset], outer, inner, **kw)
+
+    def refuse(*_, **__):
+        raise AssertionError("polished again")
+
+    monkeypatch.setattr(joint, "levenberg_marquardt", refuse)
+    again = joint.joint_refit(base, [offset], outer, inner, **kw)
+    assert torch.equal(again.values["offset"], first.values["offset"])
+    assert torch.equal(again.mse[None], first.mse[None])

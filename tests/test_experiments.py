@@ -25,6 +25,8 @@ def _script(name):
         (["--dt", "0"], "--dt"),
         (["--elite", "20"], "--elite"),
         (["--speed", "110"], "--speed"),
+        (["--restarts", "0"], "--restarts"),
+        (["--polish", "-1"], "--polish"),
         (["--device", "cuda:7"], "--device"),
     ],
 )
@@ -64,6 +66,8 @@ def test_mesh_study_refuses_bad_meshes(capsys):
         (["--refit", "both"], "--refit"),
         (["--joint-population", "2"], "--joint-population"),
         (["--joint-generations", "0"], "--joint-generations"),
+        (["--restarts", "0"], "--restarts"),
+        (["--polish", "-2"], "--polish"),
         (["--effects", "offset,stiffening"], "--effects"),
     ],
 )

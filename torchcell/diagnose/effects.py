@@ -30,7 +30,8 @@ import torch
 
 @dataclass(frozen=True)
 class Gene:
-    """An extra gene: bounds, the null value (exact baseline), log or linear search, unit."""
+    """An extra gene: bounds, the null value (exact baseline), log or linear search, unit;
+    ``circular`` for an angle whose bounds are one period apart (a phase)."""
 
     name: str
     lower: float
@@ -38,11 +39,30 @@ class Gene:
     null: float
     log: bool
     unit: str
+    circular: bool = False
 
     def decode(self, u: torch.Tensor) -> torch.Tensor:
         if self.log:
             return self.lower * (self.upper / self.lower) ** u
         return self.lower + u * (self.upper - self.lower)
+
+    def summary(self, values: torch.Tensor, q: float = 5.0) -> tuple[float, float, float]:
+        """``(median, q-th, (100 − q)-th percentile)`` of ``values [n]`` across folds.
+
+        A circular gene's median is the medoid: the sample with the least summed arc
+        distance to the others (a linear median of phases near 0 and 2π would land near π,
+        far from both). Its percentiles are of the arcs from it, so the interval may wrap
+        past the bounds (``lower`` ≤ median, the ends need not be)."""
+        v = torch.as_tensor(values, dtype=torch.float64).flatten()
+        if not self.circular:
+            lo, mid, hi = torch.quantile(v, torch.tensor([q, 50.0, 100 - q]).double() / 100)
+            return float(mid), float(lo), float(hi)
+        period = self.upper - self.lower
+        arc = torch.remainder(v[None, :] - v[:, None] + period / 2, period) - period / 2
+        medoid = v[arc.abs().sum(1).argmin()]
+        spread = torch.remainder(v - medoid + period / 2, period) - period / 2
+        lo, hi = torch.quantile(spread, torch.tensor([q, 100 - q]).double() / 100)
+        return float(medoid), float(medoid + lo), float(medoid + hi)
 
 
 @dataclass(frozen=True, eq=False)
@@ -134,6 +154,11 @@ class Effect:
         """Gene values ``[n, genes]`` from unit coordinates ``u [n, genes]``."""
         return torch.stack([g.decode(u[:, i]) for i, g in enumerate(self.genes)], 1)
 
+    def median(self, values: torch.Tensor) -> torch.Tensor:
+        """The median of effect genes ``values [n, genes]`` across folds ``[genes]``
+        (circular genes: :meth:`Gene.summary`)."""
+        return torch.tensor([g.summary(values[:, i])[0] for i, g in enumerate(self.genes)])
+
     def null(self, n: int = 1, dtype=torch.float64) -> torch.Tensor:
         return torch.tensor([[g.null for g in self.genes]] * n, dtype=dtype)
 
@@ -166,7 +191,7 @@ REGISTRY: dict[str, Effect] = {
             (
                 Gene("A", 0.0, 0.1, 0.0, False, "mN"),
                 Gene("f", 0.5, 6.0, 1.0, True, "Hz"),
-                Gene("phi", 0.0, 2 * math.pi, 0.0, False, "rad"),
+                Gene("phi", 0.0, 2 * math.pi, 0.0, False, "rad", circular=True),
             ),
             _periodic,
         ),

@@ -222,7 +222,7 @@ def _ar1_replicates(residual: np.ndarray, n_rep: int, gen: np.random.Generator) 
     return out
 
 
-def _other_speed_genes(values: torch.Tensor, speeds: list[float]) -> torch.Tensor:
+def _other_speed_genes(effect: Effect, values: torch.Tensor, speeds: list[float]) -> torch.Tensor:
     """Per fold, the median effect genes of the folds at the other speed (fit one speed,
     predict the other); a fold's own genes where there is no other speed."""
     out = values.clone()
@@ -230,7 +230,7 @@ def _other_speed_genes(values: torch.Tensor, speeds: list[float]) -> torch.Tenso
     for s in speeds_t.unique():
         other = speeds_t != s
         if other.any():
-            out[speeds_t == s] = values[other].median(0).values
+            out[speeds_t == s] = effect.median(values[other]).to(values)
     return out
 
 
@@ -289,7 +289,7 @@ def assess(
     lr_rep = _bootstrap_lr(before, effect, config, seed, n_rep)
     p_value = (1 + (lr_rep >= lr[:, None]).sum(1)) / (1 + n_rep)
     null = effect.null(len(folds))
-    transferred = _other_speed_genes(values, [f.speed for f in folds])
+    transferred = _other_speed_genes(effect, values, [f.speed for f in folds])
     test_before, test_after, test_transfer, res_b, res_a = [], [], [], [], []
     for k, f in enumerate(folds):
         d, measured = f.test.deformation_um, f.test.force_mN
@@ -347,6 +347,8 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "signature_drop_pct": float(100 * (sig_b - sig_a) / sig_b) if sig_b > 0 else 0.0,
             }
         before, after = fit.test_rmse_before.mean(), fit.test_rmse_after.mean()
+        genes = effects[fit.effect].genes
+        summaries = [g.summary(torch.from_numpy(fit.params[:, i])) for i, g in enumerate(genes)]
         lr_wins = int((fit.p_value <= thresholds["alpha"]).sum())
         checks = [
             (
@@ -389,13 +391,9 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "per_speed": per_speed,
                 "lr_wins": lr_wins,
                 "p_value_median": float(np.median(fit.p_value)),
-                "params": {
-                    g.name: float(np.median(fit.params[:, i]))
-                    for i, g in enumerate(effects[fit.effect].genes)
-                },
+                "params": {g.name: s[0] for g, s in zip(genes, summaries, strict=True)},
                 "params_interval": {
-                    g.name: [float(np.percentile(fit.params[:, i], q)) for q in (5, 95)]
-                    for i, g in enumerate(effects[fit.effect].genes)
+                    g.name: [s[1], s[2]] for g, s in zip(genes, summaries, strict=True)
                 },
             }
         )
