@@ -150,3 +150,42 @@ def test_a_finished_polish_is_kept_in_the_checkpoint(tmp_path, monkeypatch):
     again = joint.joint_refit(base, [offset], outer, inner, **kw)
     assert torch.equal(again.values["offset"], first.values["offset"])
     assert torch.equal(again.mse[None], first.mse[None])
+
+
+def test_the_baseline_jacobian_matches_the_power_laws_derivatives():
+    folds = _folds(2)
+    base = _absorbed_baseline(folds)
+    jac = gap.baseline_jacobian(base, h=1e-6)  # [F, S, 2]
+    problem = base.problem
+    a, p = base.params[0]
+    d = torch.as_tensor(folds[0].grid) / 100.0
+    span = (problem.upper / problem.lower).log()  # d gene / d unit = gene · ln(hi / lo)
+    expected = torch.stack(
+        [d**p * a * span[0], a * d**p * d.clamp_min(1e-300).log() * p * span[1]], 1
+    )
+    # (to 1 %: the curve is read from the simulated time grid by linear interpolation)
+    assert torch.allclose(jac[0, 1:], expected[1:], rtol=1e-2, atol=1e-6)
+    project = gap._complement(jac)
+    assert torch.allclose(project @ jac, torch.zeros_like(jac), atol=1e-9)
+    assert torch.allclose(project @ project, project, atol=1e-9)
+
+
+def test_the_joint_bootstrap_gives_no_credit_for_what_the_baseline_genes_fit():
+    # An "effect" that scales the curve by (1 + c) is a change of the gene a: refitting
+    # the baseline genes absorbs it, so its bootstrap likelihood ratios vanish.
+    scale = effects.Effect(
+        "scale",
+        "output",
+        "the curve times (1 + c)",
+        (effects.Gene("c", -0.5, 0.5, 0.0, False, "–"),),
+        lambda curve, values: (1 + values[:, :1]) * gap.grid_curve(curve)[None, :],
+    )
+    folds = _folds(2)
+    base = _absorbed_baseline(folds)
+    cfg = ga.GAConfig(population=12, max_generations=10, tolerance=0.0)
+    plain = gap._bootstrap_lr(base, scale, cfg, seed=0, n_rep=9)
+    joint_lr = gap._bootstrap_lr(
+        base, scale, cfg, seed=0, n_rep=9, jacobian=gap.baseline_jacobian(base)
+    )
+    assert (plain > 0.05).mean() > 0.5
+    assert np.abs(joint_lr).max() < 1e-6

@@ -31,8 +31,9 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     baseline prediction plus AR(1) noise with the lag-1 autocorrelation and mean square of
     the fold's baseline residual (the residuals are strongly correlated; white noise would
     make any smooth correction look significant), each refitted by a profile fit (all
-    replicates of all folds in one batched GA; for a joint refit an approximation, see
-    :func:`assess`). The fold's p-value is
+    replicates of all folds in one batched GA; for a joint refit the baseline genes are
+    refitted too, linearised about the refitted baseline, see :func:`assess`). The fold's
+    p-value is
     ``(1 + #{LR_rep ≥ LR}) / (1 + n_rep)``; the effect must reach ``p ≤ alpha`` in a
     majority of folds. The bootstrap needs no χ² calibration, which fails where a null
     sits on a bound (as several do);
@@ -173,19 +174,25 @@ class EffectFit:
     residual_after: list
 
 
-def _profile_fit(train, targets, owner, effect: Effect, config, seed: int, keys, start=None):
+def _profile_fit(
+    train, targets, owner, effect: Effect, config, seed: int, keys, start=None, project=None
+):
     """Fit ``effect``'s genes to each target ``[T, S]`` on top of the baseline curve
     ``train[owner[t]]``, every target its own GA fold; return the winners' unit genes
     ``[T, g]``, the MSE after ``[T]`` and at the null ``[T]``. The null competes in every
-    first population, and so do the unit genes ``start [T, g]`` if given."""
+    first population, and so do the unit genes ``start [T, g]`` if given. With
+    ``project [F, S, S]`` the misfit of a target of curve ``k`` is measured after the
+    projection ``project[k]`` (see :func:`_bootstrap_lr`)."""
     n = len(targets)
 
     def objective(u, fold):
         out = torch.empty(len(u), dtype=torch.float64)
         for k in owner[fold].unique().tolist():  # one effect evaluation per baseline curve
             rows = (owner[fold] == k).nonzero()[:, 0]
-            pred = effect.apply(train[k], effect.decode(u[rows]))
-            out[rows] = ((pred - targets[fold[rows]]) ** 2).mean(1)
+            misfit = effect.apply(train[k], effect.decode(u[rows])) - targets[fold[rows]]
+            if project is not None:
+                misfit = misfit @ project[k].T
+            out[rows] = (misfit**2).mean(1)
         return out
 
     search = ga.Search(n, len(effect.genes), config, seed, keys)
@@ -242,9 +249,51 @@ def fit_effect(
     return assess(base, base, effect, values, before, after, config, seed, n_rep)
 
 
-def _bootstrap_lr(before: Baseline, effect: Effect, config, seed: int, n_rep: int) -> np.ndarray:
+def baseline_jacobian(base: Baseline, h: float = 1e-3) -> torch.Tensor:
+    """``[F, S, 7]`` derivative of each fold's curve at its training grid with respect to
+    its baseline genes in the GA's unit coordinates, by forward differences (a step ``h``,
+    backwards at the upper bound): 7 simulations per fold, one batch."""
+    problem = base.problem
+    folds = problem.folds
+    n, genes = base.params.shape
+    u = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
+    step = torch.where(u + h > 1.0, -h, h)  # [F, 7]
+    probes = (u[:, None, :] + torch.diag_embed(step)).reshape(-1, genes)
+    fold = torch.arange(n).repeat_interleave(genes)
+    t_fit = max(f.grid[-1] / f.speed for f in folds)
+    t = base.t_s[base.t_s <= t_fit + problem.dt]
+    force = simulate_folds(problem, problem.params(probes), fold, t)
+    curves = [
+        Curve(folds[k].speed, t, force[i], torch.as_tensor(folds[k].grid))
+        for i, k in enumerate(fold.tolist())
+    ]
+    probed = torch.stack([grid_curve(c) for c in curves]).reshape(n, genes, -1)
+    at = torch.stack([grid_curve(c) for c in base.grid_curves()])  # [F, S]
+    jac = (probed - at[:, None, :]) / step[..., None]
+    return torch.nan_to_num(jac, nan=0.0, posinf=0.0, neginf=0.0).transpose(1, 2)
+
+
+def _complement(jacobian: torch.Tensor, rtol: float = 1e-8) -> torch.Tensor:
+    """``[F, S, S]`` orthogonal projectors onto the complement of each Jacobian's columns
+    (directions the baseline genes cannot follow, to first order)."""
+    out = []
+    for j in jacobian:
+        q, s, _ = torch.linalg.svd(j, full_matrices=False)
+        q = q[:, s > rtol * s.max().clamp_min(1e-300)]
+        out.append(torch.eye(j.shape[0], dtype=j.dtype) - q @ q.T)
+    return torch.stack(out)
+
+
+def _bootstrap_lr(
+    before: Baseline, effect: Effect, config, seed: int, n_rep: int, jacobian=None
+) -> np.ndarray:
     """``[F, n_rep]`` likelihood ratios of ``effect`` profile-fitted to replicates made of
-    each fold's ``before`` prediction plus AR(1) noise like its misfit (module docstring)."""
+    each fold's ``before`` prediction plus AR(1) noise like its misfit (module docstring).
+
+    With the baseline's ``jacobian [F, S, 7]`` (:func:`baseline_jacobian`; for joint
+    refits) the baseline genes are refitted to each replicate too, to first order: both
+    fits are measured in the complement of the Jacobian's columns, where the baseline
+    genes cannot follow, so the effect gets no credit for what they would fit anyway."""
     folds = before.problem.folds
     n = len(folds)
     train, targets = before.grid_curves(), fold_targets(folds)
@@ -256,7 +305,10 @@ def _bootstrap_lr(before: Baseline, effect: Effect, config, seed: int, n_rep: in
     replicates = null_pred.repeat_interleave(n_rep, 0) + torch.from_numpy(noise)
     owner = torch.arange(n).repeat_interleave(n_rep)
     keys = [f.key * 100 + j + 1 for f in folds for j in range(n_rep)]
-    _, after, null_mse = _profile_fit(train, replicates, owner, effect, config, seed, keys)
+    project = None if jacobian is None else _complement(jacobian)
+    _, after, null_mse = _profile_fit(
+        train, replicates, owner, effect, config, seed, keys, project=project
+    )
     lr = targets.shape[1] * torch.log(null_mse.clamp_min(1e-300) / after.clamp_min(1e-300))
     return lr.reshape(n, n_rep).numpy()
 
@@ -271,6 +323,7 @@ def assess(
     config: ga.GAConfig,
     seed: int,
     n_rep: int = 39,
+    jacobian: torch.Tensor | None = None,
 ) -> EffectFit:
     """The evidence for ``effect`` on each fold: the model without it is ``before`` (its
     training MSE ``mse_before [F]``), with it ``after``'s genes plus the effect genes
@@ -279,14 +332,15 @@ def assess(
 
     The likelihood ratio's null distribution is bootstrapped about ``before``, with the
     effect genes profile-fitted to each replicate (module docstring). For a joint refit
-    that is an approximation: the replicates do not refit the baseline genes too (that
-    would cost a baseline fit per replicate), so the test is exact only where the effect
-    and the baseline genes are fitted independently of each other.
+    pass ``jacobian`` (:func:`baseline_jacobian` of ``before``): the replicates then refit
+    the baseline genes too, linearised (:func:`_bootstrap_lr`), where a full refit per
+    replicate would cost a baseline fit each. Without it the null distribution ignores
+    what the refitted baseline genes absorb, and the test is too lenient.
     """
     folds = before.problem.folds
     n_pts = len(folds[0].grid)
     lr = (n_pts * torch.log(mse_before.clamp_min(1e-300) / mse_after.clamp_min(1e-300))).numpy()
-    lr_rep = _bootstrap_lr(before, effect, config, seed, n_rep)
+    lr_rep = _bootstrap_lr(before, effect, config, seed, n_rep, jacobian)
     p_value = (1 + (lr_rep >= lr[:, None]).sum(1)) / (1 + n_rep)
     null = effect.null(len(folds))
     transferred = _other_speed_genes(effect, values, [f.speed for f in folds])

@@ -110,6 +110,7 @@ def diagnose(
             log=log,
             polish=polish,
         )
+        jacobian = gap.baseline_jacobian(jf.before)  # for the bootstrap's baseline refits
         fits = [
             gap.assess(
                 jf.before,
@@ -120,6 +121,7 @@ def diagnose(
                 jf.mse[e.name],
                 cfg,
                 seed,
+                jacobian=jacobian,
             )  # fmt: skip
             for e in chosen
         ]
