@@ -224,3 +224,23 @@ def test_a_phase_gene_has_a_circular_median_and_interval():
     # A linear gene keeps the ordinary median and 5–95 % percentiles.
     amp = effects.get("periodic_disturbance").genes[0]
     assert amp.summary(torch.tensor([1.0, 2.0, 3.0, 4.0, 5.0]))[0] == 3.0
+
+
+def test_a_composed_effect_is_its_first_part_at_the_second_ones_null():
+    offset, ripple = effects.get("offset"), effects.get("periodic_disturbance")
+    both = effects.compose(offset, ripple)
+    assert both.name == "offset+periodic_disturbance" and len(both.genes) == 5
+    t = torch.linspace(0, 4, 401, dtype=torch.float64)
+    curve = effects.Curve(
+        100.0, t, 0.002 * (100 * t) ** 1.5 / 100, torch.linspace(0, 350, 30).double()
+    )
+    first = torch.tensor([[12.0, 0.01]], dtype=torch.float64)
+    at_null = torch.cat([first, ripple.null()], 1)
+    assert torch.allclose(both.apply(curve, at_null), offset.apply(curve, first), atol=1e-12)
+    # With the second part on, it is the first's curve plus the ripple.
+    values = torch.cat([first, torch.tensor([[0.02, 1.5, 0.3]], dtype=torch.float64)], 1)
+    ripple_only = 0.02 * torch.sin(2 * math.pi * 1.5 * curve.query_t + 0.3)
+    expected = offset.apply(curve, first) + ripple_only
+    assert torch.allclose(both.apply(curve, values), expected, atol=1e-4)
+    with pytest.raises(ValueError, match="only output effects compose"):
+        effects.compose(offset, effects.REGISTRY["stiffening"])

@@ -189,3 +189,50 @@ def test_the_joint_bootstrap_gives_no_credit_for_what_the_baseline_genes_fit():
     )
     assert (plain > 0.05).mean() > 0.5
     assert np.abs(joint_lr).max() < 1e-6
+
+
+RIPPLE = (0.02, 1.0, 0.5)  # A (mN), f (Hz), phase at contact (rad)
+
+
+def _rippled_folds(n=4):
+    """Folds whose truth is the shifted power law plus a disturbance at a fixed frequency."""
+    amp, freq, phase = RIPPLE
+
+    def truth(d):
+        return _truth(d) + amp * np.sin(2 * np.pi * freq * d / SPEED + phase)
+
+    grid, d = np.linspace(0.0, 300.0, 40), np.linspace(0.0, 320.0, 60)
+    return [
+        Fold(SPEED, k, (), grid, truth(grid), np.zeros_like(grid),
+             IndentationSeries(SPEED, k, d / SPEED * 1000, d, truth(d)))
+        for k in range(1, n + 1)
+    ]  # fmt: skip
+
+
+def test_after_an_accepted_effect_the_next_round_finds_the_second_one(tmp_path):
+    from torchcell.diagnose import report
+
+    folds = _rippled_folds()
+    base = _absorbed_baseline(folds)
+    chosen = [effects.get("offset"), effects.get("periodic_disturbance")]
+    outer = ga.GAConfig(population=8, max_generations=4, tolerance=0.0)
+    inner = ga.GAConfig(population=16, max_generations=10, tolerance=0.0)
+    cfg = ga.GAConfig(population=16, max_generations=8, tolerance=0.0)
+    rounds = report._joint_rounds(
+        base, chosen, outer, inner, cfg, 10, 0, tmp_path, log=lambda *_: None
+    )
+    # The ripple is what the absorbed baseline explains least, so it is accepted first;
+    # the offset, tried again on top of it, is accepted in the second round.
+    first = {r["effect"]: r["verdict"] for r in rounds[0]["ranking"]}
+    assert first["periodic_disturbance"] == "accepted" and first["offset"] != "accepted"
+    assert rounds[1]["given"] == "periodic_disturbance"
+    (second,) = rounds[1]["ranking"]
+    assert second["effect"] == "periodic_disturbance+offset"
+    assert second["verdict"] == "accepted"
+    assert second["params"]["f"] == pytest.approx(RIPPLE[1], rel=0.03)
+    assert second["params"]["A"] == pytest.approx(RIPPLE[0], rel=0.15)
+    assert second["params"]["d0"] > 0 and second["params"]["F0"] > 0
+    # The second round's before starts from the first round's accepted model (and refits it).
+    before, accepted = rounds[1]["fit"].mse[None], rounds[0]["fit"].mse["periodic_disturbance"]
+    assert (before <= accepted * (1 + 1e-9)).all()
+    assert (tmp_path / "joint_checkpoint_round2.pt").exists()

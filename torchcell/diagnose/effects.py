@@ -46,6 +46,12 @@ class Gene:
             return self.lower * (self.upper / self.lower) ** u
         return self.lower + u * (self.upper - self.lower)
 
+    def encode(self, x: torch.Tensor) -> torch.Tensor:
+        """The inverse of :meth:`decode` (unit coordinates of values ``x``)."""
+        if self.log:
+            return torch.log(x / self.lower) / math.log(self.upper / self.lower)
+        return (x - self.lower) / (self.upper - self.lower)
+
     def summary(self, values: torch.Tensor, q: float = 5.0) -> tuple[float, float, float]:
         """``(median, q-th, (100 − q)-th percentile)`` of ``values [n]`` across folds.
 
@@ -154,6 +160,10 @@ class Effect:
         """Gene values ``[n, genes]`` from unit coordinates ``u [n, genes]``."""
         return torch.stack([g.decode(u[:, i]) for i, g in enumerate(self.genes)], 1)
 
+    def encode(self, values: torch.Tensor) -> torch.Tensor:
+        """Unit coordinates ``[n, genes]`` of gene values ``values [n, genes]``."""
+        return torch.stack([g.encode(values[:, i]) for i, g in enumerate(self.genes)], 1)
+
     def median(self, values: torch.Tensor) -> torch.Tensor:
         """The median of effect genes ``values [n, genes]`` across folds ``[genes]``
         (circular genes: :meth:`Gene.summary`)."""
@@ -230,6 +240,34 @@ REGISTRY: dict[str, Effect] = {
         ),
     ]
 }
+
+
+def compose(first: Effect, second: Effect) -> Effect:
+    """Both output effects: ``second`` acts on the curve ``first`` makes (``first``'s genes,
+    then ``second``'s). At ``second``'s null it is ``first``; at both nulls the baseline.
+    Its name is ``"first+second"``."""
+    if first.kind != "output" or second.kind != "output":
+        raise ValueError(f"compose: only output effects compose; got {first.name}, {second.name}")
+    n_first = len(first.genes)
+
+    def apply(curve: Curve, values: torch.Tensor) -> torch.Tensor:
+        fine = Curve(curve.speed, curve.t_s, curve.force_mN, curve.t_s * curve.speed)
+        made = first.apply(fine, values[:, :n_first])  # [n, T]: first's curve, every sample
+        rows = [
+            second.apply(
+                Curve(curve.speed, curve.t_s, made[i], curve.query_d), values[i : i + 1, n_first:]
+            )
+            for i in range(len(values))
+        ]
+        return torch.cat(rows)
+
+    return Effect(
+        f"{first.name}+{second.name}",
+        "output",
+        f"{first.description}; then {second.description}",
+        first.genes + second.genes,
+        apply,
+    )
 
 
 def get(name: str) -> Effect:

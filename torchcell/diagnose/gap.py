@@ -285,7 +285,14 @@ def _complement(jacobian: torch.Tensor, rtol: float = 1e-8) -> torch.Tensor:
 
 
 def _bootstrap_lr(
-    before: Baseline, effect: Effect, config, seed: int, n_rep: int, jacobian=None
+    before: Baseline,
+    effect: Effect,
+    config,
+    seed: int,
+    n_rep: int,
+    jacobian=None,
+    given: Effect | None = None,
+    values_before: torch.Tensor | None = None,
 ) -> np.ndarray:
     """``[F, n_rep]`` likelihood ratios of ``effect`` profile-fitted to replicates made of
     each fold's ``before`` prediction plus AR(1) noise like its misfit (module docstring).
@@ -293,11 +300,16 @@ def _bootstrap_lr(
     With the baseline's ``jacobian [F, S, 7]`` (:func:`baseline_jacobian`; for joint
     refits) the baseline genes are refitted to each replicate too, to first order: both
     fits are measured in the complement of the Jacobian's columns, where the baseline
-    genes cannot follow, so the effect gets no credit for what they would fit anyway."""
+    genes cannot follow, so the effect gets no credit for what they would fit anyway.
+
+    With an effect already accepted (``given``; ``effect`` is then ``given`` composed with
+    the candidate, and ``values_before [F, g]`` its genes with the candidate at its null),
+    the replicates are made about that model, and each is fitted twice, with ``given``
+    alone and with ``effect``, each started from the fitted genes."""
     folds = before.problem.folds
     n = len(folds)
     train, targets = before.grid_curves(), fold_targets(folds)
-    null = effect.null(n)
+    null = effect.null(n) if values_before is None else values_before
     null_pred = torch.stack([effect.apply(train[k], null[k : k + 1])[0] for k in range(n)])
     gen = np.random.default_rng(seed)
     residual = (targets - null_pred).numpy()
@@ -306,9 +318,15 @@ def _bootstrap_lr(
     owner = torch.arange(n).repeat_interleave(n_rep)
     keys = [f.key * 100 + j + 1 for f in folds for j in range(n_rep)]
     project = None if jacobian is None else _complement(jacobian)
+    start = None if given is None else effect.encode(null).clamp(0, 1)[owner]
     _, after, null_mse = _profile_fit(
-        train, replicates, owner, effect, config, seed, keys, project=project
+        train, replicates, owner, effect, config, seed, keys, start=start, project=project
     )
+    if given is not None:  # the model without the candidate is refitted to each replicate too
+        g = len(given.genes)
+        _, null_mse, _ = _profile_fit(
+            train, replicates, owner, given, config, seed, keys, start=start[:, :g], project=project
+        )
     lr = targets.shape[1] * torch.log(null_mse.clamp_min(1e-300) / after.clamp_min(1e-300))
     return lr.reshape(n, n_rep).numpy()
 
@@ -324,6 +342,8 @@ def assess(
     seed: int,
     n_rep: int = 39,
     jacobian: torch.Tensor | None = None,
+    given: Effect | None = None,
+    values_before: torch.Tensor | None = None,
 ) -> EffectFit:
     """The evidence for ``effect`` on each fold: the model without it is ``before`` (its
     training MSE ``mse_before [F]``), with it ``after``'s genes plus the effect genes
@@ -336,13 +356,17 @@ def assess(
     the baseline genes too, linearised (:func:`_bootstrap_lr`), where a full refit per
     replicate would cost a baseline fit each. Without it the null distribution ignores
     what the refitted baseline genes absorb, and the test is too lenient.
-    """
+
+    After an effect is accepted, ``given`` is that effect, ``effect`` the composition of it
+    and the candidate (:func:`torchcell.diagnose.effects.compose`), ``before`` the refit
+    with ``given`` alone and ``values_before [F, g]`` its genes in ``effect``'s layout
+    (``given``'s fitted genes, the candidate's at its null)."""
     folds = before.problem.folds
     n_pts = len(folds[0].grid)
     lr = (n_pts * torch.log(mse_before.clamp_min(1e-300) / mse_after.clamp_min(1e-300))).numpy()
-    lr_rep = _bootstrap_lr(before, effect, config, seed, n_rep, jacobian)
+    lr_rep = _bootstrap_lr(before, effect, config, seed, n_rep, jacobian, given, values_before)
     p_value = (1 + (lr_rep >= lr[:, None]).sum(1)) / (1 + n_rep)
-    null = effect.null(len(folds))
+    null = effect.null(len(folds)) if values_before is None else values_before
     transferred = _other_speed_genes(effect, values, [f.speed for f in folds])
     test_before, test_after, test_transfer, res_b, res_a = [], [], [], [], []
     for k, f in enumerate(folds):

@@ -42,7 +42,7 @@ from pathlib import Path
 import torch
 
 from torchcell import ga
-from torchcell.diagnose.effects import Curve, Effect
+from torchcell.diagnose.effects import Curve, Effect, compose
 from torchcell.diagnose.gap import (
     Baseline,
     _profile_fit,
@@ -57,9 +57,10 @@ from torchcell.polish import levenberg_marquardt
 
 @dataclass(frozen=True)
 class JointFit:
-    """The refits of one study: ``before`` the baseline alone, and per effect name the
-    joint fit's baseline genes and curves (``after``), its effect genes ``values [F, g]``
-    and the training MSE of each arm (``mse``, ``[F]``; key ``None`` for the baseline)."""
+    """The refits of one study: ``before`` the baseline alone (or with the ``given``
+    effect), and per effect name the joint fit's baseline genes and curves (``after``), its
+    effect genes ``values [F, g]`` and the training MSE of each arm (``mse``, ``[F]``). Key
+    ``None`` is the before arm (its ``values`` are the given effect's, if any)."""
 
     before: Baseline
     after: dict[str, Baseline]
@@ -90,15 +91,24 @@ def joint_refit(
     checkpoint: Path | None = None,
     log=print,
     polish: int = 0,
+    given: Effect | None = None,
+    given_values: torch.Tensor | None = None,
 ) -> JointFit:
     """Refit the baseline alone and jointly with each of ``effects`` on every fold of
     ``base`` (module docstring); ``outer`` and ``inner`` configure the two GAs, ``polish``
-    is the number of Levenberg–Marquardt iterations after them."""
+    is the number of Levenberg–Marquardt iterations after them.
+
+    With an effect already accepted, ``given`` (its fitted genes ``given_values [F, g]``
+    start every arm's inner fits) is in every arm: the before arm is the baseline with it,
+    and each other arm adds one of ``effects`` on top (:func:`compose`)."""
     problem = base.problem
     folds = problem.folds
     n_folds = len(folds)
-    arms: list[Effect | None] = [None, *effects]
-    names = [a.name if a else None for a in arms]
+    if given is None:
+        arms: list[Effect | None] = [None, *effects]
+    else:
+        arms = [given, *[compose(given, e) for e in effects]]
+    names = [None, *[a.name for a in arms[1:]]]
     keys = [f.key for f in folds]
     settings = {
         "effects": names[1:],
@@ -109,12 +119,21 @@ def joint_refit(
         "params": base.params.tolist(),
         "polish": polish,
     }
+    if given is not None:
+        settings["given"] = [given.name, given_values.tolist()]
     searches = [ga.Search(n_folds, base.params.shape[1], outer, seed, keys) for _ in arms]
     start = _start(base, searches[0], spread, seed)
     for s in searches:
         s.u = start.clone()
     # Inner-fit unit genes of every evaluated individual, by arm, fold and its unit genes.
     found: list[dict] = [{} for _ in arms]
+    if given is not None:  # every arm's first member starts with the given effect's genes
+        for a, arm in enumerate(arms):
+            unit = arm.encode(
+                torch.cat([given_values, arm.null(n_folds)[:, len(given.genes) :]], 1)
+            )
+            for k in range(n_folds):
+                found[a][(k, _key(start[k, 0]))] = unit[k].clamp(0.0, 1.0)
     generation = 0
     polished = None
     if checkpoint is not None and checkpoint.exists():
@@ -165,9 +184,11 @@ def joint_refit(
         )
 
     winners = [s.winners() for s in searches]
-    u_eff = [None] + [
-        torch.stack([found[a][(k, _key(winners[a][0][k]))] for k in range(n_folds)])
-        for a in range(1, len(arms))
+    u_eff = [
+        None
+        if arm is None
+        else torch.stack([found[a][(k, _key(winners[a][0][k]))] for k in range(n_folds)])
+        for a, arm in enumerate(arms)
     ]
     if polish > 0 and polished is None:
         polished = polish_arms(
@@ -188,10 +209,10 @@ def joint_refit(
         )
         for a in range(len(arms))
     ]
-    values = {arm.name: arm.decode(u_eff[a]) for a, arm in enumerate(arms) if arm is not None}
+    values = {names[a]: arm.decode(u_eff[a]) for a, arm in enumerate(arms) if arm is not None}
     return JointFit(
         before=per_arm[0],
-        after={arm.name: per_arm[a] for a, arm in enumerate(arms) if arm is not None},
+        after={names[a]: per_arm[a] for a in range(1, len(arms))},
         values=values,
         mse={n: w[1] for n, w in zip(names, winners, strict=True)},
         best={n: s.best for n, s in zip(names, searches, strict=True)},

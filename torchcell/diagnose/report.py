@@ -6,6 +6,8 @@ import json
 import time
 from pathlib import Path
 
+import torch
+
 from torchcell import figures, ga
 from torchcell.diagnose import effects, gap, joint
 from torchcell.diagnose.residuals import analyze_residuals, gap_budget, held_out_residuals
@@ -93,38 +95,18 @@ def diagnose(
     base = gap.baseline(problem, results["folds"])
     cfg = ga.GAConfig(population=20, max_generations=generations, tolerance=0.0)
     refit_summary = {"mode": refit}
+    later_rounds = []
     if refit == "profile":
         fits = [gap.fit_effect(base, e, cfg, seed) for e in chosen]
+        ranking = gap.judge(fits, folds, effects.REGISTRY)
     else:
         outer = ga.GAConfig(
             population=joint_population, max_generations=joint_generations, tolerance=0.0
         )
         inner = ga.GAConfig(population=16, max_generations=max(1, generations // 2), tolerance=0.0)
-        jf = joint.joint_refit(
-            base,
-            chosen,
-            outer,
-            inner,
-            seed,
-            checkpoint=out / "joint_checkpoint.pt",
-            log=log,
-            polish=polish,
-        )
-        jacobian = gap.baseline_jacobian(jf.before)  # for the bootstrap's baseline refits
-        fits = [
-            gap.assess(
-                jf.before,
-                jf.after[e.name],
-                e,
-                jf.values[e.name],
-                jf.mse[None],
-                jf.mse[e.name],
-                cfg,
-                seed,
-                jacobian=jacobian,
-            )  # fmt: skip
-            for e in chosen
-        ]
+        rounds = _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out, log)
+        ranking, jf = rounds[0]["ranking"], rounds[0]["fit"]
+        later_rounds = [{"given": r["given"], "ranking": r["ranking"]} for r in rounds[1:]]
         refit_summary.update(
             {
                 "outer_population": joint_population,
@@ -136,8 +118,10 @@ def diagnose(
                 "train_mse_mN2": {n or "baseline": float(m.mean()) for n, m in jf.mse.items()},
             }
         )
-    ranking = gap.judge(fits, folds, effects.REGISTRY)
     accepted = [r for r in ranking if r["verdict"] == "accepted"]
+    added = [
+        r["effect"] for rnd in later_rounds for r in rnd["ranking"] if r["verdict"] == "accepted"
+    ]
     not_tested = [
         {"effect": e.name, "kind": e.kind, "why": "mechanical effect: not implemented yet"}
         for e in effects.REGISTRY.values()
@@ -148,6 +132,8 @@ def diagnose(
         "baseline_fit": str(loocv_dir),
         "top_effect": accepted[0]["effect"] if accepted else None,
         "ranking": ranking,
+        "accepted_in_turn": ([accepted[0]["effect"]] if accepted else []) + added,
+        "later_rounds": later_rounds,
         "not_tested": not_tested,
         "refit": refit_summary,
         "thresholds": gap.THRESHOLDS,
@@ -162,6 +148,67 @@ def diagnose(
 
 
 REFITS = ("joint", "profile")
+
+
+def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log) -> list[dict]:
+    """Joint refits and verdicts of the candidates, then, while one is accepted, of the
+    rest on top of it (each round's before is the model with the effects accepted so far,
+    composed in the order accepted). Returns per round the given effect's name, the
+    :class:`~torchcell.diagnose.joint.JointFit` and the ranking."""
+    rounds, given, given_values, remaining = [], None, None, list(chosen)
+    while remaining:
+        r = len(rounds) + 1
+        name = "joint_checkpoint.pt" if r == 1 else f"joint_checkpoint_round{r}.pt"
+        if given is not None:
+            log(f"round {r}: the remaining candidates on top of {given.name} ...")
+        jf = joint.joint_refit(
+            base,
+            remaining,
+            outer,
+            inner,
+            seed,
+            checkpoint=out / name,
+            log=log,
+            polish=polish,
+            given=given,
+            given_values=given_values,
+        )
+        jacobian = gap.baseline_jacobian(jf.before)  # for the bootstrap's baseline refits
+        arms = {
+            n: (effects.compose(given, e) if given else e)
+            for n, e in zip(jf.after, remaining, strict=True)
+        }
+        values_before = None
+        fits = []
+        for n, arm in arms.items():
+            if given is not None:
+                values_before = torch.cat(
+                    [jf.values[None], arm.null(len(base.problem.folds))[:, len(given.genes) :]], 1
+                )
+            fits.append(
+                gap.assess(
+                    jf.before,
+                    jf.after[n],
+                    arm,
+                    jf.values[n],
+                    jf.mse[None],
+                    jf.mse[n],
+                    cfg,
+                    seed,
+                    jacobian=jacobian,
+                    given=given,
+                    values_before=values_before,
+                )  # fmt: skip
+            )
+        ranking = gap.judge(fits, base.problem.folds, {**effects.REGISTRY, **arms})
+        rounds.append({"given": given.name if given else None, "fit": jf, "ranking": ranking})
+        top = next((x for x in ranking if x["verdict"] == "accepted"), None)
+        if top is None:
+            break
+        given, base = arms[top["effect"]], jf.after[top["effect"]]
+        given_values = jf.values[top["effect"]]
+        remaining = [e for n, e in zip(arms, remaining, strict=True) if n != top["effect"]]
+    return rounds
 
 
 def _refit_lines(refit: dict) -> list[str]:
@@ -179,6 +226,31 @@ def _refit_lines(refit: dict) -> list[str]:
         f"after refit {mse}.",
         "",
     ]
+
+
+def _ranking_table(ranking) -> list[str]:
+    lines = [
+        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, with the other speed's genes, signature drop) | bootstrap p ≤ 0.05 in | fitted (median over folds) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in ranking:
+        per = "; ".join(
+            f"{s}: {v['reduction_pct']:.1f} % ({v['transfer_reduction_pct']:.1f} % with the "
+            f"other speed's genes), {v['signature_drop_pct']:.0f} %"
+            for s, v in r["per_speed"].items()
+        )
+        params = ", ".join(
+            f"{k} {v:.3g} [{r['params_interval'][k][0]:.3g}, {r['params_interval'][k][1]:.3g}]"
+            for k, v in r["params"].items()
+        )
+        verdict = r["verdict"] + (f" — {r['failed']}" if r.get("failed") else "")
+        if r["verdict"] == "ambiguous":
+            verdict += f" — cannot be told from {r['confused_with']}; {r['separating_experiment']}"
+        lines.append(
+            f"| {r['effect']} | {verdict} | {r['heldout_rmse_before_mN']:.4f} → {r['heldout_rmse_after_mN']:.4f} | "
+            f"{r['reduction_pct']:.1f} % | {per} | {r['lr_wins']} folds | {params} |"
+        )
+    return lines
 
 
 def _markdown(payload, report) -> str:
@@ -207,26 +279,8 @@ def _markdown(payload, report) -> str:
         f"## Which effect ({payload['refit']['mode']} refits; see torchcell/diagnose/gap.py for the criteria)",
         "",
         *_refit_lines(payload["refit"]),
-        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, with the other speed's genes, signature drop) | bootstrap p ≤ 0.05 in | fitted (median over folds) |",
-        "|---|---|---|---|---|---|---|",
+        *_ranking_table(payload["ranking"]),
     ]
-    for r in payload["ranking"]:
-        per = "; ".join(
-            f"{s}: {v['reduction_pct']:.1f} % ({v['transfer_reduction_pct']:.1f} % with the "
-            f"other speed's genes), {v['signature_drop_pct']:.0f} %"
-            for s, v in r["per_speed"].items()
-        )
-        params = ", ".join(
-            f"{k} {v:.3g} [{r['params_interval'][k][0]:.3g}, {r['params_interval'][k][1]:.3g}]"
-            for k, v in r["params"].items()
-        )
-        verdict = r["verdict"] + (f" — {r['failed']}" if r.get("failed") else "")
-        if r["verdict"] == "ambiguous":
-            verdict += f" — cannot be told from {r['confused_with']}; {r['separating_experiment']}"
-        lines.append(
-            f"| {r['effect']} | {verdict} | {r['heldout_rmse_before_mN']:.4f} → {r['heldout_rmse_after_mN']:.4f} | "
-            f"{r['reduction_pct']:.1f} % | {per} | {r['lr_wins']} folds | {params} |"
-        )
     top = payload["top_effect"]
     lines += [
         "",
@@ -234,6 +288,20 @@ def _markdown(payload, report) -> str:
         if top
         else "**No candidate is accepted**: none explains the held-out gap.",
         "",
+    ]
+    for k, rnd in enumerate(payload["later_rounds"], start=2):
+        lines += [
+            f"### Round {k}: the remaining candidates on top of {rnd['given']}",
+            "",
+            f"The before model is the baseline with {rnd['given']}, refitted; each arm adds "
+            "one candidate on top (same criteria).",
+            "",
+            *_ranking_table(rnd["ranking"]),
+            "",
+        ]
+    if payload["later_rounds"]:
+        lines += [f"Accepted in turn: {', '.join(payload['accepted_in_turn'])}.", ""]
+    lines += [
         "Not tested: "
         + ", ".join(f"`{e['effect']}`" for e in payload["not_tested"])
         + " (mechanical effects, not implemented yet).",
