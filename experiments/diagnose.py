@@ -4,12 +4,14 @@
     python experiments/diagnose.py --out logs/diagnose --loocv logs/loocv   # reuse a fit
     python experiments/diagnose.py --out logs/diagnose_quick --quick
 
-Steps: the baseline leave-one-out fit (experiments/fit_loocv.py's, into OUT/loocv, unless
---loocv names a finished one); its held-out residuals located (OUT/residuals/); each
-candidate effect refitted on every fold, jointly with the baseline genes (--refit joint,
+Steps: the baseline leave-one-out fit (experiments/fit_loocv.py's with --restarts GAs per
+fold and --polish Levenberg–Marquardt iterations, into OUT/loocv, unless --loocv names a
+finished one); its held-out residuals located (OUT/residuals/); each candidate effect
+refitted on every fold, jointly with the baseline genes and polished (--refit joint,
 torchcell/diagnose/joint.py; checkpointed in OUT/joint_checkpoint.pt, resumed on a rerun)
 or on top of the fold's fit (--refit profile), and judged on the left-out embryos
-(torchcell/diagnose/gap.py). Writes OUT/report.md and OUT/report.json.
+(torchcell/diagnose/gap.py); after an accepted effect, the rest again on top of it
+(OUT/joint_checkpoint_round2.pt, ...). Writes OUT/report.md and OUT/report.json.
 
 Only the output effects (offset, sensor_filter, periodic_disturbance) are implemented; the
 mechanical ones are listed in the report as not tested.
