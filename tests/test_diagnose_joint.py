@@ -1,5 +1,7 @@
 """Joint refits: an effect the baseline genes absorbed is found again; checkpoints resume."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -236,3 +238,20 @@ def test_after_an_accepted_effect_the_next_round_finds_the_second_one(tmp_path):
     before, accepted = rounds[1]["fit"].mse[None], rounds[0]["fit"].mse["periodic_disturbance"]
     assert (before <= accepted * (1 + 1e-9)).all()
     assert (tmp_path / "joint_checkpoint_round2.pt").exists()
+
+
+def test_the_refit_simulates_as_far_as_any_arms_offset_reads():
+    folds = _folds(2)  # grids end at 300 µm, 100 µm/s; the left-out curves go on to 400 µm
+    d = np.linspace(0.0, 400.0, 80)
+    folds = [
+        dataclasses.replace(f, test=IndentationSeries(SPEED, f.left_out, d * 10, d, _truth(d)))
+        for f in folds
+    ]
+    base = _absorbed_baseline(folds)
+    offset, ripple = effects.get("offset"), effects.get("periodic_disturbance")
+    plain = joint.fit_times(base, [None, ripple])
+    assert plain[-1] == pytest.approx(3.0, abs=base.problem.dt)
+    # d0 spans ±30 µm, so with an offset in any arm, composed ones included (a round after
+    # an accepted offset), the model is read up to 30 µm past the grid: 0.3 s more.
+    for arms in ([None, offset], [offset, effects.compose(offset, ripple)]):
+        assert joint.fit_times(base, arms)[-1] == pytest.approx(3.3, abs=base.problem.dt)

@@ -168,7 +168,11 @@ def load_run(logdir, device: str = "cpu") -> tuple[dict, Problem]:
     return results, problem_of(settings, device)
 
 
-RESTART_KEY = 1_000_000  # restart r of a fold searches with key fold.key + r · RESTART_KEY
+# Restart r of a fold searches with key fold.key + r · RESTART_KEY (restart 0: the fold's
+# own key, as without restarts). Generators are seeded with seed · 1_000_003 + key, so a
+# restart's stream can coincide with that of another fold's run at another seed; within
+# one run every stream is distinct.
+RESTART_KEY = 1_000_000
 
 
 def _fold_history(search: Search, n_folds: int) -> tuple[list[list[float]], list[list[float]]]:
@@ -315,6 +319,7 @@ def _finish(search, polished, problem, folds, settings, logdir: Path, writers, e
     params = problem.params(polished["u"])
     tests = evaluate_folds(problem, params)
     best, mean = _fold_history(search, len(folds))
+    chosen = [int(r) * len(folds) + k for k, r in enumerate(polished["restart"])]  # its GA run
     rows = []
     for k, (fold, test) in enumerate(zip(folds, tests, strict=True)):
         row = {
@@ -325,8 +330,8 @@ def _finish(search, polished, problem, folds, settings, logdir: Path, writers, e
             "test_rmse_mN": test.test_rmse_mN,
             "baseline_rmse_mN": test.baseline_rmse_mN,
             "test_rmse_full_mN": test.test_rmse_full_mN,
-            "generations": len(best[k]),
-            "stopped_by": search.reason[k],
+            "generations": len(search.best[chosen[k]]),
+            "stopped_by": search.reason[chosen[k]],
             "train_mse_ga_mN2": float(polished["train_mse_ga"][k]),
             "restart": int(polished["restart"][k]),
             "polish_stopped_by": polished["reason"][k],

@@ -167,7 +167,8 @@ class Effect:
     def median(self, values: torch.Tensor) -> torch.Tensor:
         """The median of effect genes ``values [n, genes]`` across folds ``[genes]``
         (circular genes: :meth:`Gene.summary`)."""
-        return torch.tensor([g.summary(values[:, i])[0] for i, g in enumerate(self.genes)])
+        summaries = [g.summary(values[:, i])[0] for i, g in enumerate(self.genes)]
+        return torch.tensor(summaries, dtype=torch.float64)
 
     def null(self, n: int = 1, dtype=torch.float64) -> torch.Tensor:
         return torch.tensor([[g.null for g in self.genes]] * n, dtype=dtype)

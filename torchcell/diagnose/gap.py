@@ -249,10 +249,13 @@ def fit_effect(
     return assess(base, base, effect, values, before, after, config, seed, n_rep)
 
 
-def baseline_jacobian(base: Baseline, h: float = 1e-3) -> torch.Tensor:
+def baseline_jacobian(
+    base: Baseline, h: float = 1e-3, effect: Effect | None = None, values=None
+) -> torch.Tensor:
     """``[F, S, 7]`` derivative of each fold's curve at its training grid with respect to
     its baseline genes in the GA's unit coordinates, by forward differences (a step ``h``,
-    backwards at the upper bound): 7 simulations per fold, one batch."""
+    backwards at the upper bound): 7 simulations per fold, one batch. With ``effect`` (its
+    genes ``values [F, g]``) the curve is the one the effect makes of the simulation."""
     problem = base.problem
     folds = problem.folds
     n, genes = base.params.shape
@@ -260,15 +263,18 @@ def baseline_jacobian(base: Baseline, h: float = 1e-3) -> torch.Tensor:
     step = torch.where(u + h > 1.0, -h, h)  # [F, 7]
     probes = (u[:, None, :] + torch.diag_embed(step)).reshape(-1, genes)
     fold = torch.arange(n).repeat_interleave(genes)
-    t_fit = max(f.grid[-1] / f.speed for f in folds)
-    t = base.t_s[base.t_s <= t_fit + problem.dt]
-    force = simulate_folds(problem, problem.params(probes), fold, t)
+    force = simulate_folds(problem, problem.params(probes), fold, base.t_s)
     curves = [
-        Curve(folds[k].speed, t, force[i], torch.as_tensor(folds[k].grid))
+        Curve(folds[k].speed, base.t_s, force[i], torch.as_tensor(folds[k].grid))
         for i, k in enumerate(fold.tolist())
     ]
-    probed = torch.stack([grid_curve(c) for c in curves]).reshape(n, genes, -1)
-    at = torch.stack([grid_curve(c) for c in base.grid_curves()])  # [F, S]
+
+    def read(curve, k):
+        return grid_curve(curve) if effect is None else effect.apply(curve, values[k : k + 1])[0]
+
+    probed = torch.stack([read(c, k) for c, k in zip(curves, fold.tolist(), strict=True)])
+    probed = probed.reshape(n, genes, -1)
+    at = torch.stack([read(c, k) for k, c in enumerate(base.grid_curves())])  # [F, S]
     jac = (probed - at[:, None, :]) / step[..., None]
     return torch.nan_to_num(jac, nan=0.0, posinf=0.0, neginf=0.0).transpose(1, 2)
 
@@ -318,15 +324,17 @@ def _bootstrap_lr(
     owner = torch.arange(n).repeat_interleave(n_rep)
     keys = [f.key * 100 + j + 1 for f in folds for j in range(n_rep)]
     project = None if jacobian is None else _complement(jacobian)
-    start = None if given is None else effect.encode(null).clamp(0, 1)[owner]
-    _, after, null_mse = _profile_fit(
-        train, replicates, owner, effect, config, seed, keys, start=start, project=project
-    )
-    if given is not None:  # the model without the candidate is refitted to each replicate too
+    fit = dict(config=config, seed=seed, keys=keys, project=project)
+    if given is None:
+        _, after, null_mse = _profile_fit(train, replicates, owner, effect, **fit)
+    else:  # the model without the candidate is refitted to each replicate first
         g = len(given.genes)
-        _, null_mse, _ = _profile_fit(
-            train, replicates, owner, given, config, seed, keys, start=start[:, :g], project=project
+        start = effect.encode(null).clamp(0, 1)[owner]
+        u_given, null_mse, _ = _profile_fit(
+            train, replicates, owner, given, start=start[:, :g], **fit
         )
+        start = torch.cat([u_given, start[:, g:]], 1)  # then with it, from that fit
+        _, after, _ = _profile_fit(train, replicates, owner, effect, start=start, **fit)
     lr = targets.shape[1] * torch.log(null_mse.clamp_min(1e-300) / after.clamp_min(1e-300))
     return lr.reshape(n, n_rep).numpy()
 
@@ -368,6 +376,8 @@ def assess(
     p_value = (1 + (lr_rep >= lr[:, None]).sum(1)) / (1 + n_rep)
     null = effect.null(len(folds)) if values_before is None else values_before
     transferred = _other_speed_genes(effect, values, [f.speed for f in folds])
+    if given is not None:  # only the candidate's genes move; the given effect's stay the fold's
+        transferred[:, : len(given.genes)] = values[:, : len(given.genes)]
     test_before, test_after, test_transfer, res_b, res_a = [], [], [], [], []
     for k, f in enumerate(folds):
         d, measured = f.test.deformation_um, f.test.force_mN

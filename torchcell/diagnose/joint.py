@@ -138,7 +138,7 @@ def joint_refit(
     polished = None
     if checkpoint is not None and checkpoint.exists():
         state = torch.load(checkpoint, weights_only=False)
-        if state["settings"] != settings:
+        if {"polish": 0, **state["settings"]} != settings:  # (older checkpoints: no polish)
             raise ValueError(
                 f"{checkpoint}: a checkpoint of a different joint refit (other effects, GA "
                 "settings, seed or baseline genes); remove it or use another --out"
@@ -148,11 +148,7 @@ def joint_refit(
         polished = state.get("polished")
         log(f"joint refit: resumed at generation {generation}")
     targets = fold_targets(folds)
-    # The search needs the curves up to the training grids' end, and a touch-point shift
-    # (the offset's d0) beyond it.
-    shift = max([max(-g.lower, g.upper) for e in effects for g in e.genes if g.name == "d0"] + [0])
-    t_fit = max((f.grid[-1] + shift) / f.speed for f in folds)
-    t = base.t_s[base.t_s <= t_fit + problem.dt]
+    t = fit_times(base, arms)
 
     while not all(s.done for s in searches):
         pending = [s.pending() for s in searches]
@@ -217,6 +213,17 @@ def joint_refit(
         mse={n: w[1] for n, w in zip(names, winners, strict=True)},
         best={n: s.best for n, s in zip(names, searches, strict=True)},
     )
+
+
+def fit_times(base: Baseline, arms) -> torch.Tensor:
+    """The times ``[T]`` the refit simulates: up to the end of the training grids, and as
+    far beyond as any arm's touch-point shift (a gene ``d0``, composed effects included)
+    reads the model, within ``base``'s times (which cover the left-out embryos' curves)."""
+    shift = max(
+        [max(-g.lower, g.upper) for a in arms if a for g in a.genes if g.name == "d0"] + [0]
+    )
+    t_fit = max((f.grid[-1] + shift) / f.speed for f in base.problem.folds)
+    return base.t_s[base.t_s <= t_fit + base.problem.dt]
 
 
 def _save(checkpoint, settings, searches, found, generation, polished) -> None:

@@ -119,8 +119,11 @@ def diagnose(
             }
         )
     accepted = [r for r in ranking if r["verdict"] == "accepted"]
-    added = [
-        r["effect"] for rnd in later_rounds for r in rnd["ranking"] if r["verdict"] == "accepted"
+    added = [  # the candidate a later round accepted: the last part of its composed name
+        r["effect"].split("+")[-1]
+        for rnd in later_rounds
+        for r in rnd["ranking"]
+        if r["verdict"] == "accepted"
     ]
     not_tested = [
         {"effect": e.name, "kind": e.kind, "why": "mechanical effect: not implemented yet"}
@@ -173,7 +176,8 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
             given=given,
             given_values=given_values,
         )
-        jacobian = gap.baseline_jacobian(jf.before)  # for the bootstrap's baseline refits
+        # For the bootstrap's baseline refits: the derivative of the before model's curve.
+        jacobian = gap.baseline_jacobian(jf.before, effect=given, values=jf.values.get(None))
         arms = {
             n: (effects.compose(given, e) if given else e)
             for n, e in zip(jf.after, remaining, strict=True)
