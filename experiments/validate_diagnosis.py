@@ -180,6 +180,9 @@ def main(argv=None) -> int:
                 "recovered": recovered,
                 "train_mse_blind_fit_mN2": fit_mse,
                 "train_mse_generating_genes_mN2": truth_mse,
+                # The joint refits' arms: does the baseline alone fit as well as with the
+                # injected effect (then the effect is absorbed, not detectable by fit)?
+                "train_mse_refit_mN2": report["refit"].get("train_mse_mN2", {}),
             }
         )
         print(f"[{k + 1}] {name}: injected {effect or 'none'} -> diagnosed {found}", flush=True)
@@ -234,13 +237,20 @@ def _markdown(cases, s) -> str:
         f"False positives on nulls: {s['false_positive_rate_nulls']}",
         f"Forced attributions on the out-of-catalogue effect: {s['forced_attribution_rate_out_of_catalogue']}",
         "",
-        "| dataset | true | recovered (median over folds) | training MSE (mN²): blind fit / generating genes |",
-        "|---|---|---|---|",
+        "| dataset | true | recovered (median over folds) | training MSE (mN²): blind fit / generating genes | joint refits' training MSE (mN²): baseline / with the injected effect |",
+        "|---|---|---|---|---|",
     ]
     for c in cases:
+        arms = c.get("train_mse_refit_mN2", {})
+        refit = (
+            f"{arms['baseline']:.3g} / {arms[c['injected']]:.3g}"
+            if "baseline" in arms and c["injected"] in arms
+            else (f"{arms['baseline']:.3g} / –" if "baseline" in arms else "–")
+        )
         lines.append(
             f"| {c['dataset']} | {c['true']} | {c['recovered']} | "
-            f"{c['train_mse_blind_fit_mN2']:.3g} / {c['train_mse_generating_genes_mN2']:.3g} |"
+            f"{c['train_mse_blind_fit_mN2']:.3g} / {c['train_mse_generating_genes_mN2']:.3g} | "
+            f"{refit} |"
         )
     return "\n".join(lines) + "\n"
 
