@@ -54,6 +54,11 @@ def parse_args(argv=None):
     p.add_argument("--out", default="logs/validate")
     p.add_argument("--nulls", type=int, default=2, help="null datasets")
     p.add_argument("--strengths", default="weak,strong")
+    p.add_argument(
+        "--inject",
+        default=",".join(list(STRENGTHS)),
+        help="comma-separated hidden effects to make cohorts of (nulls come from --nulls)",
+    )
     p.add_argument("--mesh", default="6x12", help="mesh of the truth and of the blind fits")
     p.add_argument("--population", type=int, default=12)
     p.add_argument("--baseline-generations", type=int, default=12)
@@ -71,6 +76,10 @@ def parse_args(argv=None):
     args.strength_list = [s.strip() for s in args.strengths.split(",") if s.strip()]
     if not set(args.strength_list) <= {"weak", "strong"}:
         p.error(f"--strengths: use weak and/or strong; got {args.strengths!r}")
+    args.inject_list = [s.strip() for s in args.inject.split(",") if s.strip()]
+    unknown = [n for n in args.inject_list if n not in STRENGTHS]
+    if unknown:
+        p.error(f"--inject: unknown {unknown}; choose from {', '.join(STRENGTHS)}")
     check_mesh(p, "--mesh", args.mesh)
     check_minimums(
         p,
@@ -100,13 +109,16 @@ def _base_genes(loocv: Path) -> dict[float, torch.Tensor]:
 
 
 def _datasets(args):
+    """``(k, name, effect, strength, values)`` of each cohort. ``k`` (it seeds the cohort)
+    is the cohort's place in the list of every effect of STRENGTHS, so a cohort is the same
+    whichever subset --inject picks."""
     out = [(f"null{k}", None, None, None) for k in range(args.nulls)]
-    for name in effects.implemented() + ["softening"]:
+    for name in STRENGTHS:
         for strength in args.strength_list:
-            values = STRENGTHS.get(name, {}).get(strength)
+            values = STRENGTHS[name].get(strength)
             if values is not None:
                 out.append((f"{name}_{strength}", name, strength, values))
-    return out
+    return [(k, *d) for k, d in enumerate(out) if d[1] is None or d[1] in args.inject_list]
 
 
 def _convergence(loocv: Path, base: dict[float, torch.Tensor], device: str):
@@ -134,7 +146,7 @@ def main(argv=None) -> int:
     base = _base_genes(Path(args.loocv))
     mesh = build_mesh(*parse_mesh_spec(args.mesh), device=args.device)
     cases = []
-    for k, (name, effect, strength, values) in enumerate(_datasets(args)):
+    for k, name, effect, strength, values in _datasets(args):
         csv = out / "data" / f"{name}.csv"
         if not csv.exists():
             frame = make_dataset(

@@ -244,3 +244,18 @@ def test_a_composed_effect_is_its_first_part_at_the_second_ones_null():
     assert torch.allclose(both.apply(curve, values), expected, atol=1e-4)
     with pytest.raises(ValueError, match="only output effects compose"):
         effects.compose(offset, effects.REGISTRY["stiffening"])
+
+
+def test_the_spectral_signature_measures_a_ripple_that_bin_means_smear_out():
+    speed, freq, amp = 100.0, 1.5, 0.05
+    d = np.linspace(0.0, 300.0, 600)
+    gen = np.random.default_rng(0)
+    rippled = [(d, amp * np.sin(2 * np.pi * freq * d / speed + p)) for p in (0.3, 0.3, 0.3)]
+    noise = [(d, 0.005 * gen.standard_normal(len(d))) for _ in range(3)]
+    assert gap.spectral_signature(rippled, freq, speed) == pytest.approx(amp, rel=0.02)
+    assert gap.spectral_signature(noise, freq, speed) < 0.1 * amp
+    # 50 µm bins span 0.75 periods: their means keep only a fraction of the amplitude.
+    assert gap.signature(rippled) < 0.5 * amp
+    # A periodic disturbance is judged by the spectral signature, the others by bins.
+    assert effects.get("periodic_disturbance").signature == "spectral"
+    assert effects.get("offset").signature == "binned"

@@ -103,3 +103,16 @@ def test_diagnose_flags_default_to_the_library_and_quick_shrinks_them():
     quick = diagnose.parse_args(["--quick"])
     assert all(getattr(quick, n) <= getattr(args, n) for n in SIZES)
     assert quick.polish > 0 and quick.mesh == "6x12"
+
+
+def test_validate_cohorts_keep_their_seeds_whichever_subset_is_injected(capsys):
+    validate = _script("validate_diagnosis")
+    every = {d[1]: d[0] for d in validate._datasets(validate.parse_args([]))}
+    some = validate._datasets(validate.parse_args(["--inject", "periodic_disturbance"]))
+    assert [d[1] for d in some] == [
+        "null0", "null1", "periodic_disturbance_weak", "periodic_disturbance_strong"
+    ]  # fmt: skip
+    assert all(every[name] == k for k, name, *_ in some)
+    with pytest.raises(SystemExit):
+        validate.parse_args(["--inject", "offset,wobble"])
+    assert "--inject" in capsys.readouterr().err

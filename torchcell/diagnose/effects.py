@@ -151,6 +151,9 @@ class Effect:
     description: str
     genes: tuple[Gene, ...]
     apply: Callable | None = None
+    # How its residual signature (criterion (c), torchcell/diagnose/gap.py) is measured:
+    # "binned" along deformation, or "spectral" at the effect's frequency gene "f".
+    signature: str = "binned"
 
     @property
     def implemented(self) -> bool:
@@ -205,6 +208,7 @@ REGISTRY: dict[str, Effect] = {
                 Gene("phi", 0.0, 2 * math.pi, 0.0, False, "rad", circular=True),
             ),
             _periodic,
+            signature="spectral",
         ),
         Effect(
             "stiffening",
@@ -268,6 +272,7 @@ def compose(first: Effect, second: Effect) -> Effect:
         f"{first.description}; then {second.description}",
         first.genes + second.genes,
         apply,
+        signature=second.signature,
     )
 
 

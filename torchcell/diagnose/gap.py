@@ -38,7 +38,11 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     majority of folds. The bootstrap needs no χ² calibration, which fails where a null
     sits on a bound (as several do);
 (c) residual signature: the held-out residual's structure across embryos (mean absolute
-    bin-mean residual along deformation) must fall by at least ``min_signature_drop_pct``.
+    bin-mean residual along deformation; for an effect at a fixed temporal frequency, the
+    residuals' mean amplitude at its fitted frequency, :func:`spectral_signature`) must
+    fall by at least ``min_signature_drop_pct``. (The spectral form was added after the
+    validation showed bins of 50 µm smearing out a 1.5 Hz disturbance: post hoc, and
+    checked on fresh cohorts, see the README.)
 
 Verdict: ``accepted`` for the effect with the largest held-out gain among those where (a),
 (b) and (c) hold; ``rejected`` naming the first failed criterion, or (d) when an effect
@@ -413,6 +417,29 @@ def signature(residuals, bin_um: float = 50.0) -> float:
     return float(np.nanmean(np.abs(b.mean)))
 
 
+def spectral_signature(residuals, freq: float, speed: float) -> float:
+    """The held-out residuals' amplitude (mN) at the temporal frequency ``freq`` (Hz), mean
+    over embryos: where a disturbance at that frequency shows. (Bin means along deformation,
+    :func:`signature`, smear it out: at 100 µm/s a 50 µm bin spans 0.75 periods of 1.5 Hz.)"""
+    amps = []
+    for d, r in residuals:
+        t, r = np.asarray(d) / speed, np.asarray(r) - np.mean(r)
+        amps.append(2.0 * abs(np.sum(r * np.exp(-2j * np.pi * freq * t))) / len(r))
+    return float(np.mean(amps))
+
+
+def _signatures(fit: EffectFit, effect: Effect, idx: list[int], speed: float):
+    """Criterion (c)'s signature of ``fit``'s held-out residuals before and after, on the
+    folds ``idx`` of one speed, as ``effect`` declares it."""
+    before = [fit.residual_before[k] for k in idx]
+    after = [fit.residual_after[k] for k in idx]
+    if effect.signature == "spectral":
+        column = [g.name for g in effect.genes].index("f")
+        freq = float(np.median(fit.params[idx, column]))
+        return spectral_signature(before, freq, speed), spectral_signature(after, freq, speed)
+    return signature(before), signature(after)
+
+
 def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[dict]:
     """Criteria and verdicts of each effect, ranked by held-out gain (module docstring)."""
     speeds = sorted({f.speed for f in folds})
@@ -422,8 +449,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
         for s in speeds:
             idx = [k for k, f in enumerate(folds) if f.speed == s]
             b, a = fit.test_rmse_before[idx].mean(), fit.test_rmse_after[idx].mean()
-            sig_b = signature([fit.residual_before[k] for k in idx])
-            sig_a = signature([fit.residual_after[k] for k in idx])
+            sig_b, sig_a = _signatures(fit, effects[fit.effect], idx, s)
             per_speed[f"{s:g}"] = {
                 "heldout_rmse_before_mN": float(b),
                 "heldout_rmse_after_mN": float(a),
