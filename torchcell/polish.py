@@ -14,7 +14,8 @@ Every fold is its own problem, all stepped together. Per iteration and fold:
 3. the best trial is taken if it lowers the cost (then ``λ`` becomes the damping that won,
    divided by 3), otherwise the fold stays and ``λ`` grows 100×.
 
-All evaluations of all folds in an iteration form one batch. A fold stops when an accepted
+The Jacobian probes of all folds form one batch (:func:`forward_jacobian`), and so do
+all folds' trials. A fold stops when an accepted
 step improves its cost by less than ``tolerance`` (relative), when ``λ`` exceeds
 ``max_damping`` (no descent direction left), or after ``iterations``. The cost never rises:
 the start is kept unless a trial beats it. A failed evaluation (NaN residual) is a rejected
@@ -78,22 +79,18 @@ def levenberg_marquardt(
         active = [k for k in range(n_folds) if reason[k] is None]
         if not active:
             break
-        # One batch: the Jacobian columns of folds that moved, then every active fold's trials.
+        # Two batches: the Jacobians of the folds that moved, then every active fold's trials.
         need = [k for k in active if k not in jac]
-        steps = torch.where(u[need] + h > 1.0, -h, h)  # [n, G]
-        probes = u[need][:, None, :] + torch.diag_embed(steps)  # [n, G, G]
         a = torch.tensor(active)
         jtj = torch.zeros(len(active), n_genes, n_genes, dtype=torch.float64)
         jtr = torch.zeros(len(active), n_genes, dtype=torch.float64)
         n_probe = len(need) * n_genes
         if need:
-            r_probe = residual(
-                probes.reshape(-1, n_genes), torch.tensor(need).repeat_interleave(n_genes)
-            ).to(torch.float64)
-            r_probe = r_probe.reshape(len(need), n_genes, -1)
-            for i, k in enumerate(need):
-                j = (r_probe[i] - r[k]) / steps[i][:, None]  # [G, S]
-                jac[k] = torch.nan_to_num(j, nan=0.0, posinf=0.0, neginf=0.0).T  # [S, G]
+            rows = torch.tensor(need)
+            for k, j in zip(
+                need, forward_jacobian(residual, u[rows], rows, r[rows], h), strict=True
+            ):
+                jac[k] = j  # [S, G]
         for i, k in enumerate(active):
             jtj[i] = jac[k].T @ jac[k]
             jtr[i] = jac[k].T @ r[k]
@@ -133,6 +130,20 @@ def levenberg_marquardt(
             )
     reason = [x if x is not None else "iterations" for x in reason]
     return PolishResult(u=u, cost=cost, cost_before=cost_before, history=history, reason=reason)
+
+
+def forward_jacobian(residual, u: torch.Tensor, rows: torch.Tensor, r: torch.Tensor, h: float):
+    """``[n, S, G]`` forward-difference Jacobian of ``residual`` at ``u [n, G]`` (unit
+    coordinates; the residual's rows ``rows [n]``, where it is ``r [n, S]``): a step ``h``
+    in each coordinate, backwards at the upper bound, all ``n · G`` probes one batch. An
+    entry that cannot be formed (a failed probe) is 0: that gene is held."""
+    n, genes = u.shape
+    steps = torch.where(u + h > 1.0, -h, h)  # [n, G]
+    probes = u[:, None, :] + torch.diag_embed(steps)  # [n, G, G]
+    r_probe = residual(probes.reshape(-1, genes), rows.repeat_interleave(genes))
+    r_probe = r_probe.to(torch.float64).reshape(n, genes, -1)
+    jac = (r_probe - r[:, None, :]) / steps[..., None]  # [n, G, S]
+    return torch.nan_to_num(jac, nan=0.0, posinf=0.0, neginf=0.0).transpose(1, 2)
 
 
 def _cost(r: torch.Tensor) -> torch.Tensor:

@@ -64,6 +64,7 @@ from torchcell import ga
 from torchcell.diagnose.effects import Curve, Effect, _interp
 from torchcell.diagnose.residuals import _binned
 from torchcell.loocv import Problem, fitted_params
+from torchcell.polish import forward_jacobian
 
 THRESHOLDS = {
     "min_reduction_pct": 5.0,
@@ -262,25 +263,22 @@ def baseline_jacobian(
     genes ``values [F, g]``) the curve is the one the effect makes of the simulation."""
     problem = base.problem
     folds = problem.folds
-    n, genes = base.params.shape
-    u = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
-    step = torch.where(u + h > 1.0, -h, h)  # [F, 7]
-    probes = (u[:, None, :] + torch.diag_embed(step)).reshape(-1, genes)
-    fold = torch.arange(n).repeat_interleave(genes)
-    force = simulate_folds(problem, problem.params(probes), fold, base.t_s)
-    curves = [
-        Curve(folds[k].speed, base.t_s, force[i], torch.as_tensor(folds[k].grid))
-        for i, k in enumerate(fold.tolist())
-    ]
 
     def read(curve, k):
         return grid_curve(curve) if effect is None else effect.apply(curve, values[k : k + 1])[0]
 
-    probed = torch.stack([read(c, k) for c, k in zip(curves, fold.tolist(), strict=True)])
-    probed = probed.reshape(n, genes, -1)
+    def curves(u, fold):  # [n, S]: the curves of unit genes u [n, 7] of the folds fold [n]
+        force = simulate_folds(problem, problem.params(u), fold, base.t_s)
+        return torch.stack(
+            [
+                read(Curve(folds[k].speed, base.t_s, force[i], torch.as_tensor(folds[k].grid)), k)
+                for i, k in enumerate(fold.tolist())
+            ]
+        )
+
+    u = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
     at = torch.stack([read(c, k) for k, c in enumerate(base.grid_curves())])  # [F, S]
-    jac = (probed - at[:, None, :]) / step[..., None]
-    return torch.nan_to_num(jac, nan=0.0, posinf=0.0, neginf=0.0).transpose(1, 2)
+    return forward_jacobian(curves, u, torch.arange(len(folds)), at, h)
 
 
 def _complement(jacobian: torch.Tensor, rtol: float = 1e-8) -> torch.Tensor:
