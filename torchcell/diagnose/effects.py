@@ -247,6 +247,12 @@ REGISTRY: dict[str, Effect] = {
 }
 
 
+def with_null_rest(effect: Effect, leading: torch.Tensor) -> torch.Tensor:
+    """Genes ``[n, g]`` of ``effect`` whose first columns are ``leading [n, g0]`` and the
+    rest at their null (a composed effect with its first part fitted, its second off)."""
+    return torch.cat([leading, effect.null(len(leading))[:, leading.shape[1] :]], 1)
+
+
 def compose(first: Effect, second: Effect) -> Effect:
     """Both output effects: ``second`` acts on the curve ``first`` makes (``first``'s genes,
     then ``second``'s). At ``second``'s null it is ``first``; at both nulls the baseline.

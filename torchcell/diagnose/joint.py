@@ -42,7 +42,7 @@ from pathlib import Path
 import torch
 
 from torchcell import ga
-from torchcell.diagnose.effects import Curve, Effect, compose
+from torchcell.diagnose.effects import Curve, Effect, compose, with_null_rest
 from torchcell.diagnose.gap import (
     Baseline,
     _profile_fit,
@@ -67,6 +67,7 @@ class JointFit:
     values: dict[str, torch.Tensor]
     mse: dict[str | None, torch.Tensor]
     best: dict[str | None, list[list[float]]]  # per arm and fold, best MSE per generation
+    effects: dict[str, Effect]  # the effect of each arm after the before arm, by name
 
 
 def _start(base: Baseline, search: ga.Search, spread: float, seed: int) -> torch.Tensor:
@@ -129,9 +130,7 @@ def joint_refit(
     found: list[dict] = [{} for _ in arms]
     if given is not None:  # every arm's first member starts with the given effect's genes
         for a, arm in enumerate(arms):
-            unit = arm.encode(
-                torch.cat([given_values, arm.null(n_folds)[:, len(given.genes) :]], 1)
-            )
+            unit = arm.encode(with_null_rest(arm, given_values))
             for k in range(n_folds):
                 found[a][(k, _key(start[k, 0]))] = unit[k].clamp(0.0, 1.0)
     generation = 0
@@ -212,6 +211,7 @@ def joint_refit(
         values=values,
         mse={n: w[1] for n, w in zip(names, winners, strict=True)},
         best={n: s.best for n, s in zip(names, searches, strict=True)},
+        effects={names[a]: arms[a] for a in range(1, len(arms))},
     )
 
 

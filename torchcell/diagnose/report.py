@@ -6,8 +6,6 @@ import json
 import time
 from pathlib import Path
 
-import torch
-
 from torchcell import figures, ga
 from torchcell.diagnose import effects, gap, joint
 from torchcell.diagnose.residuals import analyze_residuals, gap_budget, held_out_residuals
@@ -178,17 +176,10 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
         )
         # For the bootstrap's baseline refits: the derivative of the before model's curve.
         jacobian = gap.baseline_jacobian(jf.before, effect=given, values=jf.values.get(None))
-        arms = {
-            n: (effects.compose(given, e) if given else e)
-            for n, e in zip(jf.after, remaining, strict=True)
-        }
-        values_before = None
+        arms = jf.effects
         fits = []
         for n, arm in arms.items():
-            if given is not None:
-                values_before = torch.cat(
-                    [jf.values[None], arm.null(len(base.problem.folds))[:, len(given.genes) :]], 1
-                )
+            values_before = None if given is None else effects.with_null_rest(arm, jf.values[None])
             fits.append(
                 gap.assess(
                     jf.before,
