@@ -178,21 +178,21 @@ RESTART_KEY = 1_000_000
 def _fold_history(search: Search, n_folds: int) -> tuple[list[list[float]], list[list[float]]]:
     """Per fold, the best (over its restarts) and the mean (of its restarts' means) fitness
     per generation; a restart that stopped early keeps its last value."""
+
+    def at(history, g):
+        return history[min(g, len(history) - 1)]
+
     best, mean = [], []
     for k in range(n_folds):
         runs = [i for i in range(k, search.n_folds, n_folds) if search.best[i]]
         length = max((len(search.best[i]) for i in runs), default=0)
-
-        def at(history, g):
-            return history[min(g, len(history) - 1)]
-
         best.append([min(at(search.best[i], g) for i in runs) for g in range(length)])
         mean.append([float(np.mean([at(search.mean[i], g) for i in runs])) for g in range(length)])
     return best, mean
 
 
-def _progress(search: Search, folds, generation_s: float, elapsed: float) -> str:
-    best_h, mean_h = _fold_history(search, len(folds))
+def _progress(search: Search, folds, history, generation_s: float, elapsed: float) -> str:
+    best_h, mean_h = history  # _fold_history's
     parts = []
     for speed in sorted({f.speed for f in folds}):
         idx = [k for k, f in enumerate(folds) if f.speed == speed]
@@ -274,7 +274,7 @@ def run(
                     writers[k].add_scalar("fitness/best", best[k][step - 1], step)
                     writers[k].add_scalar("fitness/mean", mean[k][step - 1], step)
                 logged[k] = len(best[k])
-            log(_progress(search, folds, took, elapsed))
+            log(_progress(search, folds, (best, mean), took, elapsed))
         polished = saved.get("polish") if saved is not None else None
         if polished is None:
             t0 = time.perf_counter()
