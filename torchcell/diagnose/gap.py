@@ -149,13 +149,8 @@ def training_mse(base: Baseline) -> torch.Tensor:
 
 
 def _unit_null(effect: Effect) -> torch.Tensor:
-    u = []
-    for g in effect.genes:
-        if g.log:
-            u.append(math.log(g.null / g.lower) / math.log(g.upper / g.lower))
-        else:
-            u.append((g.null - g.lower) / (g.upper - g.lower))
-    return torch.tensor(u, dtype=torch.float64)
+    """The unit coordinates ``[g]`` of ``effect``'s null."""
+    return effect.encode(effect.null())[0]
 
 
 def _lag1(r: np.ndarray) -> float:
