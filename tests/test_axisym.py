@@ -6,13 +6,14 @@ from dataclasses import replace
 import pytest
 import torch
 
-from torchcell import axisym
+from torchcell import axisym, axisym_kernel
 from torchcell.forces import ModelConfig, internal_force
 from torchcell.integrate import COLLAPSED, EXPLODED, NONFINITE, OK
 from torchcell.mesh import build_mesh
 from torchcell.params import log_uniform, make_params
 from torchcell.simulate import simulate
 
+BACKENDS = ["kernel", "torch"] if axisym_kernel.available() else ["torch"]
 CONFIGS = [
     ModelConfig(),
     ModelConfig(pressure="normal"),
@@ -140,15 +141,18 @@ def test_measured_convergence_order_matches_the_declared_order(method, order):
     assert abs(slope - order) < 0.5, (errs, slope)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("method", ["bdf2", "semi_implicit"])
-def test_a_batch_equals_its_individuals_run_alone(method):
+def test_a_batch_equals_its_individuals_run_alone(method, backend):
     mesh = build_mesh(4, 8, dtype=torch.float64)
     p = torch.stack([_typical(), _typical(k1=0.3, kappa=0.1), _typical(m=1e-9, b2=0.1)])
     speed = torch.tensor([100.0, 120.0, 100.0])
     d = torch.linspace(0.0, 100.0, 11)
-    batch = simulate(p, speed, d, mesh, dt=1e-2, method=method)
+    batch = simulate(p, speed, d, mesh, dt=1e-2, method=method, backend=backend)
     for i in range(3):
-        alone = simulate(p[i : i + 1], speed[i : i + 1], d, mesh, dt=1e-2, method=method)
+        alone = simulate(
+            p[i : i + 1], speed[i : i + 1], d, mesh, dt=1e-2, method=method, backend=backend
+        )
         assert torch.allclose(batch.force[i], alone.force[0], rtol=1e-10, atol=1e-10)
 
 
@@ -167,12 +171,15 @@ def test_an_exploding_individual_is_frozen_and_flagged_without_touching_its_batc
     assert (mixed.status[:2] == OK).all()
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("method", ["bdf2", "semi_implicit"])
-def test_floor_is_never_crossed(method):
+def test_floor_is_never_crossed(method, backend):
     mesh = build_mesh(4, 8, dtype=torch.float64)
     p = _typical(kappa=0.1)[None]
     times = [1.0, 2.0, 3.0]
-    r = simulate(p, 100.0, [300.0], mesh, dt=5e-3, method=method, position_times=times)
+    r = simulate(
+        p, 100.0, [300.0], mesh, dt=5e-3, method=method, position_times=times, backend=backend
+    )
     assert r.status[0] == OK
     assert r.positions[..., 2].min() >= -mesh.radius
     # ... while the rings do reach it (so the check above is not vacuous).
@@ -200,15 +207,16 @@ def _moving_state(config, seed):
     return cfg, geo, p, q, qd, -qd[:, geo.ztop]
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("config", CONFIGS)
-def test_step_solves_the_linearised_backward_euler_system(config):
+def test_step_solves_the_linearised_backward_euler_system(config, backend):
     # The step solves for the new velocity, (M − hD − h²K) q̇' = M q̇ + h F(q, 0); that is the
     # textbook (M − hD − h²K) Δq̇ = h (F + h K q̇) only because F is affine in q̇. Check the
     # textbook residual with the separately assembled Jacobians (no floor, top pole held).
     cfg, geo, p, q, qd, speed = _moving_state(config, seed=5)
     h = 1e-3
     state = axisym.State(x=q, v=qd, t=0.0, status=torch.zeros(3, dtype=torch.long))
-    new, _ = axisym.semi_implicit_step(state, p, speed, geo, cfg, h)
+    new, _ = axisym.semi_implicit_step(state, p, speed, geo, cfg, h, backend=backend)
     force, jq, jv = axisym.jacobians(q, qd, p, geo, cfg)
     mass = axisym.coordinate_mass(p, geo)
     dqd = new.v - qd
@@ -220,8 +228,9 @@ def test_step_solves_the_linearised_backward_euler_system(config):
     assert torch.equal(new.v[:, geo.ztop], -speed)
 
 
+@pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("config", CONFIGS)
-def test_bdf2_step_solves_its_linearised_system(config):
+def test_bdf2_step_solves_its_linearised_system(config, backend):
     # BDF2: M (q̇' − v*) = βh F(q', q̇') with q' = q* + βh q̇', linearised about (q*, q̇):
     # F(q', q̇') ≈ F(q*, q̇) + K (q' − q*) + D (q̇' − q̇), with K, D assembled separately.
     cfg, geo, p, q, qd, speed = _moving_state(config, seed=6)
@@ -230,7 +239,7 @@ def test_bdf2_step_solves_its_linearised_system(config):
     q_prev, qd_prev = q - h * qd, qd * 0.9  # a past one step back
     free = axisym.dof_mask(q, axisym.generalized_force(q, qd, p, geo, cfg), geo, cfg)
     state = axisym.State(x=q, v=qd, t=0.0, status=status, warm=(q_prev, qd_prev, free, free))
-    new, _ = axisym.bdf2_step(state, p, speed, geo, cfg, h)
+    new, _ = axisym.bdf2_step(state, p, speed, geo, cfg, h, backend=backend)
     q_star, v_star, bh = (4 * q - q_prev) / 3, (4 * qd - qd_prev) / 3, 2 * h / 3
     force, jq, jv = axisym.jacobians(q_star, qd, p, geo, cfg)
 
@@ -249,25 +258,34 @@ def test_bdf2_step_solves_its_linearised_system(config):
     assert torch.allclose(new.x[:, geo.ztop], geo.radius - speed * h, rtol=1e-12)
 
 
-def test_bdf2_restarts_with_an_euler_step_first_and_when_contacts_change():
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_bdf2_restarts_with_an_euler_step_first_and_when_contacts_change(backend):
     cfg = ModelConfig(floor=False)
     _, geo, p, q, qd = _random_symmetric_states(cfg, True, seed=7, batch=2, dq=5, dv=10)
     speed = -qd[:, geo.ztop]
     start = axisym.State(x=q, v=qd, t=0.0, status=torch.zeros(2, dtype=torch.long))
     h = 1e-3
-    first, _ = axisym.bdf2_step(start, p, speed, geo, cfg, h)
-    euler, _ = axisym.semi_implicit_step(start, p, speed, geo, cfg, h)
+    first, _ = axisym.bdf2_step(start, p, speed, geo, cfg, h, backend=backend)
+    euler, _ = axisym.semi_implicit_step(start, p, speed, geo, cfg, h, backend=backend)
     assert torch.equal(first.x, euler.x) and torch.equal(first.v, euler.v)
     # With a smooth past, the second step is BDF2's, not Euler's ...
-    smooth, _ = axisym.bdf2_step(first, p, speed, geo, cfg, h)
-    euler, _ = axisym.semi_implicit_step(replace(first, warm=None), p, speed, geo, cfg, h)
+    smooth, _ = axisym.bdf2_step(first, p, speed, geo, cfg, h, backend=backend)
+    euler, _ = axisym.semi_implicit_step(
+        replace(first, warm=None), p, speed, geo, cfg, h, backend=backend
+    )
     assert (smooth.x - euler.x).abs().amax(1).min() > 1e-9
     # ... but an individual whose held set changed in the last step (a landing) restarts.
     q_prev, qd_prev, held_start, held_end = first.warm
     landed = held_end.clone()
     landed[1, geo.n_rings] = 0.0
     kicked, _ = axisym.bdf2_step(
-        replace(first, warm=(q_prev, qd_prev, held_start, landed)), p, speed, geo, cfg, h
+        replace(first, warm=(q_prev, qd_prev, held_start, landed)),
+        p,
+        speed,
+        geo,
+        cfg,
+        h,
+        backend=backend,
     )
     assert torch.equal(kicked.x[0], smooth.x[0])
     assert torch.allclose(kicked.x[1], euler.x[1], rtol=1e-13, atol=1e-13)

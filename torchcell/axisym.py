@@ -31,6 +31,7 @@ from dataclasses import dataclass, field, replace
 
 import torch
 
+from torchcell import axisym_kernel
 from torchcell.forces import ModelConfig
 from torchcell.integrate import COLLAPSE_FRACTION, State
 from torchcell.mesh import Mesh
@@ -564,7 +565,9 @@ def _volume_gradient(rho, z, geo: Axisym) -> torch.Tensor:
     return torch.cat([dv_drho, dv_dz[:, 1:-1], pad, dv_dz[:, :1]], 1)
 
 
-def semi_implicit_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: float):
+def semi_implicit_step(
+    state: State, params, speed, geo: Axisym, config: ModelConfig, h: float, backend: str = "auto"
+):
     """Linearly implicit Euler (a Rosenbrock–W method), order 1.
 
     ``(M − h D − h² K) Δq̇ = h (F + h K q̇)``, ``q̇' = q̇ + Δq̇``, ``q' = q + h q̇'`` with
@@ -574,14 +577,17 @@ def semi_implicit_step(state: State, params, speed, geo: Axisym, config: ModelCo
     with no matrix–vector product. (Reusing the Jacobian for 4 steps was tried and cost
     stability: 4.8 % of 1,000 random in-bound sets failed against 1.2 %; see the README.)
     The driven top pole and floor contacts are held (:func:`_linearly_implicit`).
+    ``backend``: see :func:`_linearly_implicit`.
     """
-    return _linearly_implicit(state, params, speed, geo, config, h, bdf=False)
+    return _linearly_implicit(state, params, speed, geo, config, h, bdf=False, backend=backend)
 
 
 semi_implicit_step.order = 1
 
 
-def bdf2_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: float):
+def bdf2_step(
+    state: State, params, speed, geo: Axisym, config: ModelConfig, h: float, backend: str = "auto"
+):
     """Linearly implicit BDF2, order 2, at the cost of :func:`semi_implicit_step`.
 
     BDF2 reads ``q' = q* + βh q̇'`` and ``M q̇' = M v* + βh F(q', q̇')`` with the history
@@ -596,18 +602,29 @@ def bdf2_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: 
     ``β = 1``) on the first step and whenever its set of held coordinates changes (a ring
     lands on the floor or leaves it), since its history then spans a contact impulse; a
     held ring ends each step at rest. ``state.warm`` carries the history ``(q₋, q̇₋)`` and
-    the last step's held sets (at its start, and after its landings).
+    the last step's held sets (at its start, and after its landings). ``backend``: see
+    :func:`_linearly_implicit`.
     """
-    return _linearly_implicit(state, params, speed, geo, config, h, bdf=True)
+    return _linearly_implicit(state, params, speed, geo, config, h, bdf=True, backend=backend)
 
 
 bdf2_step.order = 2
 
 
-def _linearly_implicit(state, params, speed, geo: Axisym, config: ModelConfig, h: float, bdf: bool):
+BACKENDS = ("auto", "kernel", "torch")
+
+
+def _linearly_implicit(
+    state, params, speed, geo: Axisym, config: ModelConfig, h: float, bdf: bool, backend="auto"
+):
     """One step of :func:`semi_implicit_step` (``bdf`` False) or :func:`bdf2_step`: per
     individual, solve ``(M − βh D − β²h² K(q*)) q̇' = M v* + βh F(q*, 0)`` and move
     ``q' = q* + βh q̇'`` (Euler: ``q* = q``, ``v* = q̇``, ``β = 1``).
+
+    ``backend``: ``"kernel"`` runs the step below as one compiled loop over the batch
+    (:mod:`torchcell.axisym_kernel`: CPU tensors, no autograd, float64 arithmetic);
+    ``"torch"`` runs it as written here, on any device and in the state's dtype; ``"auto"``
+    (default) takes the kernel wherever it can.
 
     Held coordinates: the driven top pole moves at its speed, and a ring resting on the
     floor and pushed into it ends the step on the floor. A ring that would cross
@@ -616,7 +633,16 @@ def _linearly_implicit(state, params, speed, geo: Axisym, config: ModelConfig, h
     volume (and with a stiff κ the pressure) sees no jump; a projection after the step
     instead pumped energy into light, stiff cells until they blew up.
     """
+    if backend not in BACKENDS:
+        raise ValueError(f"axisym step: backend must be one of {BACKENDS}; got {backend!r}")
     q, qd = state.x, state.v
+    if backend != "torch" and axisym_kernel.usable(q, qd, params, speed):
+        return axisym_kernel.linearly_implicit(state, params, speed, geo, config, h, bdf)
+    if backend == "kernel":
+        raise ValueError(
+            "axisym step: backend='kernel' needs numba and CPU tensors that do not require "
+            f"grad; got device {q.device}, requires_grad {q.requires_grad or params.requires_grad}"
+        )
     force = generalized_force(q, qd, params, geo, config)
     free = dof_mask(q, force, geo, config)
     held_start = free.clone()
@@ -662,11 +688,12 @@ def _linearly_implicit(state, params, speed, geo: Axisym, config: ModelConfig, h
 def _solve_with_held(a, rhs, free, held_value):
     """Solve ``a x = rhs`` for the free coordinates (``free`` 1) with the others held at
     ``held_value``: a held coordinate's row becomes ``x_i = held_i`` (its column stays, so
-    the free rows see the held values)."""
+    the free rows see the held values). Held coordinates come back exactly at their value."""
     a_held = a * free[:, :, None]
     a_held.diagonal(dim1=1, dim2=2).add_(1.0 - free)
     b = rhs * free + held_value * (1.0 - free)
-    return torch.linalg.solve(a_held, b[..., None])[..., 0]
+    x = torch.linalg.solve(a_held, b[..., None])[..., 0]
+    return torch.where(free > 0, x, held_value)  # exactly, not to the solver's rounding
 
 
 METHODS = {"rk4": rk4_step, "semi_implicit": semi_implicit_step, "bdf2": bdf2_step}

@@ -1,0 +1,157 @@
+"""The compiled step (torchcell.axisym_kernel) is the eager axisymmetric step, individual by
+individual: same states, forces and held sets along trajectories that land on the floor."""
+
+import pytest
+import torch
+
+from torchcell import axisym, axisym_kernel
+from torchcell.forces import ModelConfig
+from torchcell.integrate import OK, State, guard
+from torchcell.mesh import build_mesh
+from torchcell.params import KAPPA, log_uniform, make_params
+
+pytestmark = pytest.mark.skipif(not axisym_kernel.available(), reason="numba is not installed")
+
+CONFIGS = [
+    ModelConfig(),
+    ModelConfig(pressure="normal"),
+    ModelConfig(pressure="normal", volume="disks"),
+    ModelConfig(floor=False),
+]
+STEPS = {"bdf2": axisym.bdf2_step, "semi_implicit": axisym.semi_implicit_step}
+
+
+def _cohort(batch=6, seed=0):
+    """Random in-bound genes plus two typical sets (soft enough to land rings on the floor)."""
+    typical = make_params(m=1e-7, m_c=1e-7, k1=1.0, k2=0.1, b1=1e-3, b2=1e-2, kappa=1.0)
+    soft = make_params(m=1e-8, m_c=1e-6, k1=0.05, k2=0.01, b1=1e-4, b2=1e-2, kappa=0.05)
+    return torch.cat(
+        [log_uniform(batch, torch.Generator().manual_seed(seed)), typical[None], soft[None]]
+    )
+
+
+@pytest.mark.parametrize("method", list(STEPS))
+@pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.pressure}-{c.volume}-{c.floor}")
+@pytest.mark.parametrize("centre", [True, False])
+def test_kernel_and_eager_steps_agree_along_a_trajectory_with_floor_landings(
+    method, config, centre
+):
+    mesh = build_mesh(6, 12, centre=centre, dtype=torch.float64)
+    geo = axisym.axisym_geometry(mesh, config)
+    p = _cohort()
+    speed = torch.full((p.shape[0],), 120.0, dtype=torch.float64)
+    state = axisym.initial_state(geo, speed)
+    rest = axisym.rest_state(geo, 1)[0]
+    step = STEPS[method]
+    landings = 0
+    for _ in range(250):  # 300 µm of travel at dt 1e-2 s
+        eager, f_eager = step(state, p, speed, geo, config, 1e-2, backend="torch")
+        kernel, f_kernel = step(state, p, speed, geo, config, 1e-2, backend="kernel")
+        finite = torch.isfinite(eager.x).all(1) & torch.isfinite(eager.v).all(1)
+        assert torch.equal(
+            finite, torch.isfinite(kernel.x).all(1) & torch.isfinite(kernel.v).all(1)
+        )
+        # As in simulate: a failed individual is frozen, and only the others are compared.
+        eager = guard(state, eager, rest, geo.radius, axisym.collapsed(eager.x, geo))
+        ok = eager.status == OK
+        # Two solvers of one system differ by its rounding, ~ eps · cond (cond reaches 1e8).
+        matrix = axisym.step_matrix(state.x, state.v, p, geo, config, 1e-2)
+        slack = (torch.linalg.cond(matrix)[ok] / 1e6).clamp_min(1.0)
+        assert ((kernel.x - eager.x)[ok].abs().amax(1) / slack).max() < 1e-9 * geo.radius
+        v_scale = eager.v[ok].abs().amax(1) + 1.0
+        assert ((kernel.v - eager.v)[ok].abs().amax(1) / v_scale / slack).max() < 1e-8
+        # The force's own rounding: V − V0 is known to ~1e-15 V0, i.e. ΔP to ~1e-15/κ, and
+        # the pressure acts through |∂V/∂q| ≲ 10 A on the top pole.
+        pressure = 1e-15 / p[ok, KAPPA] * 10 * geo.area
+        tol = 1e-8 * (f_eager[ok].abs() + 1.0) + pressure
+        assert ((f_kernel - f_eager)[ok].abs() / tol).max() < 1.0
+        if method == "bdf2":
+            for w_kernel, w_eager in zip(kernel.warm, eager.warm, strict=True):
+                assert torch.equal(w_kernel[ok], w_eager[ok])
+            landings += int((eager.warm[3][ok, geo.n_rings : geo.zc] == 0).sum())
+        state = eager
+    if config.floor and method == "bdf2":
+        assert landings > 0  # the comparison covered rings held on the floor
+
+
+def test_a_batch_equals_its_individuals_stepped_alone_bit_for_bit():
+    mesh = build_mesh(6, 12, dtype=torch.float64)
+    config = ModelConfig()
+    geo = axisym.axisym_geometry(mesh, config)
+    p = _cohort(batch=4, seed=1)
+    speed = torch.linspace(100.0, 120.0, p.shape[0], dtype=torch.float64)
+    state = axisym.initial_state(geo, speed)
+    for _ in range(20):
+        state, _ = axisym.bdf2_step(state, p, speed, geo, config, 1e-2, backend="kernel")
+    batch, f_batch = axisym.bdf2_step(state, p, speed, geo, config, 1e-2, backend="kernel")
+    for i in range(p.shape[0]):
+        one = State(
+            x=state.x[i : i + 1],
+            v=state.v[i : i + 1],
+            t=state.t,
+            status=state.status[i : i + 1],
+            warm=tuple(w[i : i + 1] for w in state.warm),
+        )
+        alone, f_alone = axisym.bdf2_step(
+            one, p[i : i + 1], speed[i : i + 1], geo, config, 1e-2, backend="kernel"
+        )
+        assert torch.equal(batch.x[i], alone.x[0]) and torch.equal(batch.v[i], alone.v[0])
+        assert torch.equal(f_batch[i], f_alone[0])
+
+
+def test_a_float32_state_is_stepped_in_float64_and_stored_back_in_float32():
+    mesh = build_mesh(6, 12, dtype=torch.float32)
+    config = ModelConfig()
+    geo = axisym.axisym_geometry(mesh, config)
+    p = _cohort(batch=3, seed=2)
+    speed = torch.full((p.shape[0],), 100.0)
+    state = axisym.initial_state(geo, speed)
+    for _ in range(10):
+        state, _ = axisym.bdf2_step(state, p.float(), speed, geo, config, 1e-2, backend="kernel")
+    low, f_low = axisym.bdf2_step(state, p.float(), speed, geo, config, 1e-2, backend="kernel")
+    as64 = State(
+        x=state.x.double(),
+        v=state.v.double(),
+        t=state.t,
+        status=state.status,
+        warm=tuple(w.double() for w in state.warm),
+    )
+    high, f_high = axisym.bdf2_step(
+        as64, p.float().double(), speed.double(), geo, config, 1e-2, backend="kernel"
+    )
+    assert low.x.dtype == torch.float32 and f_low.dtype == torch.float32
+    assert torch.equal(low.x, high.x.float()) and torch.equal(low.v, high.v.float())
+    assert torch.equal(f_low, f_high.float())
+
+
+def test_a_nonfinite_individual_gives_nonfinite_output_and_leaves_its_batch_mates_alone():
+    mesh = build_mesh(6, 12, dtype=torch.float64)
+    config = ModelConfig()
+    geo = axisym.axisym_geometry(mesh, config)
+    p = _cohort(batch=2, seed=3)
+    speed = torch.full((p.shape[0],), 100.0, dtype=torch.float64)
+    state = axisym.initial_state(geo, speed)
+    good, _ = axisym.semi_implicit_step(state, p, speed, geo, config, 1e-2, backend="kernel")
+    x = state.x.clone()
+    x[1, 0] = float("nan")
+    broken = State(x=x, v=state.v, t=state.t, status=state.status)
+    new, _ = axisym.semi_implicit_step(broken, p, speed, geo, config, 1e-2, backend="kernel")
+    assert not torch.isfinite(new.v[1]).all()
+    keep = torch.arange(p.shape[0]) != 1
+    assert torch.equal(new.x[keep], good.x[keep]) and torch.equal(new.v[keep], good.v[keep])
+
+
+def test_backend_errors_name_the_flag_and_what_was_expected():
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    config = ModelConfig()
+    geo = axisym.axisym_geometry(mesh, config)
+    p = _cohort(batch=1)
+    speed = torch.full((p.shape[0],), 100.0, dtype=torch.float64)
+    state = axisym.initial_state(geo, speed)
+    with pytest.raises(ValueError, match="backend must be one of"):
+        axisym.bdf2_step(state, p, speed, geo, config, 1e-2, backend="numba")
+    with pytest.raises(ValueError, match="backend='kernel' needs"):
+        axisym.bdf2_step(state, p.requires_grad_(), speed, geo, config, 1e-2, backend="kernel")
+    # "auto" falls back to the eager step where the kernel cannot go (here: autograd).
+    new, force = axisym.bdf2_step(state, p, speed, geo, config, 1e-2)
+    assert force.requires_grad

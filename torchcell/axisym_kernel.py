@@ -1,0 +1,589 @@
+"""The axisymmetric linearly implicit step compiled as one loop over the batch: the CPU path.
+
+:func:`torchcell.axisym.semi_implicit_step` and :func:`~torchcell.axisym.bdf2_step` written
+in eager PyTorch cost some 250 small tensor operations per step; at the GA's batch sizes
+(13–26 numbers per individual) the time goes to dispatching them, not to arithmetic. Here
+the same step — forces, exact Jacobians, the step matrix, the solve with held coordinates,
+the re-solve of floor landings, the boundary conditions — is one numba-compiled function
+per individual, run over the batch in parallel. It is the same integrator, not a second
+model: each formula below is the one of :mod:`torchcell.axisym` (named in the comments),
+and ``tests/test_axisym_kernel.py`` holds the two to each other step by step, in every
+model switch, with floor landings.
+
+Differences from the eager step, all deliberate:
+- every number is computed in float64 whatever the state's dtype (the state is stored back
+  in its own dtype), so a float32 run carries only the rounding of its stored state;
+- the dense solve is Gaussian elimination with partial pivoting; a singular or non-finite
+  system gives non-finite velocities, which :func:`torchcell.integrate.guard` marks, instead
+  of an exception for the whole batch.
+
+It runs on CPU tensors only and does not record autograd; :func:`usable` says when the step
+functions take this path (see ``backend`` there).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+
+try:
+    import numba
+except ImportError:  # pragma: no cover - numba is a dependency; this keeps torch usable alone
+    numba = None
+
+
+def available() -> bool:
+    """Whether numba is importable (it is a dependency of torchcell)."""
+    return numba is not None
+
+
+def usable(*tensors: torch.Tensor) -> bool:
+    """Whether the compiled step can take these tensors: CPU, no gradient wanted, numba."""
+    return available() and all(t.device.type == "cpu" and not t.requires_grad for t in tensors)
+
+
+def _jit(fn):
+    return numba.njit(cache=True)(fn) if numba is not None else fn
+
+
+def _prange(n):  # pragma: no cover - replaced by numba.prange inside the compiled loop
+    return range(n)
+
+
+# Layout of ``q`` (as in torchcell.axisym): ρ_1…ρ_R, z_1…z_R, z_centre, z_top. Levels are
+# the top pole (0), rings 1…R, the bottom pole (R+1).
+
+
+@_jit
+def _rho_dof(level, r):
+    return level - 1 if 1 <= level <= r else -1
+
+
+@_jit
+def _z_dof(level, r):
+    if level == 0:
+        return 2 * r + 1
+    return r + level - 1 if level <= r else -1
+
+
+@_jit
+def _levels(q, r, radius, rho, z):
+    """:func:`torchcell.axisym.levels`: radii and heights of the R + 2 levels."""
+    rho[0] = 0.0
+    z[0] = q[2 * r + 1]
+    for j in range(r):
+        rho[j + 1] = q[j]
+        z[j + 1] = q[r + j]
+    rho[r + 1] = 0.0
+    z[r + 1] = -radius
+
+
+@_jit
+def _volume(rho, z, shape):
+    """:func:`torchcell.axisym.volume`: the stack of ring-polygon frusta."""
+    v = 0.0
+    for i in range(rho.shape[0] - 1):
+        a, b = rho[i], rho[i + 1]
+        v += shape / 3.0 * (z[i] - z[i + 1]) * (a * a + a * b + b * b)
+    return v
+
+
+@_jit
+def _pressure_vectors(rho, z, r, n, shape, area, gradient, g, dv):
+    """``g`` (:func:`torchcell.axisym._pressure_direction`, laid out as ``q``) and ``∂V/∂q``
+    (:func:`torchcell.axisym._volume_gradient`), both ``[D]``."""
+    s = shape / 3.0
+    g[:] = 0.0
+    dv[:] = 0.0
+    for j in range(r):  # ring j is level j + 1, between bands j (above) and j + 1 (below)
+        a_up, b_up = rho[j], rho[j + 1]
+        a_lo, b_lo = rho[j + 1], rho[j + 2]
+        quad_up = a_up * a_up + a_up * b_up + b_up * b_up
+        quad_lo = a_lo * a_lo + a_lo * b_lo + b_lo * b_lo
+        dv[j] = s * (
+            (z[j + 1] - z[j + 2]) * (2 * a_lo + b_lo) + (z[j] - z[j + 1]) * (2 * b_up + a_up)
+        )
+        dv[r + j] = s * (quad_lo - quad_up)
+    quad_top = rho[0] * rho[0] + rho[0] * rho[1] + rho[1] * rho[1]
+    dv[2 * r + 1] = s * quad_top
+    if gradient:
+        for j in range(r):
+            g[j] = dv[j] / n
+            g[r + j] = dv[r + j] / n
+        g[2 * r + 1] = dv[2 * r + 1]
+        return
+    # The thesis's ΔP · A · n_p with the four-neighbour normal.
+    centroid = z[0] + z[r + 1]
+    for j in range(r):
+        centroid += n * z[j + 1]
+    centroid /= r * n + 2
+    for j in range(r):
+        nr = z[j] - z[j + 2]
+        nz = -(rho[j] - rho[j + 2])
+        norm = max(math.hypot(nr, nz), 1e-30)
+        nr, nz = nr / norm, nz / norm
+        outward = np.sign(nr * rho[j + 1] + nz * (z[j + 1] - centroid))
+        if outward == 0:
+            outward = 1.0
+        g[j] = area * nr * outward
+        g[r + j] = area * nz * outward
+    g[2 * r + 1] = area * np.sign(z[0] - centroid)
+
+
+@_jit
+def _force(
+    q,
+    qd,
+    params,
+    r,
+    n,
+    radius,
+    meridian_rest,
+    hoop_rest,
+    half,
+    shape,
+    area,
+    v0,
+    centre,
+    gradient,
+    with_velocity,
+    f,
+):
+    """:func:`torchcell.axisym.generalized_force` into ``f [D]`` (the velocities taken as
+    zero unless ``with_velocity``)."""
+    m_levels = r + 2
+    k1, k2, b1, b2, kappa = params[2], params[3], params[4], params[5], params[6]
+    rho = np.empty(m_levels)
+    z = np.empty(m_levels)
+    rho_d = np.zeros(m_levels)
+    z_d = np.zeros(m_levels)
+    _levels(q, r, radius, rho, z)
+    if with_velocity:
+        _levels(qd, r, radius, rho_d, z_d)
+        z_d[r + 1] = 0.0  # the fixed bottom pole
+        rho_d[r + 1] = 0.0
+    zc = q[2 * r]
+    zc_d = qd[2 * r] if with_velocity else 0.0
+    f[:] = 0.0
+    top = 2 * r + 1
+    # Meridian springs: band i between levels i and i + 1.
+    for i in range(r + 1):
+        d_rho, d_z = rho[i + 1] - rho[i], z[i + 1] - z[i]
+        length = math.hypot(d_rho, d_z)
+        tension = k1 * (length - meridian_rest[i]) / length
+        if i >= 1:  # on ring i (level i): the band below pulls it down the meridian
+            f[i - 1] += tension * d_rho
+            f[r + i - 1] += tension * d_z
+        else:
+            f[top] += n * tension * d_z
+        if i + 1 <= r:  # on ring i + 1: the band above
+            f[i] -= tension * d_rho
+            f[r + i] -= tension * d_z
+    for j in range(r):
+        # Hoop springs, and membrane damping.
+        f[j] -= 2.0 * half * k1 * (2.0 * half * q[j] - hoop_rest[j])
+        if with_velocity:
+            f[j] -= b1 * qd[j]
+            f[r + j] -= b1 * qd[r + j]
+    if with_velocity:
+        f[top] -= b1 * qd[top]
+    if centre:  # centre springs and Kelvin–Voigt dashpots from every level
+        total = 0.0
+        for lev in range(m_levels):
+            c_rho, c_z = -rho[lev], zc - z[lev]
+            c_len = math.hypot(c_rho, c_z)
+            u_rho, u_z = c_rho / c_len, c_z / c_len
+            rel = u_rho * (-rho_d[lev]) + u_z * (zc_d - z_d[lev])
+            mag = k2 * (c_len - radius) + b2 * rel
+            if lev == 0:
+                f[top] += mag * u_z
+                total += mag * u_z
+            elif lev <= r:
+                f[lev - 1] += mag * u_rho
+                f[r + lev - 1] += mag * u_z
+                total += n * mag * u_z
+            else:
+                total += mag * u_z
+        f[2 * r] = -total
+    # Hydraulic pressure, V − V0 in float64.
+    g = np.empty(2 * r + 2)
+    dv = np.empty(2 * r + 2)
+    _pressure_vectors(rho, z, r, n, shape, area, gradient, g, dv)
+    dp = -(_volume(rho, z, shape) - v0) / (kappa * v0)
+    for i in range(2 * r):
+        f[i] += dp * g[i]
+    f[top] += dp * g[top]
+
+
+@_jit
+def _add_pair(mat, r, lev_a, lev_b, mult_a, mult_b, s):
+    """:func:`torchcell.axisym._add_pair` for one link between levels ``lev_a`` and
+    ``lev_b`` (``lev_b`` = -1: the centre particle, whose only coordinate is ``z_c``)."""
+    dof_a = (_rho_dof(lev_a, r), _z_dof(lev_a, r))
+    if lev_b >= 0:
+        dof_b = (_rho_dof(lev_b, r), _z_dof(lev_b, r))
+    else:
+        dof_b = (-1, 2 * r)
+    for i in range(2):
+        for j in range(2):
+            v = s[i, j]
+            ra, rb, ca, cb = dof_a[i], dof_b[i], dof_a[j], dof_b[j]
+            if ra >= 0 and ca >= 0:
+                mat[ra, ca] -= v * mult_a
+            if ra >= 0 and cb >= 0:
+                mat[ra, cb] += v * mult_a
+            if rb >= 0 and ca >= 0:
+                mat[rb, ca] += v * mult_b
+            if rb >= 0 and cb >= 0:
+                mat[rb, cb] -= v * mult_b
+
+
+@_jit
+def _spring_block(d_rho, d_z, k, rest, s):
+    """:func:`torchcell.axisym._spring_block` into ``s [2, 2]``."""
+    length = math.hypot(d_rho, d_z)
+    u = (d_rho / length, d_z / length)
+    c = 1.0 - rest / length
+    for i in range(2):
+        for j in range(2):
+            uu = u[i] * u[j]
+            s[i, j] = k * (uu + c * ((1.0 if i == j else 0.0) - uu))
+
+
+@_jit
+def _step_matrix(
+    q, qd, params, bh, r, n, radius, meridian_rest, half, shape, area, v0, centre, gradient, a
+):
+    """:func:`torchcell.axisym.step_matrix`: ``M − βh D − β²h² K`` into ``a [D, D]``, with
+    ``K`` the local terms of :func:`torchcell.axisym._jacobian_terms` plus ``g ⊗ ∂ΔP/∂q``."""
+    d_n = 2 * r + 2
+    m_levels = r + 2
+    k1, k2, b1, b2, kappa = params[2], params[3], params[4], params[5], params[6]
+    kq = np.zeros((d_n, d_n))  # ∂F/∂q
+    kv = np.zeros((d_n, d_n))  # ∂F/∂q̇
+    s = np.empty((2, 2))
+    rho = np.empty(m_levels)
+    z = np.empty(m_levels)
+    rho_d = np.empty(m_levels)
+    z_d = np.empty(m_levels)
+    _levels(q, r, radius, rho, z)
+    _levels(qd, r, radius, rho_d, z_d)
+    rho_d[r + 1] = 0.0
+    z_d[r + 1] = 0.0
+    mult = np.full(m_levels, float(n))
+    mult[0] = 1.0
+    mult[r + 1] = 1.0
+
+    for i in range(r + 1):  # meridian springs
+        _spring_block(rho[i + 1] - rho[i], z[i + 1] - z[i], k1, meridian_rest[i], s)
+        _add_pair(kq, r, i, i + 1, n / mult[i], n / mult[i + 1], s)
+    for j in range(r):  # hoop springs; damping of rings and top pole
+        kq[j, j] += -4.0 * half * half * k1
+        kv[j, j] -= b1
+        kv[r + j, r + j] -= b1
+    kv[2 * r + 1, 2 * r + 1] -= b1
+
+    if centre:
+        zc, zc_d = q[2 * r], qd[2 * r]
+        for lev in range(m_levels):
+            d0, d1 = -rho[lev], zc - z[lev]
+            length = math.hypot(d0, d1)
+            u = (d0 / length, d1 / length)
+            dv = (-rho_d[lev], zc_d - z_d[lev])
+            along = u[0] * dv[0] + u[1] * dv[1]
+            proj = np.empty((2, 2))
+            for i in range(2):
+                for j in range(2):
+                    proj[i, j] = ((1.0 if i == j else 0.0) - u[i] * u[j]) / length
+            proj_dv = (
+                proj[0, 0] * dv[0] + proj[0, 1] * dv[1],
+                proj[1, 0] * dv[0] + proj[1, 1] * dv[1],
+            )
+            _spring_block(d0, d1, k2, radius, s)
+            for i in range(2):
+                for j in range(2):
+                    s[i, j] += b2 * (u[i] * proj_dv[j] + along * proj[i, j])
+            _add_pair(kq, r, lev, -1, 1.0, mult[lev], s)
+            for i in range(2):
+                for j in range(2):
+                    s[i, j] = b2 * u[i] * u[j]
+            _add_pair(kv, r, lev, -1, 1.0, mult[lev], s)
+
+    g = np.empty(d_n)
+    dvol = np.empty(d_n)
+    _pressure_vectors(rho, z, r, n, shape, area, gradient, g, dvol)
+    dp = -(_volume(rho, z, shape) - v0) / (kappa * v0)
+    if gradient:  # ΔP times the Hessian of each frustum, rows over their multiplicity
+        cdp = shape / 3.0 * dp
+        band = np.empty(4, dtype=np.int64)
+        h = np.empty((4, 4))
+        for i in range(r + 1):
+            a_, b_ = rho[i], rho[i + 1]
+            e1, e2, e3 = cdp * (z[i] - z[i + 1]), cdp * (2 * a_ + b_), cdp * (2 * b_ + a_)
+            h[0, 0], h[0, 1], h[0, 2], h[0, 3] = 2 * e1, e2, e1, -e2
+            h[1, 0], h[1, 1], h[1, 2], h[1, 3] = e2, 0.0, e3, 0.0
+            h[2, 0], h[2, 1], h[2, 2], h[2, 3] = e1, e3, 2 * e1, -e3
+            h[3, 0], h[3, 1], h[3, 2], h[3, 3] = -e2, 0.0, -e3, 0.0
+            band[0], band[1] = _rho_dof(i, r), _z_dof(i, r)
+            band[2], band[3] = _rho_dof(i + 1, r), _z_dof(i + 1, r)
+            for row in range(4):
+                scale = 1.0 / (mult[i] if row < 2 else mult[i + 1])
+                for col in range(4):
+                    if band[row] >= 0 and band[col] >= 0:
+                        kq[band[row], band[col]] += h[row, col] * scale
+    else:  # ΔP times the derivative of the thesis's normal in w = (z_up − z_down, ρ_down − ρ_up)
+        for j in range(r):
+            w0, w1 = z[j] - z[j + 2], rho[j + 2] - rho[j]
+            norm = math.hypot(w0, w1)
+            un = (g[j] / area, g[r + j] / area)
+            sign = np.sign(un[0] * w0 + un[1] * w1)
+            dg = np.empty((2, 2))
+            for i in range(2):
+                for k in range(2):
+                    dg[i, k] = dp * area * sign * ((1.0 if i == k else 0.0) - un[i] * un[k]) / norm
+            rows = (j, r + j)
+            z_above, z_below = _z_dof(j, r), _z_dof(j + 2, r)
+            rho_above, rho_below = _rho_dof(j, r), _rho_dof(j + 2, r)
+            for i in range(2):
+                if z_above >= 0:
+                    kq[rows[i], z_above] += dg[i, 0]
+                if z_below >= 0:
+                    kq[rows[i], z_below] -= dg[i, 0]
+                if rho_above >= 0:
+                    kq[rows[i], rho_above] -= dg[i, 1]
+                if rho_below >= 0:
+                    kq[rows[i], rho_below] += dg[i, 1]
+
+    m, m_c = params[0], params[1]
+    for i in range(d_n):
+        for j in range(d_n):
+            dp_j = -dvol[j] / (kappa * v0) if j != 2 * r else 0.0
+            a[i, j] = -bh * bh * (kq[i, j] + g[i] * dp_j) - bh * kv[i, j]
+        a[i, i] += m_c if i == 2 * r else m
+
+
+@_jit
+def _solve_with_held(a, rhs, free, held, x):
+    """:func:`torchcell.axisym._solve_with_held`: a held coordinate's row becomes
+    ``x_i = held_i``; Gaussian elimination with partial pivoting into ``x``."""
+    d_n = a.shape[0]
+    m = np.empty((d_n, d_n))
+    b = np.empty(d_n)
+    for i in range(d_n):
+        for j in range(d_n):
+            m[i, j] = a[i, j] * free[i]
+        m[i, i] += 1.0 - free[i]
+        b[i] = rhs[i] * free[i] + held[i] * (1.0 - free[i])
+    for k in range(d_n):
+        p = k
+        for i in range(k + 1, d_n):
+            if abs(m[i, k]) > abs(m[p, k]):
+                p = i
+        if p != k:
+            for j in range(d_n):
+                m[k, j], m[p, j] = m[p, j], m[k, j]
+            b[k], b[p] = b[p], b[k]
+        pivot = m[k, k]
+        for i in range(k + 1, d_n):
+            factor = m[i, k] / pivot
+            if factor != 0.0:
+                for j in range(k + 1, d_n):
+                    m[i, j] -= factor * m[k, j]
+                b[i] -= factor * b[k]
+    for i in range(d_n - 1, -1, -1):
+        acc = b[i]
+        for j in range(i + 1, d_n):
+            acc -= m[i, j] * x[j]
+        x[i] = acc / m[i, i]
+    for i in range(d_n):  # held coordinates exactly at their value, not to the rounding
+        if free[i] <= 0:
+            x[i] = held[i]
+
+
+def _step_batch(
+    q,
+    qd,
+    params,
+    speed,
+    h,
+    t_next,
+    bdf,
+    warm,
+    q_prev,
+    qd_prev,
+    start_prev,
+    end_prev,
+    r,
+    n,
+    radius,
+    meridian_rest,
+    hoop_rest,
+    half,
+    shape,
+    area,
+    v0,
+    centre,
+    gradient,
+    floor,
+    q_out,
+    qd_out,
+    start_out,
+    free_out,
+    top_force,
+):
+    """:func:`torchcell.axisym._linearly_implicit` for every individual ``b`` (in parallel)."""
+    d_n = 2 * r + 2
+    top = 2 * r + 1
+    for b in _prange(q.shape[0]):
+        f = np.empty(d_n)
+        _force(
+            q[b],
+            qd[b],
+            params[b],
+            r,
+            n,
+            radius,
+            meridian_rest,
+            hoop_rest,
+            half,
+            shape,
+            area,
+            v0,
+            centre,
+            gradient,
+            True,
+            f,
+        )
+        top_force[b] = f[top]
+        free = np.ones(d_n)  # torchcell.axisym.dof_mask
+        free[top] = 0.0
+        if floor:
+            for j in range(r):
+                if q[b, r + j] <= -radius * (1.0 - 1e-6) and f[r + j] <= 0.0:
+                    free[r + j] = 0.0
+        start_out[b] = free
+        smooth = 0.0
+        if bdf and warm:  # smooth past: no landing last step, no contact made or left since
+            smooth = 1.0
+            for i in range(d_n):
+                if start_prev[b, i] != end_prev[b, i] or end_prev[b, i] != free[i]:
+                    smooth = 0.0
+        q_star = q[b] + smooth / 3.0 * (q[b] - q_prev[b])
+        v_star = qd[b] + smooth / 3.0 * (qd[b] - qd_prev[b])
+        bh = h * (1.0 - smooth / 3.0)
+        a = np.empty((d_n, d_n))
+        _step_matrix(
+            q_star,
+            qd[b],
+            params[b],
+            bh,
+            r,
+            n,
+            radius,
+            meridian_rest,
+            half,
+            shape,
+            area,
+            v0,
+            centre,
+            gradient,
+            a,
+        )
+        _force(
+            q_star,
+            qd[b],
+            params[b],
+            r,
+            n,
+            radius,
+            meridian_rest,
+            hoop_rest,
+            half,
+            shape,
+            area,
+            v0,
+            centre,
+            gradient,
+            False,
+            f,
+        )
+        rhs = np.empty(d_n)
+        for i in range(d_n):
+            rhs[i] = (params[b, 1] if i == 2 * r else params[b, 0]) * v_star[i] + bh * f[i]
+        held = np.zeros(d_n)
+        held[top] = -speed[b]
+        for j in range(r):
+            held[r + j] = (-radius - q_star[r + j]) / bh
+        x = np.empty(d_n)
+        _solve_with_held(a, rhs, free, held, x)
+        if floor:
+            for _ in range(r):  # at most one landing per ring: re-solve with it held
+                landed = False
+                for j in range(r):
+                    if free[r + j] > 0 and q_star[r + j] + bh * x[r + j] < -radius:
+                        free[r + j] = 0.0
+                        landed = True
+                if not landed:
+                    break
+                _solve_with_held(a, rhs, free, held, x)
+        for i in range(d_n):
+            q_out[b, i] = q_star[i] + bh * x[i]
+            qd_out[b, i] = x[i]
+        if bdf:  # a held ring ends at rest, not at its held velocity
+            for j in range(r):
+                if free[r + j] <= 0:
+                    qd_out[b, r + j] = 0.0
+        free_out[b] = free
+        # torchcell.axisym.enforce_boundary
+        q_out[b, top] = radius - speed[b] * t_next
+        qd_out[b, top] = -speed[b]
+        if floor:
+            for j in range(r):
+                if q_out[b, r + j] < -radius:
+                    q_out[b, r + j] = -radius
+                    qd_out[b, r + j] = max(qd_out[b, r + j], 0.0)
+
+
+if numba is not None:
+    _prange = numba.prange  # noqa: F811 - the compiled loop runs its individuals in parallel
+    _step_batch = numba.njit(cache=True, parallel=True)(_step_batch)
+
+
+def _numpy(t: torch.Tensor) -> np.ndarray:
+    return t.detach().to(torch.float64).contiguous().numpy()
+
+
+def linearly_implicit(state, params, speed, geo, config, h: float, bdf: bool):
+    """:func:`torchcell.axisym._linearly_implicit` through the compiled loop; same inputs,
+    same outputs (the new :class:`~torchcell.integrate.State` and the top pole's force)."""
+    from dataclasses import replace
+
+    q, qd = state.x, state.v
+    batch, d_n = q.shape
+    q64, qd64 = _numpy(q), _numpy(qd)
+    warm = bdf and state.warm is not None
+    if warm:
+        q_prev, qd_prev, start_prev, end_prev = (_numpy(w) for w in state.warm)
+    else:
+        q_prev = qd_prev = start_prev = end_prev = np.zeros((batch, d_n))
+    out = [np.empty((batch, d_n)) for _ in range(4)]
+    top_force = np.empty(batch)
+    _step_batch(
+        q64, qd64, _numpy(params), _numpy(speed.expand(batch)), float(h), float(state.t + h),
+        bdf, warm, q_prev, qd_prev, start_prev, end_prev,
+        geo.n_rings, geo.n_per_ring, float(geo.radius), _numpy(geo.meridian_rest),
+        _numpy(geo.hoop_rest), float(geo.half_angle_sin), float(geo.shape), float(geo.area),
+        float(geo.v0), bool(geo.centre), config.pressure == "gradient", bool(config.floor),
+        *out, top_force,
+    )  # fmt: skip
+    q_new, qd_new, start, free = (torch.from_numpy(o).to(q.dtype) for o in out)
+    new = replace(
+        state,
+        x=q_new,
+        v=qd_new,
+        t=state.t + h,
+        warm=(q, qd, start, free) if bdf else None,
+    )
+    return new, torch.from_numpy(top_force).to(q.dtype)
