@@ -1,7 +1,8 @@
 """Benchmark the simulator side by side in one run (a benchmark, not a test).
 
     python experiments/benchmark.py [--quick] [--out logs/bench] [--device cpu|cuda]
-        [--dtype float32|float64] [--seed N] [--skip-accuracy] [--skip-throughput]
+        [--dtype float32|float64] [--seed N] [--backend auto|kernel|torch]
+        [--skip-accuracy] [--skip-throughput]
 
 Writes OUT/benchmark.json and OUT/step_error.png and prints the tables. On the 12 × 24 mesh
 and a full 100 µm/s curve (450 µm of travel, 4.5 s):
@@ -15,7 +16,8 @@ and a full 100 µm/s curve (450 µm of travel, 4.5 s):
    The floor is off in this part (the reference ODE must be smooth). Then the real model,
    floor on, on 40 sets none filtered out, against BDF2 at dt/16 (checked against Euler at
    dt/32);
-2. the batched default step at batch 1, 20, 200, 1000 (curves/s, peak RSS);
+2. the batched default step at batch 1, 20, 200, 1000 (curves/s, peak RSS), and the same
+   step in eager PyTorch at batch 200 (on the CPU the default is the compiled kernel);
 3. the same step looped over individuals (batch 1 each);
 4. scipy's stiff BDF (analytic Jacobian) on one individual at a time, on the same equations;
 5. the full 3-D model's step (conjugate gradient), timed over a few steps;
@@ -50,8 +52,14 @@ SAMPLES = torch.linspace(0.0, TRAVEL_UM, 91)
 NO_FLOOR = ModelConfig(floor=False)
 
 
-def curve(params, mesh, dt=DEFAULT_DT, method=None, config=ModelConfig()):
-    return simulate(params, SPEED, SAMPLES, mesh, config=config, method=method, dt=dt)
+BACKEND = {"name": "auto"}  # the axisymmetric step's backend (--backend), for every curve
+
+
+def curve(params, mesh, dt=DEFAULT_DT, method=None, config=ModelConfig(), backend=None):
+    options = (
+        {} if method == "rk4" else {"backend": BACKEND["name"] if backend is None else backend}
+    )
+    return simulate(params, SPEED, SAMPLES, mesh, config=config, method=method, dt=dt, **options)
 
 
 def rms_rel(a: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:
@@ -261,6 +269,11 @@ def _floor_on_accuracy(args, gen, mesh64, mesh) -> dict:
 
 def throughput(args, gen, dtype, results):
     mesh = build_mesh(12, 24, dtype=dtype, device=args.device)
+    # The first call compiles the kernel (or loads it from numba's cache): not a curve's cost.
+    _, results["first_call_s"] = timed(
+        lambda: curve(log_uniform(2, torch.Generator().manual_seed(0)).to(dtype), mesh)
+    )
+    print(f"[first call] {results['first_call_s']:.1f} s (compiles or loads the step)")
     batched = {}
     for b in [1, 20, 200] + ([] if args.quick else [1000]):
         p = log_uniform(b, gen).to(dtype)
@@ -278,6 +291,16 @@ def throughput(args, gen, dtype, results):
         )
     results["batched"] = batched
     results["curves_per_s_batch200"] = batched[200]["curves_per_s"]
+    if args.device == "cpu" and BACKEND["name"] != "torch":
+        # The same step in eager PyTorch (backend torch), side by side.
+        p = log_uniform(200, gen).to(dtype)
+        _, sec = timed(lambda: curve(p, mesh, backend="torch"))
+        results["eager_curves_per_s_batch200"] = 200 / sec
+        results["kernel_vs_eager"] = results["curves_per_s_batch200"] / (200 / sec)
+        print(
+            f"[eager] batch 200, backend torch: {200 / sec:.2f} curves/s; the kernel is "
+            f"{results['kernel_vs_eager']:.1f}x faster"
+        )
 
     n_loop = 5 if args.quick else 20
     p = log_uniform(n_loop, gen).to(dtype)
@@ -347,6 +370,12 @@ def main(argv=None) -> None:
     ap.add_argument("--device", default="cpu", choices=["cpu", "cuda"])
     ap.add_argument("--dtype", default="float32", choices=["float32", "float64"])
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--backend",
+        default="auto",
+        choices=["auto", "kernel", "torch"],
+        help="the axisymmetric step: compiled kernel (CPU), eager torch, or auto (default)",
+    )
     ap.add_argument("--skip-accuracy", action="store_true", help="throughput only")
     ap.add_argument("--skip-throughput", action="store_true", help="accuracy only")
     args = ap.parse_args(argv)
@@ -355,6 +384,7 @@ def main(argv=None) -> None:
     Path(args.out).mkdir(parents=True, exist_ok=True)
     dtype = getattr(torch, args.dtype)
     gen = torch.Generator().manual_seed(args.seed)
+    BACKEND["name"] = args.backend
     results: dict = {
         "device": args.device,
         "dtype": args.dtype,
@@ -363,6 +393,7 @@ def main(argv=None) -> None:
         "speed_um_s": SPEED,
         "quick": args.quick,
         "threads": torch.get_num_threads(),
+        "backend": args.backend,
     }
     if not args.skip_accuracy:
         accuracy(args, gen, dtype, results)
