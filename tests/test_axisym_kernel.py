@@ -1,6 +1,7 @@
 """The compiled step (torchcell.axisym_kernel) is the eager axisymmetric step, individual by
 individual: same states, forces and held sets along trajectories that land on the floor."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -54,12 +55,14 @@ def test_kernel_and_eager_steps_agree_along_a_trajectory_with_floor_landings(
         # As in simulate: a failed individual is frozen, and only the others are compared.
         eager = guard(state, eager, rest, geo.radius, axisym.collapsed(eager.x, geo))
         ok = eager.status == OK
-        # Two solvers of one system differ by its rounding, ~ eps · cond (cond reaches 1e8).
+        # Two solvers of one system agree to its forward rounding error, eps · cond · |x|
+        # (cond reaches 1e8 here), times a constant for the dimension (LU bounds grow with n).
         matrix = axisym.step_matrix(state.x, state.v, p, geo, config, 1e-2)
-        slack = (torch.linalg.cond(matrix)[ok] / 1e6).clamp_min(1.0)
-        assert ((kernel.x - eager.x)[ok].abs().amax(1) / slack).max() < 1e-9 * geo.radius
-        v_scale = eager.v[ok].abs().amax(1) + 1.0
-        assert ((kernel.v - eager.v)[ok].abs().amax(1) / v_scale / slack).max() < 1e-8
+        rounding = 100 * torch.finfo(torch.float64).eps * torch.linalg.cond(matrix)[ok]
+        x_tol = rounding * eager.x[ok].abs().amax(1) + 1e-12 * geo.radius
+        assert ((kernel.x - eager.x)[ok].abs().amax(1) / x_tol).max() < 1.0
+        v_tol = rounding * (eager.v[ok].abs().amax(1) + speed[ok]) + 1e-12
+        assert ((kernel.v - eager.v)[ok].abs().amax(1) / v_tol).max() < 1.0
         # The force's own rounding: V − V0 is known to ~1e-15 V0, i.e. ΔP to ~1e-15/κ, and
         # the pressure acts through |∂V/∂q| ≲ 10 A on the top pole.
         pressure = 1e-15 / p[ok, KAPPA] * 10 * geo.area
@@ -155,3 +158,59 @@ def test_backend_errors_name_the_flag_and_what_was_expected():
     # "auto" falls back to the eager step where the kernel cannot go (here: autograd).
     new, force = axisym.bdf2_step(state, p, speed, geo, config, 1e-2)
     assert force.requires_grad
+
+
+def _kernel_matrices(config, centre, seed):
+    """The kernel's ``a, u, v`` and the eager step matrix on random symmetric states."""
+    mesh = build_mesh(5, 10, centre=centre, dtype=torch.float64)
+    geo = axisym.axisym_geometry(mesh, config)
+    gen = torch.Generator().manual_seed(seed)
+    p = log_uniform(4, gen)
+    q = axisym.rest_state(geo, 4) + 15 * torch.randn(
+        4, geo.n_dof, generator=gen, dtype=torch.float64
+    )
+    qd = 40 * torch.randn(4, geo.n_dof, generator=gen, dtype=torch.float64)
+    h = 2.5e-3
+    eager = axisym.step_matrix(q, qd, p, geo, config, h)
+    out = []
+    for b in range(4):
+        a, u, v = np.empty((geo.n_dof, geo.n_dof)), np.empty(geo.n_dof), np.empty(geo.n_dof)
+        axisym_kernel._step_matrix(
+            q[b].numpy(), qd[b].numpy(), p[b].numpy(), h, geo.n_rings, geo.n_per_ring,
+            geo.radius, geo.meridian_rest.numpy(), geo.half_angle_sin, geo.shape, geo.area,
+            geo.v0, geo.centre, config.pressure == "gradient", a, u, v,
+        )  # fmt: skip
+        out.append((a, u, v))
+    return geo, eager, out
+
+
+@pytest.mark.parametrize("config", CONFIGS[:3], ids=lambda c: f"{c.pressure}-{c.volume}")
+@pytest.mark.parametrize("centre", [True, False])
+def test_the_step_matrix_is_banded_local_terms_plus_a_rank_one_pressure_term(config, centre):
+    # The structured solve rests on this: in the level-by-level order the local part has
+    # half-bandwidth BAND, bordered by z_c, and the pressure adds u vᵀ.
+    geo, eager, out = _kernel_matrices(config, centre, seed=4)
+    order = axisym_kernel._banded_order(geo.n_rings)
+    for b, (a, u, v) in enumerate(out):
+        whole = torch.from_numpy(a + np.outer(u, v))
+        assert torch.allclose(whole, eager[b], rtol=1e-12, atol=1e-12 * eager[b].abs().max())
+        local = a[np.ix_(order, order)]
+        i, j = np.nonzero(local)
+        assert np.abs(i - j).max() <= axisym_kernel.BAND
+        assert u[geo.zc] == 0 and v[geo.zc] == 0
+
+
+def test_the_structured_solve_equals_dense_elimination_with_held_coordinates():
+    geo, _, out = _kernel_matrices(ModelConfig(), True, seed=5)
+    gen = np.random.default_rng(0)
+    for a, u, v in out:
+        free = (gen.random(geo.n_dof) > 0.3).astype(float)
+        free[geo.ztop], free[geo.zc] = 0.0, 1.0
+        rhs, held = gen.standard_normal(geo.n_dof), gen.standard_normal(geo.n_dof)
+        fast, dense = np.empty(geo.n_dof), np.empty(geo.n_dof)
+        axisym_kernel._solve_with_held(a, u, v, rhs, free, held, fast)
+        axisym_kernel._solve_dense(a, u, v, rhs, free, held, dense)
+        whole = (a + np.outer(u, v)) * free[:, None] + np.diag(1 - free)
+        bound = 100 * np.finfo(float).eps * np.linalg.cond(whole) * np.abs(dense).max()
+        assert np.abs(fast - dense).max() <= bound
+        assert np.array_equal(fast[free == 0], held[free == 0])

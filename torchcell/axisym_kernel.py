@@ -218,9 +218,10 @@ def _force(
 
 
 @_jit
-def _add_pair(mat, r, lev_a, lev_b, mult_a, mult_b, s):
+def _add_pair(mat, r, lev_a, lev_b, mult_a, mult_b, s, scale):
     """:func:`torchcell.axisym._add_pair` for one link between levels ``lev_a`` and
-    ``lev_b`` (``lev_b`` = -1: the centre particle, whose only coordinate is ``z_c``)."""
+    ``lev_b`` (``lev_b`` = -1: the centre particle, whose only coordinate is ``z_c``), its
+    entries times ``scale``."""
     dof_a = (_rho_dof(lev_a, r), _z_dof(lev_a, r))
     if lev_b >= 0:
         dof_b = (_rho_dof(lev_b, r), _z_dof(lev_b, r))
@@ -228,7 +229,7 @@ def _add_pair(mat, r, lev_a, lev_b, mult_a, mult_b, s):
         dof_b = (-1, 2 * r)
     for i in range(2):
         for j in range(2):
-            v = s[i, j]
+            v = s[i, j] * scale
             ra, rb, ca, cb = dof_a[i], dof_b[i], dof_a[j], dof_b[j]
             if ra >= 0 and ca >= 0:
                 mat[ra, ca] -= v * mult_a
@@ -254,15 +255,18 @@ def _spring_block(d_rho, d_z, k, rest, s):
 
 @_jit
 def _step_matrix(
-    q, qd, params, bh, r, n, radius, meridian_rest, half, shape, area, v0, centre, gradient, a
-):
-    """:func:`torchcell.axisym.step_matrix`: ``M − βh D − β²h² K`` into ``a [D, D]``, with
-    ``K`` the local terms of :func:`torchcell.axisym._jacobian_terms` plus ``g ⊗ ∂ΔP/∂q``."""
+    q, qd, params, bh, r, n, radius, meridian_rest, half, shape, area, v0, centre, gradient,
+    a, u, v,
+):  # fmt: skip
+    """:func:`torchcell.axisym.step_matrix` ``M − βh D − β²h² K`` as ``a + u vᵀ``: ``a [D, D]``
+    the masses and the local terms of :func:`torchcell.axisym._jacobian_terms`, ``u, v [D]``
+    the pressure's rank-one term ``−β²h² g ⊗ ∂ΔP/∂q``."""
     d_n = 2 * r + 2
     m_levels = r + 2
     k1, k2, b1, b2, kappa = params[2], params[3], params[4], params[5], params[6]
-    kq = np.zeros((d_n, d_n))  # ∂F/∂q
-    kv = np.zeros((d_n, d_n))  # ∂F/∂q̇
+    # Entries go straight into a: ∂F/∂q times −β²h², ∂F/∂q̇ times −βh.
+    hq, hv = -bh * bh, -bh
+    a[:, :] = 0.0
     s = np.empty((2, 2))
     rho = np.empty(m_levels)
     z = np.empty(m_levels)
@@ -278,25 +282,26 @@ def _step_matrix(
 
     for i in range(r + 1):  # meridian springs
         _spring_block(rho[i + 1] - rho[i], z[i + 1] - z[i], k1, meridian_rest[i], s)
-        _add_pair(kq, r, i, i + 1, n / mult[i], n / mult[i + 1], s)
+        _add_pair(a, r, i, i + 1, n / mult[i], n / mult[i + 1], s, hq)
     for j in range(r):  # hoop springs; damping of rings and top pole
-        kq[j, j] += -4.0 * half * half * k1
-        kv[j, j] -= b1
-        kv[r + j, r + j] -= b1
-    kv[2 * r + 1, 2 * r + 1] -= b1
+        a[j, j] += -4.0 * half * half * k1 * hq
+        a[j, j] -= b1 * hv
+        a[r + j, r + j] -= b1 * hv
+    a[2 * r + 1, 2 * r + 1] -= b1 * hv
 
+    proj = np.empty((2, 2))
+    dg = np.empty((2, 2))
     if centre:
         zc, zc_d = q[2 * r], qd[2 * r]
         for lev in range(m_levels):
             d0, d1 = -rho[lev], zc - z[lev]
             length = math.hypot(d0, d1)
-            u = (d0 / length, d1 / length)
+            e = (d0 / length, d1 / length)  # unit vector to the centre
             dv = (-rho_d[lev], zc_d - z_d[lev])
-            along = u[0] * dv[0] + u[1] * dv[1]
-            proj = np.empty((2, 2))
+            along = e[0] * dv[0] + e[1] * dv[1]
             for i in range(2):
                 for j in range(2):
-                    proj[i, j] = ((1.0 if i == j else 0.0) - u[i] * u[j]) / length
+                    proj[i, j] = ((1.0 if i == j else 0.0) - e[i] * e[j]) / length
             proj_dv = (
                 proj[0, 0] * dv[0] + proj[0, 1] * dv[1],
                 proj[1, 0] * dv[0] + proj[1, 1] * dv[1],
@@ -304,12 +309,12 @@ def _step_matrix(
             _spring_block(d0, d1, k2, radius, s)
             for i in range(2):
                 for j in range(2):
-                    s[i, j] += b2 * (u[i] * proj_dv[j] + along * proj[i, j])
-            _add_pair(kq, r, lev, -1, 1.0, mult[lev], s)
+                    s[i, j] += b2 * (e[i] * proj_dv[j] + along * proj[i, j])
+            _add_pair(a, r, lev, -1, 1.0, mult[lev], s, hq)
             for i in range(2):
                 for j in range(2):
-                    s[i, j] = b2 * u[i] * u[j]
-            _add_pair(kv, r, lev, -1, 1.0, mult[lev], s)
+                    s[i, j] = b2 * e[i] * e[j]
+            _add_pair(a, r, lev, -1, 1.0, mult[lev], s, hv)
 
     g = np.empty(d_n)
     dvol = np.empty(d_n)
@@ -332,14 +337,13 @@ def _step_matrix(
                 scale = 1.0 / (mult[i] if row < 2 else mult[i + 1])
                 for col in range(4):
                     if band[row] >= 0 and band[col] >= 0:
-                        kq[band[row], band[col]] += h[row, col] * scale
+                        a[band[row], band[col]] += h[row, col] * scale * hq
     else:  # ΔP times the derivative of the thesis's normal in w = (z_up − z_down, ρ_down − ρ_up)
         for j in range(r):
             w0, w1 = z[j] - z[j + 2], rho[j + 2] - rho[j]
             norm = math.hypot(w0, w1)
             un = (g[j] / area, g[r + j] / area)
             sign = np.sign(un[0] * w0 + un[1] * w1)
-            dg = np.empty((2, 2))
             for i in range(2):
                 for k in range(2):
                     dg[i, k] = dp * area * sign * ((1.0 if i == k else 0.0) - un[i] * un[k]) / norm
@@ -348,58 +352,155 @@ def _step_matrix(
             rho_above, rho_below = _rho_dof(j, r), _rho_dof(j + 2, r)
             for i in range(2):
                 if z_above >= 0:
-                    kq[rows[i], z_above] += dg[i, 0]
+                    a[rows[i], z_above] += dg[i, 0] * hq
                 if z_below >= 0:
-                    kq[rows[i], z_below] -= dg[i, 0]
+                    a[rows[i], z_below] -= dg[i, 0] * hq
                 if rho_above >= 0:
-                    kq[rows[i], rho_above] -= dg[i, 1]
+                    a[rows[i], rho_above] -= dg[i, 1] * hq
                 if rho_below >= 0:
-                    kq[rows[i], rho_below] += dg[i, 1]
+                    a[rows[i], rho_below] += dg[i, 1] * hq
 
-    m, m_c = params[0], params[1]
-    for i in range(d_n):
-        for j in range(d_n):
-            dp_j = -dvol[j] / (kappa * v0) if j != 2 * r else 0.0
-            a[i, j] = -bh * bh * (kq[i, j] + g[i] * dp_j) - bh * kv[i, j]
-        a[i, i] += m_c if i == 2 * r else m
+    for i in range(d_n):  # the masses, and the rank-one factors (g_c = ∂V/∂z_c = 0)
+        a[i, i] += params[1] if i == 2 * r else params[0]
+        u[i] = hq * g[i]
+        v[i] = -dvol[i] / (kappa * v0)
+
+
+BAND = 3  # half-bandwidth of the local terms in the order of _banded_order
 
 
 @_jit
-def _solve_with_held(a, rhs, free, held, x):
-    """:func:`torchcell.axisym._solve_with_held`: a held coordinate's row becomes
-    ``x_i = held_i``; Gaussian elimination with partial pivoting into ``x``."""
+def _banded_order(r):
+    """The coordinates but ``z_c`` level by level: ``z_top, ρ_1, z_1, …, ρ_R, z_R``. Every local
+    term couples a level with itself or its neighbours, so in this order the local part of the
+    step matrix is banded (half-bandwidth :data:`BAND`), bordered by ``z_c``'s row and column."""
+    order = np.empty(2 * r + 1, dtype=np.int64)
+    order[0] = 2 * r + 1
+    for j in range(r):
+        order[2 * j + 1] = j
+        order[2 * j + 2] = r + j
+    return order
+
+
+@_jit
+def _solve_with_held(a, u, v, rhs, free, held, x):
+    """:func:`torchcell.axisym._solve_with_held` for ``(a + u vᵀ) x = rhs``: a held coordinate's
+    row becomes ``x_i = held_i``, and held coordinates come back exactly at their value.
+
+    Solved by structure: a banded LU with partial pivoting of the local part, ``z_c``'s border
+    by its Schur complement and the pressure's rank-one by Sherman–Morrison — about a fifth of
+    the work of a dense 26 × 26 elimination. Should that give a non-finite answer (a singular
+    local part while the whole system is not), the dense elimination decides.
+    """
+    d_n = a.shape[0]
+    nb, zc = d_n - 1, d_n - 2
+    order = _banded_order((d_n - 2) // 2)
+    w = 2 * BAND  # the upper bandwidth after pivoting
+    band = np.zeros((nb, nb))
+    z = np.empty((nb, 3))  # right-hand sides: rhs, z_c's column, u
+    row_c = np.empty(nb)  # z_c's row
+    vb = np.empty(nb)
+    for ii in range(nb):
+        i = order[ii]
+        row_c[ii] = a[zc, i]
+        vb[ii] = v[i]
+        if free[i] > 0:
+            for jj in range(max(0, ii - BAND), min(nb, ii + BAND + 1)):
+                band[ii, jj] = a[i, order[jj]]
+            z[ii, 0], z[ii, 1], z[ii, 2] = rhs[i], a[i, zc], u[i]
+        else:
+            band[ii, ii] = 1.0
+            z[ii, 0], z[ii, 1], z[ii, 2] = held[i], 0.0, 0.0
+    for k in range(nb):
+        last, right = min(nb - 1, k + BAND), min(nb - 1, k + w)
+        p, best = k, abs(band[k, k])
+        for i in range(k + 1, last + 1):
+            if abs(band[i, k]) > best:
+                p, best = i, abs(band[i, k])
+        if p != k:
+            for j in range(k, right + 1):
+                band[k, j], band[p, j] = band[p, j], band[k, j]
+            for m in range(3):
+                z[k, m], z[p, m] = z[p, m], z[k, m]
+        inverse = 1.0 / band[k, k]
+        for i in range(k + 1, last + 1):
+            factor = band[i, k] * inverse
+            for j in range(k + 1, right + 1):
+                band[i, j] -= factor * band[k, j]
+            for m in range(3):
+                z[i, m] -= factor * z[k, m]
+    for i in range(nb - 1, -1, -1):
+        for m in range(3):
+            acc = z[i, m]
+            for j in range(i + 1, min(nb, i + w + 1)):
+                acc -= band[i, j] * z[j, m]
+            z[i, m] = acc / band[i, i]
+    # Sherman–Morrison for u vᵀ, then the Schur complement of z_c.
+    sigma, v_b, v_c = 1.0, 0.0, 0.0
+    for ii in range(nb):
+        sigma += vb[ii] * z[ii, 2]
+        v_b += vb[ii] * z[ii, 0]
+        v_c += vb[ii] * z[ii, 1]
+    num, den = rhs[zc], a[zc, zc]
+    for ii in range(nb):
+        z[ii, 0] -= z[ii, 2] * v_b / sigma
+        z[ii, 1] -= z[ii, 2] * v_c / sigma
+        num -= row_c[ii] * z[ii, 0]
+        den -= row_c[ii] * z[ii, 1]
+    x[zc] = num / den
+    finite = np.isfinite(x[zc])
+    for ii in range(nb):
+        x[order[ii]] = z[ii, 0] - x[zc] * z[ii, 1]
+        finite = finite and np.isfinite(x[order[ii]])
+    if not finite:
+        _solve_dense(a, u, v, rhs, free, held, x)
+    for i in range(d_n):
+        if free[i] <= 0:
+            x[i] = held[i]
+
+
+@_jit
+def _solve_dense(a, u, v, rhs, free, held, x):
+    """:func:`_solve_with_held` by Gaussian elimination with partial pivoting of the whole
+    ``a + u vᵀ``."""
     d_n = a.shape[0]
     m = np.empty((d_n, d_n))
     b = np.empty(d_n)
     for i in range(d_n):
-        for j in range(d_n):
-            m[i, j] = a[i, j] * free[i]
-        m[i, i] += 1.0 - free[i]
-        b[i] = rhs[i] * free[i] + held[i] * (1.0 - free[i])
-    for k in range(d_n):
-        p = k
-        for i in range(k + 1, d_n):
-            if abs(m[i, k]) > abs(m[p, k]):
-                p = i
-        if p != k:
+        mi, ai = m[i], a[i]
+        if free[i] > 0:
             for j in range(d_n):
-                m[k, j], m[p, j] = m[p, j], m[k, j]
-            b[k], b[p] = b[p], b[k]
-        pivot = m[k, k]
+                mi[j] = ai[j] + u[i] * v[j]
+            b[i] = rhs[i]
+        else:
+            for j in range(d_n):
+                mi[j] = 0.0
+            mi[i] = 1.0
+            b[i] = held[i]
+    for k in range(d_n):
+        p, best = k, abs(m[k, k])
         for i in range(k + 1, d_n):
-            factor = m[i, k] / pivot
-            if factor != 0.0:
-                for j in range(k + 1, d_n):
-                    m[i, j] -= factor * m[k, j]
-                b[i] -= factor * b[k]
+            if abs(m[i, k]) > best:
+                p, best = i, abs(m[i, k])
+        rk = m[k]
+        if p != k:
+            rp = m[p]
+            for j in range(k, d_n):
+                rk[j], rp[j] = rp[j], rk[j]
+            b[k], b[p] = b[p], b[k]
+        inverse = 1.0 / rk[k]
+        for i in range(k + 1, d_n):
+            ri = m[i]
+            factor = ri[k] * inverse
+            for j in range(k + 1, d_n):
+                ri[j] -= factor * rk[j]
+            b[i] -= factor * b[k]
     for i in range(d_n - 1, -1, -1):
+        ri = m[i]
         acc = b[i]
         for j in range(i + 1, d_n):
-            acc -= m[i, j] * x[j]
-        x[i] = acc / m[i, i]
-    for i in range(d_n):  # held coordinates exactly at their value, not to the rounding
-        if free[i] <= 0:
-            x[i] = held[i]
+            acc -= ri[j] * x[j]
+        x[i] = acc / ri[i]
 
 
 def _step_batch(
@@ -474,6 +575,8 @@ def _step_batch(
         v_star = qd[b] + smooth / 3.0 * (qd[b] - qd_prev[b])
         bh = h * (1.0 - smooth / 3.0)
         a = np.empty((d_n, d_n))
+        u = np.empty(d_n)
+        v = np.empty(d_n)
         _step_matrix(
             q_star,
             qd[b],
@@ -490,6 +593,8 @@ def _step_batch(
             centre,
             gradient,
             a,
+            u,
+            v,
         )
         _force(
             q_star,
@@ -517,7 +622,7 @@ def _step_batch(
         for j in range(r):
             held[r + j] = (-radius - q_star[r + j]) / bh
         x = np.empty(d_n)
-        _solve_with_held(a, rhs, free, held, x)
+        _solve_with_held(a, u, v, rhs, free, held, x)
         if floor:
             for _ in range(r):  # at most one landing per ring: re-solve with it held
                 landed = False
@@ -527,7 +632,7 @@ def _step_batch(
                         landed = True
                 if not landed:
                     break
-                _solve_with_held(a, rhs, free, held, x)
+                _solve_with_held(a, u, v, rhs, free, held, x)
         for i in range(d_n):
             q_out[b, i] = q_star[i] + bh * x[i]
             qd_out[b, i] = x[i]
