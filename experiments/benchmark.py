@@ -274,9 +274,10 @@ def throughput(args, gen, dtype, results):
         lambda: curve(log_uniform(2, torch.Generator().manual_seed(0)).to(dtype), mesh)
     )
     print(f"[first call] {results['first_call_s']:.1f} s (compiles or loads the step)")
-    batched = {}
+    batched, drawn = {}, {}
     for b in [1, 20, 200] + ([] if args.quick else [1000]):
         p = log_uniform(b, gen).to(dtype)
+        drawn[b] = p
         res, sec = timed(lambda p=p: curve(p, mesh))
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         batched[b] = {
@@ -292,9 +293,8 @@ def throughput(args, gen, dtype, results):
     results["batched"] = batched
     results["curves_per_s_batch200"] = batched[200]["curves_per_s"]
     if args.device == "cpu" and BACKEND["name"] != "torch":
-        # The same step in eager PyTorch (backend torch), side by side.
-        p = log_uniform(200, gen).to(dtype)
-        _, sec = timed(lambda: curve(p, mesh, backend="torch"))
+        # The same step in eager PyTorch (backend torch), side by side on the same sets.
+        _, sec = timed(lambda: curve(drawn[200], mesh, backend="torch"))
         results["eager_curves_per_s_batch200"] = 200 / sec
         results["kernel_vs_eager"] = results["curves_per_s_batch200"] / (200 / sec)
         print(

@@ -673,13 +673,15 @@ def linearly_implicit(state, params, speed, geo, config, h: float, bdf: bool):
         q_prev, qd_prev, start_prev, end_prev = (_numpy(w) for w in state.warm)
     else:
         q_prev = qd_prev = start_prev = end_prev = np.zeros((batch, d_n))
+    rest = geo.jacobian_layout.get("kernel")  # the geometry's arrays, converted once
+    if rest is None:
+        rest = geo.jacobian_layout["kernel"] = (_numpy(geo.meridian_rest), _numpy(geo.hoop_rest))
     out = [np.empty((batch, d_n)) for _ in range(4)]
     top_force = np.empty(batch)
     _step_batch(
         q64, qd64, _numpy(params), _numpy(speed.expand(batch)), float(h), float(state.t + h),
         bdf, warm, q_prev, qd_prev, start_prev, end_prev,
-        geo.n_rings, geo.n_per_ring, float(geo.radius), _numpy(geo.meridian_rest),
-        _numpy(geo.hoop_rest), float(geo.half_angle_sin), float(geo.shape), float(geo.area),
+        geo.n_rings, geo.n_per_ring, float(geo.radius), *rest, float(geo.half_angle_sin), float(geo.shape), float(geo.area),
         float(geo.v0), bool(geo.centre), config.pressure == "gradient", bool(config.floor),
         *out, top_force,
     )  # fmt: skip
