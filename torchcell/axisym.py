@@ -614,6 +614,30 @@ bdf2_step.order = 2
 BACKENDS = ("auto", "kernel", "torch")
 
 
+def use_kernel(backend: str, *tensors: torch.Tensor) -> bool:
+    """Whether ``backend`` (:data:`BACKENDS`) runs :mod:`torchcell.axisym_kernel` on these
+    tensors: ``"kernel"`` always (an error where it cannot), ``"auto"`` where it can (CPU,
+    no autograd), ``"torch"`` never."""
+    if backend not in BACKENDS:
+        raise ValueError(f"axisym step: backend must be one of {BACKENDS}; got {backend!r}")
+    usable = backend != "torch" and axisym_kernel.usable(*tensors)
+    if backend == "kernel" and not usable:
+        raise ValueError(
+            "axisym step: backend='kernel' needs numba and CPU tensors that do not require "
+            f"grad; got devices {sorted({str(t.device) for t in tensors})}, requires_grad "
+            f"{any(t.requires_grad for t in tensors)}"
+        )
+    return usable
+
+
+def top_force(state: State, params, geo: Axisym, config: ModelConfig, backend="auto"):
+    """The indentation force ``[B]`` (µN) of ``state``, from the same implementation as the
+    step of that ``backend`` (the steps return it for the state they start from)."""
+    if use_kernel(backend, state.x, state.v, params):
+        return axisym_kernel.top_force(state.x, state.v, params, geo, config)
+    return generalized_force(state.x, state.v, params, geo, config)[:, geo.ztop]
+
+
 def _linearly_implicit(
     state, params, speed, geo: Axisym, config: ModelConfig, h: float, bdf: bool, backend="auto"
 ):
@@ -633,16 +657,9 @@ def _linearly_implicit(
     volume (and with a stiff κ the pressure) sees no jump; a projection after the step
     instead pumped energy into light, stiff cells until they blew up.
     """
-    if backend not in BACKENDS:
-        raise ValueError(f"axisym step: backend must be one of {BACKENDS}; got {backend!r}")
     q, qd = state.x, state.v
-    if backend != "torch" and axisym_kernel.usable(q, qd, params, speed):
+    if use_kernel(backend, q, qd, params, speed):
         return axisym_kernel.linearly_implicit(state, params, speed, geo, config, h, bdf)
-    if backend == "kernel":
-        raise ValueError(
-            "axisym step: backend='kernel' needs numba and CPU tensors that do not require "
-            f"grad; got device {q.device}, requires_grad {q.requires_grad or params.requires_grad}"
-        )
     force = generalized_force(q, qd, params, geo, config)
     free = dof_mask(q, force, geo, config)
     held_start = free.clone()

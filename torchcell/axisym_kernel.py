@@ -651,13 +651,43 @@ def _step_batch(
                     qd_out[b, r + j] = max(qd_out[b, r + j], 0.0)
 
 
+def _top_force_batch(q, qd, params, r, n, radius, meridian_rest, hoop_rest, half, shape,
+                     area, v0, centre, gradient, out):  # fmt: skip
+    """The top pole's force (:func:`_force`) of every individual into ``out [B]``."""
+    for b in _prange(q.shape[0]):
+        f = np.empty(2 * r + 2)
+        _force(q[b], qd[b], params[b], r, n, radius, meridian_rest, hoop_rest, half, shape,
+               area, v0, centre, gradient, True, f)  # fmt: skip
+        out[b] = f[2 * r + 1]
+
+
 if numba is not None:
     _prange = numba.prange  # noqa: F811 - the compiled loop runs its individuals in parallel
     _step_batch = numba.njit(cache=True, parallel=True)(_step_batch)
+    _top_force_batch = numba.njit(cache=True, parallel=True)(_top_force_batch)
 
 
 def _numpy(t: torch.Tensor) -> np.ndarray:
     return t.detach().to(torch.float64).contiguous().numpy()
+
+
+def _rest_lengths(geo) -> tuple[np.ndarray, np.ndarray]:
+    """The geometry's meridian and hoop rest lengths as float64 arrays, converted once."""
+    rest = geo.jacobian_layout.get("kernel")
+    if rest is None:
+        rest = geo.jacobian_layout["kernel"] = (_numpy(geo.meridian_rest), _numpy(geo.hoop_rest))
+    return rest
+
+
+def top_force(q, qd, params, geo, config) -> torch.Tensor:
+    """:func:`torchcell.axisym.top_force` through the compiled force (``[B]``, µN)."""
+    out = np.empty(q.shape[0])
+    _top_force_batch(
+        _numpy(q), _numpy(qd), _numpy(params), geo.n_rings, geo.n_per_ring, float(geo.radius),
+        *_rest_lengths(geo), float(geo.half_angle_sin), float(geo.shape), float(geo.area),
+        float(geo.v0), bool(geo.centre), config.pressure == "gradient", out,
+    )  # fmt: skip
+    return torch.from_numpy(out).to(q.dtype)
 
 
 def linearly_implicit(state, params, speed, geo, config, h: float, bdf: bool):
@@ -673,9 +703,7 @@ def linearly_implicit(state, params, speed, geo, config, h: float, bdf: bool):
         q_prev, qd_prev, start_prev, end_prev = (_numpy(w) for w in state.warm)
     else:
         q_prev = qd_prev = start_prev = end_prev = np.zeros((batch, d_n))
-    rest = geo.jacobian_layout.get("kernel")  # the geometry's arrays, converted once
-    if rest is None:
-        rest = geo.jacobian_layout["kernel"] = (_numpy(geo.meridian_rest), _numpy(geo.hoop_rest))
+    rest = _rest_lengths(geo)
     out = [np.empty((batch, d_n)) for _ in range(4)]
     top_force = np.empty(batch)
     _step_batch(

@@ -120,8 +120,11 @@ def simulate(
         state = axisym.initial_state(space, speed)
         step_fn = axisym.METHODS[method]
 
+        # The final sample's force from the same implementation as the steps' forces.
+        backend = "torch" if method == "rk4" else step_options.get("backend", "auto")
+
         def top_force(st):
-            return axisym.generalized_force(st.x, st.v, params, space, config)[:, space.ztop]
+            return axisym.top_force(st, params, space, config, backend)
 
         def positions(st):
             return axisym.expand(st.x, mesh)
