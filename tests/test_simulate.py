@@ -178,3 +178,16 @@ def test_a_failed_individual_keeps_the_force_it_reached_before_failing():
     short = simulate(soft, 100.0, d[:n_good], mesh)
     assert int(short.status[0]) == 0
     assert torch.allclose(far.force[0, :n_good], short.force[0], rtol=1e-12, atol=1e-9)
+
+
+def test_the_compiled_step_carries_a_float32_run_in_float64():
+    # At stiff κ a float32 state's rounding moves the pressure by % of peak (the eager step,
+    # and the xfail above for the full model); on the compiled CPU step a float32 run is the
+    # float64 run on the same mesh, rounded at the end.
+    mesh32 = build_mesh(12, 24)
+    p = _typical(kappa=1.3e-4)[None]
+    d = torch.linspace(0.0, 200.0, 21)
+    low = simulate(p.float(), 100.0, d, mesh32)
+    high = simulate(p.float().double(), 100.0, d, mesh32.to(dtype=torch.float64))
+    assert low.force.dtype == torch.float32
+    assert torch.equal(low.force, high.force.float())

@@ -71,8 +71,11 @@ def simulate(
     model, linearised backward Euler for the full one), ``dt`` the time step (s). ``model``
     picks the state the same particle system is stepped in: ``"axisymmetric"`` (default; exact for this centred load,
     see :mod:`torchcell.axisym`) or ``"full"`` (every particle in 3-D). ``step_options`` go
-    to the step function (e.g. ``tol``, ``max_iter`` of the full model's CG solver). The
-    force at each requested deformation is interpolated linearly in time between steps.
+    to the step function (e.g. ``tol``, ``max_iter`` of the full model's CG solver, or the
+    axisymmetric step's ``backend``). The force at each requested deformation is interpolated
+    linearly in time between steps. On the axisymmetric model's compiled CPU step
+    (:mod:`torchcell.axisym_kernel`) the state is carried in float64 whatever the mesh's
+    dtype, which then sets only the outputs' dtype.
     """
     check_params(params)
     if model not in MODELS:
@@ -85,6 +88,14 @@ def simulate(
         )
     if not dt > 0:
         raise ValueError(f"simulate: dt must be > 0 s; got {dt}")
+    backend = "torch" if method == "rk4" else step_options.get("backend", "auto")
+    out_dtype = mesh.x0.dtype
+    if model == "axisymmetric" and axisym.use_kernel(backend, params, mesh.x0):
+        # The compiled step computes in float64 whatever the dtype, so the state is carried in
+        # float64 too: a float32 state's rounding (~3e-5 µm at R = 350 µm) moves the volume,
+        # and at stiff κ the pressure, by up to tens of % of the peak force. The dtype then
+        # sets only the outputs' precision.
+        mesh = mesh.to(dtype=torch.float64)
     params = params.to(device=mesh.x0.device, dtype=mesh.x0.dtype)
     batch = params.shape[0]
     speed = _as_batch(speed, batch, "speed", mesh.x0)
@@ -120,10 +131,7 @@ def simulate(
         state = axisym.initial_state(space, speed)
         step_fn = axisym.METHODS[method]
 
-        # The final sample's force from the same implementation as the steps' forces.
-        backend = "torch" if method == "rk4" else step_options.get("backend", "auto")
-
-        def top_force(st):
+        def top_force(st):  # from the same implementation as the steps' forces
             return axisym.top_force(st, params, space, config, backend)
 
         def positions(st):
@@ -157,11 +165,11 @@ def simulate(
     valid = sample_t <= failed_at[:, None] * (1 + 1e-9)
     force = torch.where(valid, force, torch.full_like(force, math.nan))
     return SimResult(
-        force=force,
+        force=force.to(out_dtype),
         status=state.status,
         steps=steps,
         dt=dt,
-        positions=torch.stack(frames, 1) if record else None,
+        positions=torch.stack(frames, 1).to(out_dtype) if record else None,
         position_times=torch.tensor(record) if record else None,
     )
 
