@@ -12,13 +12,14 @@ model switch, with floor landings.
 
 Differences from the eager step, all deliberate:
 - every number is computed in float64 whatever the state's dtype (the state is stored back
-  in its own dtype), so a float32 run carries only the rounding of its stored state;
-- the dense solve is Gaussian elimination with partial pivoting; a singular or non-finite
-  system gives non-finite velocities, which :func:`torchcell.integrate.guard` marks, instead
-  of an exception for the whole batch.
+  in its own dtype; :func:`torchcell.simulate.simulate` carries it in float64 on this path);
+- the solve uses the matrix's structure (:func:`_solve_with_held`: banded local terms, the
+  centre's border, the pressure's rank-one term) instead of a dense LU; a singular or
+  non-finite system gives non-finite velocities, which :func:`torchcell.integrate.guard`
+  marks, instead of an exception for the whole batch.
 
-It runs on CPU tensors only and does not record autograd; :func:`usable` says when the step
-functions take this path (see ``backend`` there).
+It runs on CPU tensors only and does not record autograd; :func:`usable` says whether it can
+take given tensors, and :func:`torchcell.axisym.use_kernel` decides (the steps' ``backend``).
 """
 
 from __future__ import annotations
