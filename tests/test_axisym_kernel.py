@@ -175,11 +175,8 @@ def _kernel_matrices(config, centre, seed):
     out = []
     for b in range(4):
         a, u, v = np.empty((geo.n_dof, geo.n_dof)), np.empty(geo.n_dof), np.empty(geo.n_dof)
-        axisym_kernel._step_matrix(
-            q[b].numpy(), qd[b].numpy(), p[b].numpy(), h, geo.n_rings, geo.n_per_ring,
-            geo.radius, geo.meridian_rest.numpy(), geo.half_angle_sin, geo.shape, geo.area,
-            geo.v0, geo.centre, config.pressure == "gradient", a, u, v,
-        )  # fmt: skip
+        model = axisym_kernel._model(geo, config)
+        axisym_kernel._step_matrix(q[b].numpy(), qd[b].numpy(), p[b].numpy(), h, model, a, u, v)
         out.append((a, u, v))
     return geo, eager, out
 

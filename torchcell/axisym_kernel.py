@@ -134,26 +134,10 @@ def _pressure_vectors(rho, z, r, n, shape, area, gradient, g, dv):
 
 
 @_jit
-def _force(
-    q,
-    qd,
-    params,
-    r,
-    n,
-    radius,
-    meridian_rest,
-    hoop_rest,
-    half,
-    shape,
-    area,
-    v0,
-    centre,
-    gradient,
-    with_velocity,
-    f,
-):
+def _force(q, qd, params, model, with_velocity, f):
     """:func:`torchcell.axisym.generalized_force` into ``f [D]`` (the velocities taken as
-    zero unless ``with_velocity``)."""
+    zero unless ``with_velocity``); ``model`` from :func:`_model`."""
+    r, n, radius, meridian_rest, hoop_rest, half, shape, area, v0, centre, gradient = model
     m_levels = r + 2
     k1, k2, b1, b2, kappa = params[2], params[3], params[4], params[5], params[6]
     rho = np.empty(m_levels)
@@ -255,13 +239,11 @@ def _spring_block(d_rho, d_z, k, rest, s):
 
 
 @_jit
-def _step_matrix(
-    q, qd, params, bh, r, n, radius, meridian_rest, half, shape, area, v0, centre, gradient,
-    a, u, v,
-):  # fmt: skip
+def _step_matrix(q, qd, params, bh, model, a, u, v):
     """:func:`torchcell.axisym.step_matrix` ``M − βh D − β²h² K`` as ``a + u vᵀ``: ``a [D, D]``
     the masses and the local terms of :func:`torchcell.axisym._jacobian_terms`, ``u, v [D]``
     the pressure's rank-one term ``−β²h² g ⊗ ∂ΔP/∂q``."""
+    r, n, radius, meridian_rest, _, half, shape, area, v0, centre, gradient = model
     d_n = 2 * r + 2
     m_levels = r + 2
     k1, k2, b1, b2, kappa = params[2], params[3], params[4], params[5], params[6]
@@ -504,60 +486,15 @@ def _solve_dense(a, u, v, rhs, free, held, x):
         x[i] = acc / ri[i]
 
 
-def _step_batch(
-    q,
-    qd,
-    params,
-    speed,
-    h,
-    t_next,
-    bdf,
-    warm,
-    q_prev,
-    qd_prev,
-    start_prev,
-    end_prev,
-    r,
-    n,
-    radius,
-    meridian_rest,
-    hoop_rest,
-    half,
-    shape,
-    area,
-    v0,
-    centre,
-    gradient,
-    floor,
-    q_out,
-    qd_out,
-    start_out,
-    free_out,
-    top_force,
-):
+def _step_batch(q, qd, params, speed, h, t_next, bdf, warm, q_prev, qd_prev, start_prev,
+                end_prev, model, floor, q_out, qd_out, start_out, free_out, top_force):  # fmt: skip
     """:func:`torchcell.axisym._linearly_implicit` for every individual ``b`` (in parallel)."""
+    r, radius = model[0], model[2]
     d_n = 2 * r + 2
     top = 2 * r + 1
     for b in _prange(q.shape[0]):
         f = np.empty(d_n)
-        _force(
-            q[b],
-            qd[b],
-            params[b],
-            r,
-            n,
-            radius,
-            meridian_rest,
-            hoop_rest,
-            half,
-            shape,
-            area,
-            v0,
-            centre,
-            gradient,
-            True,
-            f,
-        )
+        _force(q[b], qd[b], params[b], model, True, f)
         top_force[b] = f[top]
         free = np.ones(d_n)  # torchcell.axisym.dof_mask
         free[top] = 0.0
@@ -578,43 +515,8 @@ def _step_batch(
         a = np.empty((d_n, d_n))
         u = np.empty(d_n)
         v = np.empty(d_n)
-        _step_matrix(
-            q_star,
-            qd[b],
-            params[b],
-            bh,
-            r,
-            n,
-            radius,
-            meridian_rest,
-            half,
-            shape,
-            area,
-            v0,
-            centre,
-            gradient,
-            a,
-            u,
-            v,
-        )
-        _force(
-            q_star,
-            qd[b],
-            params[b],
-            r,
-            n,
-            radius,
-            meridian_rest,
-            hoop_rest,
-            half,
-            shape,
-            area,
-            v0,
-            centre,
-            gradient,
-            False,
-            f,
-        )
+        _step_matrix(q_star, qd[b], params[b], bh, model, a, u, v)
+        _force(q_star, qd[b], params[b], model, False, f)
         rhs = np.empty(d_n)
         for i in range(d_n):
             rhs[i] = (params[b, 1] if i == 2 * r else params[b, 0]) * v_star[i] + bh * f[i]
@@ -652,13 +554,12 @@ def _step_batch(
                     qd_out[b, r + j] = max(qd_out[b, r + j], 0.0)
 
 
-def _top_force_batch(q, qd, params, r, n, radius, meridian_rest, hoop_rest, half, shape,
-                     area, v0, centre, gradient, out):  # fmt: skip
+def _top_force_batch(q, qd, params, model, out):
     """The top pole's force (:func:`_force`) of every individual into ``out [B]``."""
+    r = model[0]
     for b in _prange(q.shape[0]):
         f = np.empty(2 * r + 2)
-        _force(q[b], qd[b], params[b], r, n, radius, meridian_rest, hoop_rest, half, shape,
-               area, v0, centre, gradient, True, f)  # fmt: skip
+        _force(q[b], qd[b], params[b], model, True, f)
         out[b] = f[2 * r + 1]
 
 
@@ -672,22 +573,24 @@ def _numpy(t: torch.Tensor) -> np.ndarray:
     return t.detach().to(torch.float64).contiguous().numpy()
 
 
-def _rest_lengths(geo) -> tuple[np.ndarray, np.ndarray]:
-    """The geometry's meridian and hoop rest lengths as float64 arrays, converted once."""
-    rest = geo.jacobian_layout.get("kernel")
-    if rest is None:
-        rest = geo.jacobian_layout["kernel"] = (_numpy(geo.meridian_rest), _numpy(geo.hoop_rest))
-    return rest
+def _model(geo, config) -> tuple:
+    """What the compiled functions know of the model: ``(R, n_per_ring, radius, meridian rest
+    lengths, hoop rest lengths, sin(π/n), ring shape factor, area share, V0, centre, gradient
+    pressure)``, built once per geometry and config (kept in ``geo.jacobian_layout``)."""
+    key = ("kernel", config)
+    if key not in geo.jacobian_layout:
+        geo.jacobian_layout[key] = (
+            geo.n_rings, geo.n_per_ring, float(geo.radius), _numpy(geo.meridian_rest),
+            _numpy(geo.hoop_rest), float(geo.half_angle_sin), float(geo.shape),
+            float(geo.area), float(geo.v0), bool(geo.centre), config.pressure == "gradient",
+        )  # fmt: skip
+    return geo.jacobian_layout[key]
 
 
 def top_force(q, qd, params, geo, config) -> torch.Tensor:
     """:func:`torchcell.axisym.top_force` through the compiled force (``[B]``, µN)."""
     out = np.empty(q.shape[0])
-    _top_force_batch(
-        _numpy(q), _numpy(qd), _numpy(params), geo.n_rings, geo.n_per_ring, float(geo.radius),
-        *_rest_lengths(geo), float(geo.half_angle_sin), float(geo.shape), float(geo.area),
-        float(geo.v0), bool(geo.centre), config.pressure == "gradient", out,
-    )  # fmt: skip
+    _top_force_batch(_numpy(q), _numpy(qd), _numpy(params), _model(geo, config), out)
     return torch.from_numpy(out).to(q.dtype)
 
 
@@ -704,15 +607,12 @@ def linearly_implicit(state, params, speed, geo, config, h: float, bdf: bool):
         q_prev, qd_prev, start_prev, end_prev = (_numpy(w) for w in state.warm)
     else:
         q_prev = qd_prev = start_prev = end_prev = np.zeros((batch, d_n))
-    rest = _rest_lengths(geo)
     out = [np.empty((batch, d_n)) for _ in range(4)]
     top_force = np.empty(batch)
     _step_batch(
         q64, qd64, _numpy(params), _numpy(speed.expand(batch)), float(h), float(state.t + h),
-        bdf, warm, q_prev, qd_prev, start_prev, end_prev,
-        geo.n_rings, geo.n_per_ring, float(geo.radius), *rest, float(geo.half_angle_sin), float(geo.shape), float(geo.area),
-        float(geo.v0), bool(geo.centre), config.pressure == "gradient", bool(config.floor),
-        *out, top_force,
+        bdf, warm, q_prev, qd_prev, start_prev, end_prev, _model(geo, config),
+        bool(config.floor), *out, top_force,
     )  # fmt: skip
     q_new, qd_new, start, free = (torch.from_numpy(o).to(q.dtype) for o in out)
     new = replace(
