@@ -25,6 +25,7 @@ take given tensors, and :func:`torchcell.axisym.use_kernel` decides (the steps' 
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -597,8 +598,6 @@ def top_force(q, qd, params, geo, config) -> torch.Tensor:
 def linearly_implicit(state, params, speed, geo, config, h: float, bdf: bool):
     """:func:`torchcell.axisym._linearly_implicit` through the compiled loop; same inputs,
     same outputs (the new :class:`~torchcell.integrate.State` and the top pole's force)."""
-    from dataclasses import replace
-
     q, qd = state.x, state.v
     batch, d_n = q.shape
     q64, qd64 = _numpy(q), _numpy(qd)
