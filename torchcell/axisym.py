@@ -14,7 +14,8 @@ approximated: :func:`expand` rebuilds every particle's position, and the tests c
 forces and trajectories against the full 3-D model (:mod:`torchcell.forces`).
 
 Why: a step then costs one small solve per individual ([B, 2R+2, 2R+2]; dense here, by
-structure in the compiled CPU step of :mod:`torchcell.axisym_kernel`) with the *exact* Jacobian (assembled analytically, :func:`jacobians`; checked against forward-mode
+structure in the compiled CPU step of :mod:`torchcell.axisym_kernel`) with the *exact*
+Jacobian (assembled analytically, :func:`jacobians`; checked against forward-mode
 autodiff, :func:`jacobians_autodiff`), instead of a conjugate-gradient solve over all 3·P
 degrees of freedom — two orders of magnitude less work, independent of ``n_per_ring``.
 Its limit: it is valid only for axisymmetric loads and states; an off-axis pipette or a
