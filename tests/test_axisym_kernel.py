@@ -31,15 +31,31 @@ def _cohort(batch=6, seed=0):
     )
 
 
+def _mechanical(p: torch.Tensor) -> torch.Tensor:
+    """``p`` extended with the mechanical effects (torchcell.params.MECHANICS), row by row:
+    none, stiffening, prestress, holder compliance, all three, then cycling."""
+    sets = [(0.0, 0.0, 0.0), (50.0, 0.0, 0.0), (0.0, 1e-3, 0.0), (0.0, 0.0, 0.3), (20.0, 5e-4, 0.1)]
+    extra = torch.tensor([sets[i % len(sets)] for i in range(p.shape[0])], dtype=p.dtype)
+    return torch.cat([p, extra], 1)
+
+
 @pytest.mark.parametrize("method", list(STEPS))
 @pytest.mark.parametrize("config", CONFIGS, ids=lambda c: f"{c.pressure}-{c.volume}-{c.floor}")
 @pytest.mark.parametrize("centre", [True, False])
 def test_kernel_and_eager_steps_agree_along_a_trajectory_with_floor_landings(
     method, config, centre
 ):
+    _assert_kernel_follows_eager(method, config, centre, _cohort())
+
+
+@pytest.mark.parametrize("method", list(STEPS))
+def test_kernel_and_eager_steps_agree_with_the_mechanical_extensions(method):
+    _assert_kernel_follows_eager(method, ModelConfig(), True, _mechanical(_cohort(batch=8)))
+
+
+def _assert_kernel_follows_eager(method, config, centre, p):
     mesh = build_mesh(6, 12, centre=centre, dtype=torch.float64)
     geo = axisym.axisym_geometry(mesh, config)
-    p = _cohort()
     speed = torch.full((p.shape[0],), 120.0, dtype=torch.float64)
     state = axisym.initial_state(geo, speed)
     rest = axisym.rest_state(geo, 1)[0]
@@ -81,7 +97,7 @@ def test_a_batch_equals_its_individuals_stepped_alone_bit_for_bit():
     mesh = build_mesh(6, 12, dtype=torch.float64)
     config = ModelConfig()
     geo = axisym.axisym_geometry(mesh, config)
-    p = _cohort(batch=4, seed=1)
+    p = _mechanical(_cohort(batch=4, seed=1))
     speed = torch.linspace(100.0, 120.0, p.shape[0], dtype=torch.float64)
     state = axisym.initial_state(geo, speed)
     for _ in range(20):
@@ -165,7 +181,7 @@ def _kernel_matrices(config, centre, seed):
     mesh = build_mesh(5, 10, centre=centre, dtype=torch.float64)
     geo = axisym.axisym_geometry(mesh, config)
     gen = torch.Generator().manual_seed(seed)
-    p = log_uniform(4, gen)
+    p = _mechanical(log_uniform(4, gen))  # stiffening and prestress enter the matrix
     q = axisym.rest_state(geo, 4) + 15 * torch.randn(
         4, geo.n_dof, generator=gen, dtype=torch.float64
     )

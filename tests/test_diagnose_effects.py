@@ -21,7 +21,9 @@ def _curve(query_d, force=None):
     return effects.Curve(SPEED, T, f, torch.as_tensor(query_d, dtype=torch.float64))
 
 
-@pytest.mark.parametrize("name", effects.implemented())
+@pytest.mark.parametrize(
+    "name", [n for n in effects.implemented() if effects.REGISTRY[n].kind == "output"]
+)
 def test_every_output_effect_is_exactly_the_baseline_at_its_null(name):
     effect = effects.get(name)
     d = torch.linspace(0.0, 350.0, 50, dtype=torch.float64)
@@ -60,8 +62,10 @@ def test_a_periodic_disturbance_adds_its_sine_at_the_sample_times():
 def test_unknown_and_unimplemented_effects_are_refused_clearly():
     with pytest.raises(ValueError, match="unknown effect 'wobble'"):
         effects.get("wobble")
-    with pytest.raises(NotImplementedError, match="stiffening.*not implemented"):
-        effects.get("stiffening")
+    for name in ("relaxation", "tip_contact"):
+        with pytest.raises(NotImplementedError, match=f"{name}.*not implemented"):
+            effects.get(name)
+    assert {"stiffening", "prestress", "holder_compliance"} <= set(effects.implemented())
     assert set(effects.REGISTRY) >= {
         "stiffening",
         "prestress",
@@ -242,8 +246,6 @@ def test_a_composed_effect_is_its_first_part_at_the_second_ones_null():
     ripple_only = 0.02 * torch.sin(2 * math.pi * 1.5 * curve.query_t + 0.3)
     expected = offset.apply(curve, first) + ripple_only
     assert torch.allclose(both.apply(curve, values), expected, atol=1e-4)
-    with pytest.raises(ValueError, match="only output effects compose"):
-        effects.compose(offset, effects.REGISTRY["stiffening"])
 
 
 def test_the_spectral_signature_measures_a_ripple_that_bin_means_smear_out():

@@ -36,7 +36,7 @@ from torchcell import axisym_kernel
 from torchcell.forces import ModelConfig
 from torchcell.integrate import COLLAPSE_FRACTION, State
 from torchcell.mesh import Mesh
-from torchcell.params import B1, B2, K1, K2, KAPPA, M_C, M
+from torchcell.params import B1, B2, BETA, C_H, K1, K2, KAPPA, M_C, N_EXTENDED, P0, M
 
 
 @dataclass(frozen=True)
@@ -46,6 +46,8 @@ class Axisym:
     ``rho0, z0 [R]`` ring radii and heights; ``meridian_rest [R+1]`` rest lengths of the
     links between consecutive levels (top pole, rings, bottom pole); ``hoop_rest [R]`` of
     the links along each ring; ``shape`` the ratio of a ring polygon's area to ``ρ²``.
+    ``prestress_meridian [R+1]`` and ``prestress_hoop [R]``: the links' pretension per unit
+    internal pressure at rest (µm; :func:`prestress_pattern`).
     """
 
     n_rings: int
@@ -60,6 +62,8 @@ class Axisym:
     shape: float
     area: float
     v0: float
+    prestress_meridian: torch.Tensor | None = None
+    prestress_hoop: torch.Tensor | None = None
     jacobian_layout: dict = field(default_factory=dict, compare=False, repr=False)
 
     @property
@@ -102,7 +106,50 @@ def axisym_geometry(mesh: Mesh, config: ModelConfig) -> Axisym:
     )
     # The rest volume of the rest state as stored (float32 rounding included), in float64,
     # so that V − V0 is exactly zero at rest in every dtype.
-    return replace(geo, v0=float(volume(rest_state(geo, 1).double(), geo)[0]))
+    geo = replace(geo, v0=float(volume(rest_state(geo, 1).double(), geo)[0]))
+    meridian, hoop = prestress_pattern(geo, config)
+    return replace(geo, prestress_meridian=meridian.to(rho0), prestress_hoop=hoop.to(rho0))
+
+
+def prestress_pattern(geo: Axisym, config: ModelConfig):
+    """The link tensions that hold the rest sphere in equilibrium against a unit internal
+    pressure: per membrane link its tension per unit pressure (µm; ``[R+1]`` meridian,
+    ``[R]`` hoop, all positive).
+
+    With prestress ``p0`` (µN/µm²) every membrane link carries a constant pretension
+    ``p0 τ`` on top of its elastic tension, and the interior's pressure at rest is ``p0``:
+    the sphere stays exactly in equilibrium (:func:`generalized_force` vanishes at rest), so
+    the contact point does not move, and the prestress does not depend on ``k1`` (which the
+    fits to the real data drive to ~0.01 µN/µm). Solved once per geometry: the ring and
+    top-pole force balances (2R + 1 equations) are linear in the 2R + 1 link tensions. On
+    a sphere the tension per unit length would be Laplace's ``p0 R / 2``; on the mesh the
+    pattern is not uniform (its poles are denser in links): an equal tension in every link
+    would not be in equilibrium and would first pull the cell down onto its fixed pole."""
+    r, n = geo.n_rings, geo.n_per_ring
+    q0 = rest_state(geo, 1).double()
+    rho, z = levels(q0, geo)
+    rho, z = rho[0], z[0]
+    d = geo.n_dof
+    a = torch.zeros(d, 2 * r + 1, dtype=torch.float64)
+    rho_dof, z_dof, _ = _level_dofs(geo)
+    for i in range(r + 1):  # a unit tension in meridian band i pulls its two levels together
+        dr, dz = float(rho[i + 1] - rho[i]), float(z[i + 1] - z[i])
+        length = math.hypot(dr, dz)
+        for lev, sign in ((i, 1.0), (i + 1, -1.0)):
+            mult = n if lev == 0 else 1.0  # the top pole holds n meridian links
+            if rho_dof[lev] >= 0:
+                a[rho_dof[lev], i] += sign * mult * dr / length
+            if z_dof[lev] >= 0:
+                a[z_dof[lev], i] += sign * mult * dz / length
+    for j in range(r):  # a unit hoop tension pulls its ring towards the axis
+        a[j, r + 1 + j] = -2.0 * geo.half_angle_sin
+    g_rho, g_z, g_top = _pressure_direction(rho[None], z[None], geo, config)
+    g = torch.cat([g_rho[0], g_z[0], g_top.new_zeros(1), g_top])
+    rows = [i for i in range(d) if i != geo.zc]  # the centre's balance holds by symmetry
+    tension = torch.linalg.solve(a[rows], -g[rows])  # per unit pressure, µm
+    if not bool((tension > 0).all()):
+        raise ValueError("prestress_pattern: this mesh has no all-tensile balancing pattern")
+    return tension[: r + 1], tension[r + 1 :]
 
 
 def rest_state(geo: Axisym, batch: int) -> torch.Tensor:
@@ -143,11 +190,14 @@ def generalized_force(
 
     Entries: radial and vertical force on one particle of each ring, the vertical force on
     the centre particle, and the vertical internal force on the top pole (the indentation
-    force, eq. 3.31).
+    force, eq. 3.31). ``params [B, 7]`` or ``[B, 10]`` (with the stiffening ``beta`` and the
+    prestress ``p0`` of :mod:`torchcell.params` in the membrane links and the pressure; the
+    holder's spring is not an internal force, :func:`pipette_spring`).
     """
     r, n = geo.n_rings, geo.n_per_ring
     k1, k2 = params[:, K1, None], params[:, K2, None]
     b1, b2 = params[:, B1, None], params[:, B2, None]
+    beta, pre_meridian, pre_hoop, p0 = _membrane(params, geo)
     rho, z = levels(q, geo)
     rho_d, z_d = levels(qd, geo)
     z_d = z_d.clone()
@@ -157,7 +207,7 @@ def generalized_force(
     # Meridian springs between consecutive levels: force on the upper level of each band.
     d_rho, d_z = rho[:, 1:] - rho[:, :-1], z[:, 1:] - z[:, :-1]
     length = torch.hypot(d_rho, d_z)
-    tension = k1 * (length - geo.meridian_rest) / length
+    tension = _link_tension(length, geo.meridian_rest, k1, beta, pre_meridian) / length
     band_rho, band_z = tension * d_rho, tension * d_z  # [B, R+1]
     f_rho = band_rho[:, 1:] - band_rho[:, :-1]  # rings: band below minus band above
     f_z = band_z[:, 1:] - band_z[:, :-1]
@@ -165,7 +215,9 @@ def generalized_force(
 
     # Hoop springs to the two ring neighbours: their sum points to the axis.
     hoop = 2.0 * geo.half_angle_sin * q[:, :r]
-    f_rho = f_rho - 2.0 * geo.half_angle_sin * k1 * (hoop - geo.hoop_rest)
+    f_rho = f_rho - 2.0 * geo.half_angle_sin * _link_tension(
+        hoop, geo.hoop_rest, k1, beta, pre_hoop
+    )
 
     # Isotropic membrane damping.
     f_rho = f_rho - b1 * qd[:, :r]
@@ -190,12 +242,45 @@ def generalized_force(
 
     # Hydraulic pressure.
     # V − V0 is a small difference of large numbers: form it in float64 whatever the dtype.
-    dp = -(volume(q.double(), geo) - geo.v0).to(q.dtype) / (params[:, KAPPA] * geo.v0)
+    dp = p0 - (volume(q.double(), geo) - geo.v0).to(q.dtype) / (params[:, KAPPA] * geo.v0)
     g_rho, g_z, g_top = _pressure_direction(rho, z, geo, config)
     f_rho = f_rho + dp[:, None] * g_rho
     f_z = f_z + dp[:, None] * g_z
     top_z = top_z + dp * g_top
     return torch.cat([f_rho, f_z, centre_z[:, None], top_z[:, None]], 1)
+
+
+def _membrane(params: torch.Tensor, geo: Axisym):
+    """The membrane links' stiffening ``beta [B, 1]``, pretensions ``[B, R+1]`` (meridian)
+    and ``[B, R]`` (hoop) and the pressure at rest ``p0 [B]`` of the prestress
+    (:func:`prestress_pattern`); ``None``, ``None``, ``None`` and 0 for a baseline row
+    ``[B, 7]``."""
+    if params.shape[1] < N_EXTENDED:
+        return None, None, None, 0.0
+    p0 = params[:, P0]
+    return (
+        params[:, BETA, None],
+        p0[:, None] * geo.prestress_meridian,
+        p0[:, None] * geo.prestress_hoop,
+        p0,
+    )
+
+
+def _link_tension(length, rest, k, beta, pre=None):
+    """A membrane link's tension ``k (l − L)(1 + β ε²) + T_pre``, ``ε = (l − L)/L`` (β and
+    the pretension ``pre`` ``None``: 0)."""
+    stretch = length - rest
+    if beta is None:
+        return k * stretch
+    elastic = k * stretch * (1.0 + beta * (stretch / rest) ** 2)
+    return elastic if pre is None else elastic + pre
+
+
+def _link_stiffness(length, rest, k, beta):
+    """``d tension / d l`` of :func:`_link_tension`: ``k (1 + 3 β ε²)``."""
+    if beta is None:
+        return k.expand_as(length)
+    return k * (1.0 + 3.0 * beta * ((length - rest) / rest) ** 2)
 
 
 def _pressure_direction(rho, z, geo: Axisym, config: ModelConfig):
@@ -260,16 +345,44 @@ def initial_state(geo: Axisym, speed: torch.Tensor) -> State:
     return State(x=q, v=qd, t=0.0, status=torch.zeros_like(speed, dtype=torch.long))
 
 
-def enforce_boundary(q, qd, t: float, speed, geo: Axisym, config: ModelConfig):
+def compliant(params: torch.Tensor) -> torch.Tensor:
+    """``[B]`` bool: rows with a holder compliance ``c_h`` > 0 (the top pole moves freely,
+    pulled along the pipette's path by the holder's spring, :func:`pipette_spring`)."""
+    if params.shape[1] < N_EXTENDED:
+        return torch.zeros(params.shape[0], dtype=torch.bool, device=params.device)
+    return params[:, C_H] > 0
+
+
+def pipette_path(t: float, speed, geo: Axisym) -> torch.Tensor:
+    """The pipette's height ``[B]`` at time ``t``: ``R − speed·t``."""
+    return geo.radius - speed * t
+
+
+def pipette_spring(params: torch.Tensor, z_top, z_path) -> torch.Tensor:
+    """The holder's spring force on the top pole ``[B]`` (µN, upward positive):
+    ``(z_path − z_top) / c_h``, zero for a row without compliance."""
+    c_h = params[:, C_H] if params.shape[1] == N_EXTENDED else torch.zeros_like(z_top)
+    stiffness = torch.where(c_h > 0, 1.0 / c_h.clamp_min(1e-300), 0.0)
+    return stiffness * (z_path - z_top)
+
+
+def enforce_boundary(q, qd, t: float, speed, geo: Axisym, config: ModelConfig, params=None):
     """The boundary conditions of :func:`torchcell.integrate.enforce_boundary`, in ``q``.
 
-    Top pole on its path ``z = R − speed·t`` at ``−speed``; the bottom pole is not a degree
-    of freedom (fixed); ring particles below the floor ``z = −R`` are put back on it and lose
-    their downward velocity.
+    Top pole on the pipette's path (:func:`pipette_path`) at ``−speed`` —
+    unless the row of ``params`` is :func:`compliant`, where it moves freely; the bottom
+    pole is not a degree of freedom (fixed); ring particles below the floor ``z = −R`` are
+    put back on it and lose their downward velocity.
     """
     q, qd = q.clone(), qd.clone()
-    q[:, geo.ztop] = geo.radius - speed * t
-    qd[:, geo.ztop] = -speed
+    path = pipette_path(t, speed, geo)
+    if params is None or not bool(compliant(params).any()):
+        q[:, geo.ztop] = path
+        qd[:, geo.ztop] = -speed
+    else:
+        driven = ~compliant(params)
+        q[:, geo.ztop] = torch.where(driven, path, q[:, geo.ztop])
+        qd[:, geo.ztop] = torch.where(driven, -speed, qd[:, geo.ztop])
     if config.floor:
         z, zd = q[:, geo.n_rings : geo.zc], qd[:, geo.n_rings : geo.zc]
         below = z < -geo.radius
@@ -278,14 +391,15 @@ def enforce_boundary(q, qd, t: float, speed, geo: Axisym, config: ModelConfig):
     return q, qd
 
 
-def dof_mask(q: torch.Tensor, force: torch.Tensor, geo: Axisym, config: ModelConfig):
+def dof_mask(q: torch.Tensor, force: torch.Tensor, geo: Axisym, config: ModelConfig, params=None):  # fmt: skip
     """``[B, 2R+2]``: 1 for the coordinates the dynamics move this step.
 
-    Excludes the driven top pole and the heights of rings resting on the floor and pushed
-    into it (the rule of :func:`torchcell.integrate.floor_contact`).
+    Excludes the driven top pole (free in a :func:`compliant` row of ``params``) and the
+    heights of rings resting on the floor and pushed into it (the rule of
+    :func:`torchcell.integrate.floor_contact`).
     """
     mask = torch.ones_like(q)
-    mask[:, geo.ztop] = 0.0
+    mask[:, geo.ztop] = 0.0 if params is None else compliant(params).to(q.dtype)
     if config.floor:
         rings = slice(geo.n_rings, geo.zc)
         contact = (q[:, rings] <= -geo.radius * (1.0 - 1e-6)) & (force[:, rings] <= 0)
@@ -301,7 +415,10 @@ def coordinate_mass(params: torch.Tensor, geo: Axisym) -> torch.Tensor:
 
 
 def rk4_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: float):
-    """Classic RK4 on ``(q, q̇)`` (order 4); the reference integrator."""
+    """Classic RK4 on ``(q, q̇)`` (order 4); the reference integrator (of a driven top pole:
+    a :func:`compliant` row is refused)."""
+    if bool(compliant(params).any()):
+        raise ValueError("axisym rk4_step: holder compliance (c_h > 0) needs bdf2 or semi_implicit")
 
     def accel(q, qd):
         f = generalized_force(q, qd, params, geo, config)
@@ -422,12 +539,19 @@ def _outer(u: torch.Tensor) -> torch.Tensor:
     return torch.stack([a * a, ab, ab, b * b], -1).unflatten(-1, (2, 2))
 
 
-def _spring_block(d: torch.Tensor, k: torch.Tensor, rest: torch.Tensor) -> torch.Tensor:
-    """``∂f_a/∂x_b`` of a spring ``k (|d| − L) d/|d|``, ``d = x_b − x_a`` ``[B, E, 2]``."""
+def _spring_block(
+    d: torch.Tensor, k: torch.Tensor, rest: torch.Tensor, beta=None, pre=None
+) -> torch.Tensor:
+    """``∂f_a/∂x_b`` of a spring ``T(|d|) d/|d|``, ``d = x_b − x_a`` ``[B, E, 2]``, with
+    ``T`` the tension :func:`_link_tension` (linear, ``k (|d| − L)``, for ``beta`` None)."""
     length = d.norm(dim=-1)
     uu = _outer(d / length[..., None])
     eye = torch.eye(2, dtype=d.dtype, device=d.device)
-    return k[..., None, None] * (uu + (1.0 - rest / length)[..., None, None] * (eye - uu))
+    if beta is None:
+        return k[..., None, None] * (uu + (1.0 - rest / length)[..., None, None] * (eye - uu))
+    along = _link_stiffness(length, rest, k, beta)
+    across = _link_tension(length, rest, k, beta, pre) / length
+    return along[..., None, None] * uu + across[..., None, None] * (eye - uu)
 
 
 def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
@@ -469,14 +593,18 @@ def _jacobian_terms(q, qd, params, geo: Axisym, config: ModelConfig, jq, jv):
     rho, z = levels(q, geo)
     x = torch.stack([rho, z], -1)  # [B, R+2, 2] level positions
     k1, k2 = params[:, K1, None], params[:, K2, None]
+    beta, pre_meridian, _, p0 = _membrane(params, geo)
 
     # Meridian springs between consecutive levels.
-    s = _spring_block(x[:, 1:] - x[:, :-1], k1.expand(-1, r + 1), geo.meridian_rest)
+    s = _spring_block(
+        x[:, 1:] - x[:, :-1], k1.expand(-1, r + 1), geo.meridian_rest, beta, pre_meridian
+    )
     # A pole has n meridian links (one per particle of its ring), a ring particle one each way.
     _add_pair(jq, dofs[:-1], dofs[1:], n / mult[:-1], n / mult[1:], s)
     ring_rho = torch.arange(r, device=q.device)
-    hoop = -4.0 * geo.half_angle_sin**2 * k1.expand(-1, r)
-    jq.add(ring_rho, ring_rho, hoop)
+    hoop = 2.0 * geo.half_angle_sin * q[:, :r]
+    stiffness = _link_stiffness(hoop, geo.hoop_rest, k1, beta)  # the pretension is constant
+    jq.add(ring_rho, ring_rho, -4.0 * geo.half_angle_sin**2 * stiffness)
 
     # Membrane damping on rings and the top pole (not on the centre).
     moving = torch.cat(
@@ -510,7 +638,7 @@ def _jacobian_terms(q, qd, params, geo: Axisym, config: ModelConfig, jq, jv):
         _add_pair(jv, dofs, centre, ones, mult, b2 * uu)
 
     # Pressure: F = ΔP g.
-    dp = -(volume(q.double(), geo) - geo.v0).to(q.dtype) / (params[:, KAPPA] * geo.v0)
+    dp = p0 - (volume(q.double(), geo) - geo.v0).to(q.dtype) / (params[:, KAPPA] * geo.v0)
     g_rho, g_z, g_top = _pressure_direction(rho, z, geo, config)
     g = torch.cat([g_rho, g_z, torch.zeros_like(g_top[:, None]), g_top[:, None]], 1)
     dp_dq = -_volume_gradient(rho, z, geo) / (params[:, KAPPA, None] * geo.v0)
@@ -631,12 +759,23 @@ def use_kernel(backend: str, *tensors: torch.Tensor) -> bool:
     return usable
 
 
-def top_force(state: State, params, geo: Axisym, config: ModelConfig, backend="auto"):
+def top_force(state: State, params, speed, geo: Axisym, config: ModelConfig, backend="auto"):
     """The indentation force ``[B]`` (µN) of ``state``, from the same implementation as the
-    step of that ``backend`` (the steps return it for the state they start from)."""
-    if use_kernel(backend, state.x, state.v, params):
-        return axisym_kernel.top_force(state.x, state.v, params, geo, config)
-    return generalized_force(state.x, state.v, params, geo, config)[:, geo.ztop]
+    step of that ``backend`` (the steps return it for the state they start from): the
+    internal force on the driven top pole, or in a :func:`compliant` row the holder
+    spring's (what a load cell in series reads)."""
+    if use_kernel(backend, state.x, state.v, params, speed):
+        return axisym_kernel.top_force(state, params, speed, geo, config)
+    internal = generalized_force(state.x, state.v, params, geo, config)[:, geo.ztop]
+    return _measured(state, internal, params, speed, geo)
+
+
+def _measured(state: State, internal, params, speed, geo: Axisym) -> torch.Tensor:
+    """The pipette's force ``[B]`` at ``state``: ``internal`` (the top pole's internal force)
+    where the pole is driven, the holder spring's tension where it is :func:`compliant`."""
+    path = pipette_path(state.t, speed, geo)
+    spring = -pipette_spring(params, state.x[:, geo.ztop], path)
+    return torch.where(compliant(params), spring, internal)
 
 
 def _linearly_implicit(
@@ -662,7 +801,7 @@ def _linearly_implicit(
     if use_kernel(backend, q, qd, params, speed):
         return axisym_kernel.linearly_implicit(state, params, speed, geo, config, h, bdf)
     force = generalized_force(q, qd, params, geo, config)
-    free = dof_mask(q, force, geo, config)
+    free = dof_mask(q, force, geo, config, params)
     held_start = free.clone()
     if bdf and state.warm is not None:
         q_prev, qd_prev, start_prev, end_prev = state.warm
@@ -676,6 +815,14 @@ def _linearly_implicit(
     rhs = coordinate_mass(params, geo) * v_star + bh[:, None] * generalized_force(
         q_star, torch.zeros_like(qd), params, geo, config
     )
+    if bool(compliant(params).any()):
+        # The holder's spring on a free top pole, at the step's end time: its force at q* is
+        # in the right-hand side, its stiffness 1/c_h in the matrix (−β²h² ∂F/∂z_top).
+        path = pipette_path(state.t + h, speed, geo)
+        spring = pipette_spring(params, q_star[:, geo.ztop], path)
+        rhs[:, geo.ztop] = rhs[:, geo.ztop] + bh * spring
+        stiffness = pipette_spring(params, torch.zeros_like(path), torch.ones_like(path))
+        a[:, geo.ztop, geo.ztop] = a[:, geo.ztop, geo.ztop] + bh * bh * stiffness
     # Held coordinates: the top pole keeps its speed; a ring on the floor ends on it.
     rings_z = slice(geo.n_rings, geo.zc)
     held_qd = torch.zeros_like(qd)
@@ -699,8 +846,9 @@ def _linearly_implicit(
     if bdf:  # a held ring ends at rest, not at its held velocity
         qd_new[:, rings_z] = torch.where(free[:, rings_z] > 0, qd_new[:, rings_z], 0.0)
         warm = (q, qd, held_start, free)
-    q_new, qd_new = enforce_boundary(q_new, qd_new, state.t + h, speed, geo, config)
-    return replace(state, x=q_new, v=qd_new, t=state.t + h, warm=warm), force[:, geo.ztop]
+    q_new, qd_new = enforce_boundary(q_new, qd_new, state.t + h, speed, geo, config, params)
+    new = replace(state, x=q_new, v=qd_new, t=state.t + h, warm=warm)
+    return new, _measured(state, force[:, geo.ztop], params, speed, geo)
 
 
 def _solve_with_held(a, rhs, free, held_value):

@@ -30,6 +30,8 @@ from dataclasses import replace
 import numpy as np
 import torch
 
+from torchcell.params import extend
+
 try:
     import numba
 except ImportError:  # pragma: no cover - numba is a dependency; this keeps torch usable alone
@@ -135,12 +137,28 @@ def _pressure_vectors(rho, z, r, n, shape, area, gradient, g, dv):
 
 
 @_jit
+def _link_tension(length, rest, k, beta, pre):
+    """:func:`torchcell.axisym._link_tension`: ``k (l − L)(1 + β ε²) + T_pre``."""
+    stretch = length - rest
+    return k * stretch * (1.0 + beta * (stretch / rest) ** 2) + pre
+
+
+@_jit
+def _link_stiffness(length, rest, k, beta):
+    """:func:`torchcell.axisym._link_stiffness`: ``k (1 + 3 β ε²)``."""
+    return k * (1.0 + 3.0 * beta * ((length - rest) / rest) ** 2)
+
+
+@_jit
 def _force(q, qd, params, model, with_velocity, f):
     """:func:`torchcell.axisym.generalized_force` into ``f [D]`` (the velocities taken as
-    zero unless ``with_velocity``); ``model`` from :func:`_model`."""
-    r, n, radius, meridian_rest, hoop_rest, half, shape, area, v0, centre, gradient = model
+    zero unless ``with_velocity``); ``params [10]`` (:func:`torchcell.params.extend`),
+    ``model`` from :func:`_model`."""
+    r, n, radius, meridian_rest, hoop_rest, half, shape, area, v0, centre, gradient = model[:11]
+    pre_meridian, pre_hoop = model[11:]
     m_levels = r + 2
     k1, k2, b1, b2, kappa = params[2], params[3], params[4], params[5], params[6]
+    beta, p0 = params[7], params[8]
     rho = np.empty(m_levels)
     z = np.empty(m_levels)
     rho_d = np.zeros(m_levels)
@@ -158,7 +176,8 @@ def _force(q, qd, params, model, with_velocity, f):
     for i in range(r + 1):
         d_rho, d_z = rho[i + 1] - rho[i], z[i + 1] - z[i]
         length = math.hypot(d_rho, d_z)
-        tension = k1 * (length - meridian_rest[i]) / length
+        pre = p0 * pre_meridian[i]
+        tension = _link_tension(length, meridian_rest[i], k1, beta, pre) / length
         if i >= 1:  # on ring i (level i): the band below pulls it down the meridian
             f[i - 1] += tension * d_rho
             f[r + i - 1] += tension * d_z
@@ -169,7 +188,8 @@ def _force(q, qd, params, model, with_velocity, f):
             f[r + i] -= tension * d_z
     for j in range(r):
         # Hoop springs, and membrane damping.
-        f[j] -= 2.0 * half * k1 * (2.0 * half * q[j] - hoop_rest[j])
+        pre = p0 * pre_hoop[j]
+        f[j] -= 2.0 * half * _link_tension(2.0 * half * q[j], hoop_rest[j], k1, beta, pre)
         if with_velocity:
             f[j] -= b1 * qd[j]
             f[r + j] -= b1 * qd[r + j]
@@ -197,7 +217,7 @@ def _force(q, qd, params, model, with_velocity, f):
     g = np.empty(2 * r + 2)
     dv = np.empty(2 * r + 2)
     _pressure_vectors(rho, z, r, n, shape, area, gradient, g, dv)
-    dp = -(_volume(rho, z, shape) - v0) / (kappa * v0)
+    dp = p0 - (_volume(rho, z, shape) - v0) / (kappa * v0)
     for i in range(2 * r):
         f[i] += dp * g[i]
     f[top] += dp * g[top]
@@ -228,15 +248,20 @@ def _add_pair(mat, r, lev_a, lev_b, mult_a, mult_b, s, scale):
 
 
 @_jit
-def _spring_block(d_rho, d_z, k, rest, s):
-    """:func:`torchcell.axisym._spring_block` into ``s [2, 2]``."""
+def _spring_block(d_rho, d_z, k, rest, beta, pre, s):
+    """:func:`torchcell.axisym._spring_block` into ``s [2, 2]`` (``beta`` and the pretension
+    ``pre`` 0: linear)."""
     length = math.hypot(d_rho, d_z)
     u = (d_rho / length, d_z / length)
-    c = 1.0 - rest / length
+    if beta == 0.0 and pre == 0.0:
+        along, across = k, k * (1.0 - rest / length)
+    else:
+        along = _link_stiffness(length, rest, k, beta)
+        across = _link_tension(length, rest, k, beta, pre) / length
     for i in range(2):
         for j in range(2):
             uu = u[i] * u[j]
-            s[i, j] = k * (uu + c * ((1.0 if i == j else 0.0) - uu))
+            s[i, j] = along * uu + across * ((1.0 if i == j else 0.0) - uu)
 
 
 @_jit
@@ -244,10 +269,12 @@ def _step_matrix(q, qd, params, bh, model, a, u, v):
     """:func:`torchcell.axisym.step_matrix` ``M − βh D − β²h² K`` as ``a + u vᵀ``: ``a [D, D]``
     the masses and the local terms of :func:`torchcell.axisym._jacobian_terms`, ``u, v [D]``
     the pressure's rank-one term ``−β²h² g ⊗ ∂ΔP/∂q``."""
-    r, n, radius, meridian_rest, _, half, shape, area, v0, centre, gradient = model
+    r, n, radius, meridian_rest, hoop_rest, half, shape, area, v0, centre, gradient = model[:11]
+    pre_meridian = model[11]
     d_n = 2 * r + 2
     m_levels = r + 2
     k1, k2, b1, b2, kappa = params[2], params[3], params[4], params[5], params[6]
+    beta, p0 = params[7], params[8]
     # Entries go straight into a: ∂F/∂q times −β²h², ∂F/∂q̇ times −βh.
     hq, hv = -bh * bh, -bh
     a[:, :] = 0.0
@@ -265,10 +292,12 @@ def _step_matrix(q, qd, params, bh, model, a, u, v):
     mult[r + 1] = 1.0
 
     for i in range(r + 1):  # meridian springs
-        _spring_block(rho[i + 1] - rho[i], z[i + 1] - z[i], k1, meridian_rest[i], s)
+        d_rho, d_z = rho[i + 1] - rho[i], z[i + 1] - z[i]
+        _spring_block(d_rho, d_z, k1, meridian_rest[i], beta, p0 * pre_meridian[i], s)
         _add_pair(a, r, i, i + 1, n / mult[i], n / mult[i + 1], s, hq)
     for j in range(r):  # hoop springs; damping of rings and top pole
-        a[j, j] += -4.0 * half * half * k1 * hq
+        hoop = _link_stiffness(2.0 * half * q[j], hoop_rest[j], k1, beta)  # pretension: constant
+        a[j, j] += -4.0 * half * half * hoop * hq
         a[j, j] -= b1 * hv
         a[r + j, r + j] -= b1 * hv
     a[2 * r + 1, 2 * r + 1] -= b1 * hv
@@ -290,7 +319,7 @@ def _step_matrix(q, qd, params, bh, model, a, u, v):
                 proj[0, 0] * dv[0] + proj[0, 1] * dv[1],
                 proj[1, 0] * dv[0] + proj[1, 1] * dv[1],
             )
-            _spring_block(d0, d1, k2, radius, s)
+            _spring_block(d0, d1, k2, radius, 0.0, 0.0, s)
             for i in range(2):
                 for j in range(2):
                     s[i, j] += b2 * (e[i] * proj_dv[j] + along * proj[i, j])
@@ -303,7 +332,7 @@ def _step_matrix(q, qd, params, bh, model, a, u, v):
     g = np.empty(d_n)
     dvol = np.empty(d_n)
     _pressure_vectors(rho, z, r, n, shape, area, gradient, g, dvol)
-    dp = -(_volume(rho, z, shape) - v0) / (kappa * v0)
+    dp = p0 - (_volume(rho, z, shape) - v0) / (kappa * v0)
     if gradient:  # ΔP times the Hessian of each frustum, rows over their multiplicity
         cdp = shape / 3.0 * dp
         band = np.empty(4, dtype=np.int64)
@@ -487,18 +516,24 @@ def _solve_dense(a, u, v, rhs, free, held, x):
         x[i] = acc / ri[i]
 
 
-def _step_batch(q, qd, params, speed, h, t_next, bdf, warm, q_prev, qd_prev, start_prev,
+def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_prev,
                 end_prev, model, floor, q_out, qd_out, start_out, free_out, top_force):  # fmt: skip
-    """:func:`torchcell.axisym._linearly_implicit` for every individual ``b`` (in parallel)."""
+    """:func:`torchcell.axisym._linearly_implicit` for every individual ``b`` (in parallel)
+    from time ``t`` to ``t + h``."""
     r, radius = model[0], model[2]
     d_n = 2 * r + 2
     top = 2 * r + 1
+    t_next = t + h
     for b in _prange(q.shape[0]):
         f = np.empty(d_n)
         _force(q[b], qd[b], params[b], model, True, f)
-        top_force[b] = f[top]
+        c_h = params[b, 9]  # holder compliance: the top pole free on the holder's spring
+        if c_h > 0.0:  # torchcell.axisym._measured
+            top_force[b] = (q[b, top] - (radius - speed[b] * t)) / c_h
+        else:
+            top_force[b] = f[top]
         free = np.ones(d_n)  # torchcell.axisym.dof_mask
-        free[top] = 0.0
+        free[top] = 1.0 if c_h > 0.0 else 0.0
         if floor:
             for j in range(r):
                 if q[b, r + j] <= -radius * (1.0 - 1e-6) and f[r + j] <= 0.0:
@@ -521,6 +556,9 @@ def _step_batch(q, qd, params, speed, h, t_next, bdf, warm, q_prev, qd_prev, sta
         rhs = np.empty(d_n)
         for i in range(d_n):
             rhs[i] = (params[b, 1] if i == 2 * r else params[b, 0]) * v_star[i] + bh * f[i]
+        if c_h > 0.0:  # the spring at the step's end time (torchcell.axisym._linearly_implicit)
+            rhs[top] += bh * (radius - speed[b] * t_next - q_star[top]) / c_h
+            a[top, top] += bh * bh / c_h
         held = np.zeros(d_n)
         held[top] = -speed[b]
         for j in range(r):
@@ -546,8 +584,9 @@ def _step_batch(q, qd, params, speed, h, t_next, bdf, warm, q_prev, qd_prev, sta
                     qd_out[b, r + j] = 0.0
         free_out[b] = free
         # torchcell.axisym.enforce_boundary
-        q_out[b, top] = radius - speed[b] * t_next
-        qd_out[b, top] = -speed[b]
+        if c_h <= 0.0:
+            q_out[b, top] = radius - speed[b] * t_next
+            qd_out[b, top] = -speed[b]
         if floor:
             for j in range(r):
                 if q_out[b, r + j] < -radius:
@@ -555,13 +594,18 @@ def _step_batch(q, qd, params, speed, h, t_next, bdf, warm, q_prev, qd_prev, sta
                     qd_out[b, r + j] = max(qd_out[b, r + j], 0.0)
 
 
-def _top_force_batch(q, qd, params, model, out):
-    """The top pole's force (:func:`_force`) of every individual into ``out [B]``."""
-    r = model[0]
+def _top_force_batch(q, qd, params, speed, t, model, out):
+    """The pipette's force (:func:`torchcell.axisym.top_force`) of every individual at time
+    ``t`` into ``out [B]``."""
+    r, radius = model[0], model[2]
     for b in _prange(q.shape[0]):
         f = np.empty(2 * r + 2)
         _force(q[b], qd[b], params[b], model, True, f)
-        out[b] = f[2 * r + 1]
+        c_h = params[b, 9]
+        if c_h > 0.0:
+            out[b] = (q[b, 2 * r + 1] - (radius - speed[b] * t)) / c_h
+        else:
+            out[b] = f[2 * r + 1]
 
 
 if numba is not None:
@@ -577,21 +621,31 @@ def _numpy(t: torch.Tensor) -> np.ndarray:
 def _model(geo, config) -> tuple:
     """What the compiled functions know of the model: ``(R, n_per_ring, radius, meridian rest
     lengths, hoop rest lengths, sin(π/n), ring shape factor, area share, V0, centre, gradient
-    pressure)``, built once per geometry and config (kept in ``geo.jacobian_layout``)."""
+    pressure, the prestress pattern's meridian and hoop pretensions per unit pressure)``, built
+    once per geometry and config (kept in ``geo.jacobian_layout``)."""
     key = ("kernel", config)
     if key not in geo.jacobian_layout:
         geo.jacobian_layout[key] = (
             geo.n_rings, geo.n_per_ring, float(geo.radius), _numpy(geo.meridian_rest),
             _numpy(geo.hoop_rest), float(geo.half_angle_sin), float(geo.shape),
             float(geo.area), float(geo.v0), bool(geo.centre), config.pressure == "gradient",
+            _numpy(geo.prestress_meridian), _numpy(geo.prestress_hoop),
         )  # fmt: skip
     return geo.jacobian_layout[key]
 
 
-def top_force(q, qd, params, geo, config) -> torch.Tensor:
+def _params(params: torch.Tensor) -> np.ndarray:
+    return _numpy(extend(params))
+
+
+def top_force(state, params, speed, geo, config) -> torch.Tensor:
     """:func:`torchcell.axisym.top_force` through the compiled force (``[B]``, µN)."""
+    q = state.x
     out = np.empty(q.shape[0])
-    _top_force_batch(_numpy(q), _numpy(qd), _numpy(params), _model(geo, config), out)
+    _top_force_batch(
+        _numpy(q), _numpy(state.v), _params(params), _numpy(speed.expand(q.shape[0])),
+        float(state.t), _model(geo, config), out,
+    )  # fmt: skip
     return torch.from_numpy(out).to(q.dtype)
 
 
@@ -609,8 +663,7 @@ def linearly_implicit(state, params, speed, geo, config, h: float, bdf: bool):
     out = [np.empty((batch, d_n)) for _ in range(4)]
     top_force = np.empty(batch)
     _step_batch(
-        q64, qd64, _numpy(params), _numpy(speed.expand(batch)), float(h), float(state.t + h),
-        bdf, warm, q_prev, qd_prev, start_prev, end_prev, _model(geo, config),
+        q64, qd64, _params(params), _numpy(speed.expand(batch)), float(h), float(state.t), bdf, warm, q_prev, qd_prev, start_prev, end_prev, _model(geo, config),
         bool(config.floor), *out, top_force,
     )  # fmt: skip
     q_new, qd_new, start, free = (torch.from_numpy(o).to(q.dtype) for o in out)

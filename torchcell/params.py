@@ -22,6 +22,20 @@ Bounds, from the data's scale (peak forces ~1 mN = 1000 µN after 300–450 µm 
   bulk modulus 2.2e3): κ in 1e-4 … 1e1 µm²/µN.
 
 All genes are positive and searched in log space.
+
+Mechanical extensions (:data:`MECHANICS`): three more columns a parameter row may carry,
+``[batch, 10]``, each at its null (0) the baseline model exactly. They are what the
+mechanical candidate effects of :mod:`torchcell.diagnose.effects` fit; the simulator
+(:mod:`torchcell.axisym`, :mod:`torchcell.axisym_kernel`) implements them:
+
+- ``beta`` (–): strain-stiffening membrane links, tension ``k1 (l − L)(1 + β ε²)`` with the
+  link's strain ``ε = (l − L)/L``;
+- ``p0`` (µN/µm² = MPa): prestress, an internal pressure at rest carried by a tension in
+  every membrane link (a constant pretension on top of its elastic tension, in the pattern
+  that keeps the rest sphere exactly in equilibrium, :func:`torchcell.axisym.prestress_pattern`);
+- ``c_h`` (µm/µN): holder compliance, a spring of stiffness ``1/c_h`` in series with the cell
+  (the holding pipette's give). A series spring passes the same force wherever it sits, so
+  it is put between the pipette's path and the top pole, which then moves freely.
 """
 
 from __future__ import annotations
@@ -42,6 +56,10 @@ LOWER = {"m": 1e-10, "m_c": 1e-10, "k1": 1e-3, "k2": 1e-4, "b1": 1e-6, "b2": 1e-
 UPPER = {"m": 1e-5, "m_c": 1e-5, "k1": 1e2, "k2": 1e1, "b1": 1e-1, "b2": 1e0, "kappa": 1e1}
 
 M, M_C, K1, K2, B1, B2, KAPPA = range(7)
+
+MECHANICS = ("beta", "p0", "c_h")
+BETA, P0, C_H = range(7, 10)
+N_EXTENDED = len(GENES) + len(MECHANICS)
 
 
 def bounds(dtype=torch.float64, device=None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -70,14 +88,34 @@ def log_uniform(n: int, generator: torch.Generator, dtype=torch.float64) -> torc
 
 
 def check_params(params: torch.Tensor) -> None:
-    """Raise ``ValueError`` unless ``params`` is ``[batch, 7]``, finite and positive."""
-    if params.ndim != 2 or params.shape[1] != len(GENES):
+    """Raise ``ValueError`` unless ``params`` is ``[batch, 7]`` finite and positive, or
+    ``[batch, 10]`` with the :data:`MECHANICS` columns finite and ≥ 0."""
+    names = GENES + MECHANICS
+    if params.ndim != 2 or params.shape[1] not in (len(GENES), N_EXTENDED):
         raise ValueError(
-            f"params must be [batch, {len(GENES)}] ({', '.join(GENES)}); got {tuple(params.shape)}"
+            f"params must be [batch, {len(GENES)}] ({', '.join(GENES)}) or [batch, "
+            f"{N_EXTENDED}] (then {', '.join(MECHANICS)}); got {tuple(params.shape)}"
         )
-    bad = ~torch.isfinite(params) | (params <= 0)
+    genes, extra = params[:, : len(GENES)], params[:, len(GENES) :]
+    bad = ~torch.isfinite(params)
+    bad[:, : len(GENES)] |= genes <= 0
+    bad[:, len(GENES) :] |= extra < 0
     if bad.any():
         row, col = (int(i) for i in bad.nonzero()[0])
+        want = "finite and positive" if col < len(GENES) else "finite and >= 0"
         raise ValueError(
-            f"params must be finite and positive; row {row} gene {GENES[col]} is {params[row, col].item()}"
+            f"params must be {want}; row {row} gene {names[col]} is {params[row, col].item()}"
         )
+
+
+def extend(params: torch.Tensor) -> torch.Tensor:
+    """``[batch, 10]``: ``params`` with the :data:`MECHANICS` columns at their null (0) if
+    it has none (``[batch, 7]``); an extended row as it is."""
+    if params.shape[-1] == N_EXTENDED:
+        return params
+    return torch.cat([params, params.new_zeros(params.shape[0], len(MECHANICS))], 1)
+
+
+def is_baseline(params: torch.Tensor) -> bool:
+    """Whether every row's mechanical extensions are at their null (or absent)."""
+    return params.shape[-1] == len(GENES) or not bool(params[:, len(GENES) :].any())

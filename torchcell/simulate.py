@@ -18,7 +18,7 @@ from torchcell import axisym, integrate
 from torchcell.forces import ModelConfig, indentation_force, internal_force, rest_volume, volume
 from torchcell.integrate import COLLAPSE_FRACTION, OK, guard
 from torchcell.mesh import Mesh
-from torchcell.params import check_params
+from torchcell.params import check_params, is_baseline
 
 DEFAULT_DT = 2.5e-3  # s: 1,800 steps for the 4.5 s of a 450 µm curve at 100 µm/s
 MODELS = ("axisymmetric", "full")
@@ -65,7 +65,8 @@ def simulate(
 ) -> SimResult:
     """Drive the top pole of every individual down to its largest requested deformation.
 
-    ``params [B, 7]`` (genes of :mod:`torchcell.params`), ``speed`` scalar or ``[B]`` (µm/s),
+    ``params [B, 7]`` (genes of :mod:`torchcell.params`; ``[B, 10]`` with its mechanical
+    extensions, axisymmetric model only), ``speed`` scalar or ``[B]`` (µm/s),
     ``deformation [S]`` or ``[B, S]`` (µm, ≥ 0), ``method`` the step (:data:`METHODS`; by
     default :data:`DEFAULT_METHOD`: linearly implicit BDF2, order 2, for the axisymmetric
     model, linearised backward Euler for the full one), ``dt`` the time step (s). ``model``
@@ -80,6 +81,11 @@ def simulate(
     check_params(params)
     if model not in MODELS:
         raise ValueError(f"simulate: model must be one of {MODELS}; got {model!r}")
+    if model == "full" and not is_baseline(params):
+        raise ValueError(
+            "simulate: the mechanical extensions (params columns 7-9: beta, p0, c_h) "
+            "are implemented in the axisymmetric model only; model='full' needs them at 0"
+        )
     method = DEFAULT_METHOD[model] if method is None else method
     if method not in METHODS[model]:
         raise ValueError(
@@ -132,7 +138,7 @@ def simulate(
         step_fn = axisym.METHODS[method]
 
         def top_force(st):  # from the same implementation as the steps' forces
-            return axisym.top_force(st, params, space, config, backend)
+            return axisym.top_force(st, params, speed, space, config, backend)
 
         def positions(st):
             return axisym.expand(st.x, mesh)

@@ -6,26 +6,33 @@ which it reduces exactly to the baseline model. Two kinds:
 - ``"output"`` effects act on the simulated force curve (what the instrument and the
   pre-processing do to it), so they can be fitted on top of a baseline simulation without
   simulating again: ``offset``, ``sensor_filter``, ``periodic_disturbance``.
-- ``"mechanical"`` effects change the particle system itself (``stiffening``,
-  ``prestress``, ``relaxation``, ``holder_compliance``, ``tip_contact``). They are
-  registered with their genes and bounds but **not implemented yet** (``apply`` is
-  ``None``); :func:`get` refuses them with that message rather than returning a stub.
+- ``"mechanical"`` effects change the particle system itself, through the simulator's
+  mechanical extensions (:data:`torchcell.params.MECHANICS`, implemented in
+  :mod:`torchcell.axisym` and its compiled step): ``stiffening`` (β), ``prestress``
+  (p0) and ``holder_compliance`` (c_h). Their curve is simulated anew for every gene
+  value, from the baseline genes the :class:`Curve` carries. ``relaxation`` and
+  ``tip_contact`` are registered with their genes and bounds but **not implemented yet**
+  (no extension in the simulator); :func:`get` refuses them with that message rather than
+  returning a stub.
 
-Adding an effect is one entry in :data:`REGISTRY` (and, for an output effect, one function
-``apply(curve, values) -> force``).
+Adding an effect is one entry in :data:`REGISTRY`: for an output effect one function
+``apply(curve, values) -> force``, for a mechanical one the simulator columns its genes set.
 
-An output effect's ``apply(curve, values [n, genes])`` returns the force ``[n, Q]`` (mN) at
+Every effect's ``apply(curve, values [n, genes])`` returns the force ``[n, Q]`` (mN) at
 the query deformations of ``curve`` (a :class:`Curve`: the baseline model's force on a fine
-time grid of one fold, plus where to read it).
+time grid of one fold, plus where to read it); :func:`evaluate` does the same for many
+curves, simulating a mechanical effect's curves in one batch.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 
 import torch
+
+from torchcell.params import MECHANICS
 
 
 @dataclass(frozen=True)
@@ -74,16 +81,30 @@ class Gene:
 @dataclass(frozen=True, eq=False)
 class Curve:
     """One fold's baseline force ``force_mN [T]`` at times ``t_s [T]`` (uniform, from 0)
-    for pipette ``speed`` (µm/s), read at ``query_d [Q]`` (µm)."""
+    for pipette ``speed`` (µm/s), read at ``query_d [Q]`` (µm).
+
+    For mechanical effects it also carries the baseline ``genes [7]`` that made it, its
+    ``fold`` and ``simulate(params [n, 10], fold [n], t_s) -> force_mN [n, T]`` (the fold's
+    speed, mesh and step); ``table`` optionally holds a mechanical effect's curves
+    tabulated over its gene (:func:`tabulate`)."""
 
     speed: float
     t_s: torch.Tensor
     force_mN: torch.Tensor
     query_d: torch.Tensor
+    genes: torch.Tensor | None = None
+    fold: int = -1
+    simulate: Callable | None = None
+    table: tuple | None = None
 
     @property
     def query_t(self) -> torch.Tensor:
         return self.query_d / self.speed
+
+    def reading(self, force_mN: torch.Tensor, query_d=None) -> Curve:
+        """This curve with another force ``[T]`` (and query points)."""
+        query = self.query_d if query_d is None else query_d
+        return replace(self, force_mN=force_mN, query_d=query, table=None)
 
 
 def _interp(x: torch.Tensor, xp: torch.Tensor, fp: torch.Tensor, left: float | None = None):
@@ -144,20 +165,43 @@ def _periodic(curve: Curve, values: torch.Tensor) -> torch.Tensor:
     return base + amp * torch.sin(2 * math.pi * freq * t + phase)
 
 
+def _read(curve: Curve, values: torch.Tensor) -> torch.Tensor:
+    """``curve``'s force at its query points, once per row of ``values [n, g]``."""
+    return _interp(curve.query_t[None, :].expand(len(values), -1), curve.t_s, curve.force_mN)
+
+
 @dataclass(frozen=True)
 class Effect:
+    """A candidate effect: ``kind`` "output" (``post`` transforms the simulated curve) or
+    "mechanical" (``columns``: the :data:`torchcell.params.MECHANICS` columns its genes set
+    in the simulation, in gene order; a composed effect may also have a ``post``)."""
+
     name: str
     kind: str
     description: str
     genes: tuple[Gene, ...]
-    apply: Callable | None = None
+    post: Callable | None = None
     # How its residual signature (criterion (c), torchcell/diagnose/gap.py) is measured:
     # "binned" along deformation, or "spectral" at the effect's frequency gene "f".
     signature: str = "binned"
+    columns: tuple = field(default=())  # per gene: its MECHANICS column, or None
 
     @property
     def implemented(self) -> bool:
-        return self.apply is not None
+        return self.post is not None or any(c is not None for c in self.columns)
+
+    def mechanics(self, values: torch.Tensor) -> torch.Tensor:
+        """The simulator's extension columns ``[n, 3]`` of gene values ``values [n, g]``
+        (zero, the null, where no gene sets them)."""
+        out = torch.zeros(len(values), len(MECHANICS), dtype=torch.float64)
+        for i, column in enumerate(self.columns):
+            if column is not None:
+                out[:, MECHANICS.index(column)] += values[:, i].double()
+        return out
+
+    def apply(self, curve: Curve, values: torch.Tensor) -> torch.Tensor:
+        """The force ``[n, Q]`` (mN) at ``curve``'s query points with gene values ``values``."""
+        return evaluate(self, [curve] * len(values), values)
 
     def decode(self, u: torch.Tensor) -> torch.Tensor:
         """Gene values ``[n, genes]`` from unit coordinates ``u [n, genes]``."""
@@ -189,6 +233,7 @@ REGISTRY: dict[str, Effect] = {
                 Gene("F0", -0.1, 0.1, 0.0, False, "mN"),
             ),
             _offset,
+            columns=(None, None),
         ),
         Effect(
             "sensor_filter",
@@ -197,6 +242,7 @@ REGISTRY: dict[str, Effect] = {
             "cell: tau = 8 ms)",
             (Gene("tau", 0.0, 0.5, 0.0, False, "s"),),
             _sensor_filter,
+            columns=(None,),
         ),
         Effect(
             "periodic_disturbance",
@@ -209,18 +255,25 @@ REGISTRY: dict[str, Effect] = {
             ),
             _periodic,
             signature="spectral",
+            columns=(None, None, None),
         ),
         Effect(
             "stiffening",
             "mechanical",
-            "strain-stiffening membrane springs k1 (1 + beta strain²)",
+            "strain-stiffening membrane links: tension k1 (l − L)(1 + beta strain²)",
+            # Cell membranes and the chorion stiffen several-fold at strains of 20–30 %:
+            # beta = 100 makes a link 5 times stiffer at 20 %.
             (Gene("beta", 0.0, 100.0, 0.0, False, "–"),),
+            columns=("beta",),
         ),
         Effect(
             "prestress",
             "mechanical",
-            "membrane tension at rest, balanced by an internal pressure",
-            (Gene("strain0", 0.0, 0.2, 0.0, False, "–"),),
+            "membrane tension at rest balanced by an internal pressure p0 (the links' "
+            "pretension in the pattern that keeps the sphere in equilibrium)",
+            # 0 to 2 kPa; Laplace's tension p0 R / 2 is then up to 0.35 mN/m at R = 350 µm.
+            (Gene("p0", 0.0, 2e-3, 0.0, False, "µN/µm² (MPa)"),),
+            columns=("p0",),
         ),
         Effect(
             "relaxation",
@@ -234,8 +287,10 @@ REGISTRY: dict[str, Effect] = {
         Effect(
             "holder_compliance",
             "mechanical",
-            "the holding pipette as a spring k_h under the bottom pole",
-            (Gene("k_h", 1e-1, 1e4, 1e4, True, "µN/µm"),),
+            "the holding pipette as a spring of compliance c_h in series with the cell",
+            # 0 (rigid) up to 0.1 µm/µN, a holder that gives 100 µm at 1 mN (10 N/m).
+            (Gene("c_h", 0.0, 0.1, 0.0, False, "µm/µN"),),
+            columns=("c_h",),
         ),
         Effect(
             "tip_contact",
@@ -254,32 +309,95 @@ def with_null_rest(effect: Effect, leading: torch.Tensor) -> torch.Tensor:
 
 
 def compose(first: Effect, second: Effect) -> Effect:
-    """Both output effects: ``second`` acts on the curve ``first`` makes (``first``'s genes,
-    then ``second``'s). At ``second``'s null it is ``first``; at both nulls the baseline.
-    Its name is ``"first+second"``."""
-    if first.kind != "output" or second.kind != "output":
-        raise ValueError(f"compose: only output effects compose; got {first.name}, {second.name}")
+    """Both effects at once (``first``'s genes, then ``second``'s): their mechanical parts in
+    one simulation, then ``first``'s output transform, then ``second``'s on the curve it
+    made. At ``second``'s null it is ``first``; at both nulls the baseline. Its name is
+    ``"first+second"``; it is mechanical if either part is."""
     n_first = len(first.genes)
+    posts = [(e.post, sl) for e, sl in ((first, slice(0, n_first)), (second, slice(n_first, None)))]
+    posts = [(f, sl) for f, sl in posts if f is not None]
 
-    def apply(curve: Curve, values: torch.Tensor) -> torch.Tensor:
-        fine = Curve(curve.speed, curve.t_s, curve.force_mN, curve.t_s * curve.speed)
-        made = first.apply(fine, values[:, :n_first])  # [n, T]: first's curve, every sample
-        rows = [
-            second.apply(
-                Curve(curve.speed, curve.t_s, made[i], curve.query_d), values[i : i + 1, n_first:]
-            )
-            for i in range(len(values))
-        ]
+    def post(curve: Curve, values: torch.Tensor) -> torch.Tensor:
+        (f, sl), rest = posts[0], posts[1:]
+        if not rest:
+            return f(curve, values[:, sl])
+        made = f(curve.reading(curve.force_mN, curve.t_s * curve.speed), values[:, sl])
+        g, sl2 = rest[0]
+        rows = [g(curve.reading(made[i]), values[i : i + 1, sl2]) for i in range(len(values))]
         return torch.cat(rows)
 
+    kind = "mechanical" if "mechanical" in (first.kind, second.kind) else "output"
     return Effect(
         f"{first.name}+{second.name}",
-        "output",
+        kind,
         f"{first.description}; then {second.description}",
         first.genes + second.genes,
-        apply,
+        post if posts else None,
         signature=second.signature,
+        columns=first.columns + second.columns,
     )
+
+
+def evaluate(effect: Effect, curves: list[Curve], values: torch.Tensor) -> torch.Tensor:
+    """``[n, Q]``: ``effect`` with gene values ``values [n, g]`` on ``curves`` (one per row,
+    sharing their query points' count). A mechanical effect's curves are simulated in one
+    batch from each curve's baseline genes (or read from its :func:`tabulate` table); then
+    the output transform, if any, acts on each."""
+    if effect.kind == "mechanical":
+        curves = _mechanical_curves(effect, curves, values)
+    if effect.post is None:
+        return torch.cat([_read(c, values[i : i + 1]) for i, c in enumerate(curves)])
+    if len({id(c) for c in curves}) == 1:  # one curve: the transform is batched over rows
+        return effect.post(curves[0], values)
+    return torch.cat([effect.post(c, values[i : i + 1]) for i, c in enumerate(curves)])
+
+
+def _mechanical_curves(effect: Effect, curves: list[Curve], values: torch.Tensor) -> list[Curve]:
+    """Each row's curve simulated with its mechanical genes (module docstring)."""
+    ext = effect.mechanics(values)
+    if all(c.table is not None for c in curves):
+        return [c.reading(_from_table(c.table, ext[i])) for i, c in enumerate(curves)]
+    if any(c.simulate is None or c.genes is None for c in curves):
+        raise ValueError(
+            f"effect {effect.name!r} is mechanical: it needs curves that carry their baseline "
+            "genes and a simulator (torchcell.diagnose.gap.Baseline.curve makes them)"
+        )
+    params = torch.cat([torch.stack([c.genes.double() for c in curves]), ext], 1)
+    fold = torch.tensor([c.fold for c in curves])
+    force = curves[0].simulate(params, fold, curves[0].t_s)
+    return [c.reading(force[i]) for i, c in enumerate(curves)]
+
+
+def tabulate(effect: Effect, curves: list[Curve], nodes: int = 17) -> list[Curve]:
+    """``curves`` with ``effect``'s curves simulated at ``nodes`` values of its one
+    mechanical gene, evenly spaced in unit coordinates (one batch for all curves), so that
+    :func:`evaluate` interpolates them linearly instead of simulating: for the many refits
+    of a parametric bootstrap. Exact at the nodes."""
+    mech = [i for i, c in enumerate(effect.columns) if c is not None]
+    if len(mech) != 1:
+        raise ValueError(f"tabulate: {effect.name!r} needs exactly one mechanical gene")
+    (i,) = mech
+    gene = effect.genes[i]
+    u = torch.linspace(0.0, 1.0, nodes, dtype=torch.float64)
+    values = effect.null(nodes)
+    values[:, i] = gene.decode(u)
+    rows = [c for c in curves for _ in range(nodes)]
+    made = _mechanical_curves(effect, rows, values.repeat(len(curves), 1))
+    column = MECHANICS.index(effect.columns[i])
+    out = []
+    for k, c in enumerate(curves):
+        force = torch.stack([m.force_mN for m in made[k * nodes : (k + 1) * nodes]])
+        out.append(replace(c, table=(column, gene, force)))
+    return out
+
+
+def _from_table(table: tuple, ext: torch.Tensor) -> torch.Tensor:
+    """The tabulated force ``[T]`` at extension columns ``ext [3]``: linear between nodes."""
+    column, gene, force = table
+    u = float(gene.encode(ext[column : column + 1].double())[0]) * (len(force) - 1)
+    lo = min(max(int(math.floor(u)), 0), len(force) - 2)
+    w = min(max(u - lo, 0.0), 1.0)
+    return force[lo] * (1 - w) + force[lo + 1] * w
 
 
 def get(name: str) -> Effect:

@@ -54,14 +54,15 @@ after adding the accepted effect is not done yet.)
 
 from __future__ import annotations
 
+import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
 
 from torchcell import ga
-from torchcell.diagnose.effects import Curve, Effect, _interp
+from torchcell.diagnose.effects import Curve, Effect, _interp, evaluate, tabulate
 from torchcell.diagnose.residuals import _binned
 from torchcell.loocv import Problem, fitted_params
 from torchcell.polish import forward_jacobian
@@ -98,9 +99,17 @@ class Baseline:
         return [self.curve(k, f.grid) for k, f in enumerate(self.problem.folds)]
 
     def curve(self, k: int, query_d) -> Curve:
+        """Fold ``k``'s curve read at ``query_d``; it can be simulated anew with mechanical
+        effects (:func:`torchcell.diagnose.effects.evaluate`)."""
         fold = self.problem.folds[k]
         return Curve(
-            fold.speed, self.t_s, self.force_mN[k], torch.as_tensor(query_d, dtype=torch.float64)
+            fold.speed,
+            self.t_s,
+            self.force_mN[k],
+            torch.as_tensor(query_d, dtype=torch.float64),
+            genes=None if self.params is None else self.params[k],
+            fold=k,
+            simulate=functools.partial(simulate_folds, self.problem),
         )
 
 
@@ -121,7 +130,8 @@ def predict(problem: Problem, params: torch.Tensor) -> Baseline:
 
 def simulate_folds(problem: Problem, params: torch.Tensor, fold: torch.Tensor, t) -> torch.Tensor:
     """Force ``[n, T]`` (mN, float64, CPU; NaN after a failure) of genes ``params [n, 7]``
-    at the speeds of ``fold [n]``, at times ``t [T]`` (s)."""
+    (or ``[n, 10]`` with mechanical extensions) at the speeds of ``fold [n]``, at times
+    ``t [T]`` (s)."""
     d = torch.stack([problem.folds[k].speed * t for k in fold.tolist()])
     return problem.force_mN(params, fold, d).double().cpu()
 
@@ -187,6 +197,12 @@ def _profile_fit(
 
     def objective(u, fold):
         out = torch.empty(len(u), dtype=torch.float64)
+        if effect.kind == "mechanical":  # all curves of the generation in one simulation
+            curves = [train[k] for k in owner[fold].tolist()]
+            misfit = evaluate(effect, curves, effect.decode(u)) - targets[fold]
+            if project is not None:
+                misfit = torch.einsum("nij,nj->ni", project[owner[fold]], misfit)
+            return (misfit**2).mean(1)
         for k in owner[fold].unique().tolist():  # one effect evaluation per baseline curve
             rows = (owner[fold] == k).nonzero()[:, 0]
             misfit = effect.apply(train[k], effect.decode(u[rows])) - targets[fold[rows]]
@@ -259,20 +275,22 @@ def baseline_jacobian(
     problem = base.problem
     folds = problem.folds
 
-    def read(curve, k):
-        return grid_curve(curve) if effect is None else effect.apply(curve, values[k : k + 1])[0]
+    def read(curves, fold):
+        if effect is None:
+            return torch.stack([grid_curve(c) for c in curves])
+        return evaluate(effect, curves, values[fold])
 
     def curves(u, fold):  # [n, S]: the curves of unit genes u [n, 7] of the folds fold [n]
-        force = simulate_folds(problem, problem.params(u), fold, base.t_s)
-        return torch.stack(
-            [
-                read(Curve(folds[k].speed, base.t_s, force[i], torch.as_tensor(folds[k].grid)), k)
-                for i, k in enumerate(fold.tolist())
-            ]
-        )
+        params = problem.params(u)
+        force = simulate_folds(problem, params, fold, base.t_s)
+        made = [
+            replace(base.curve(k, folds[k].grid), force_mN=force[i], genes=params[i])
+            for i, k in enumerate(fold.tolist())
+        ]
+        return read(made, fold)
 
     u = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
-    at = torch.stack([read(c, k) for k, c in enumerate(base.grid_curves())])  # [F, S]
+    at = read(base.grid_curves(), torch.arange(len(folds)))  # [F, S]
     return forward_jacobian(curves, u, torch.arange(len(folds)), at, h)
 
 
@@ -312,6 +330,8 @@ def _bootstrap_lr(
     folds = before.problem.folds
     n = len(folds)
     train, targets = before.grid_curves(), fold_targets(folds)
+    if effect.kind == "mechanical":  # thousands of refits: interpolate a table of curves
+        train = tabulate(effect, train)
     null = effect.null(n) if values_before is None else values_before
     null_pred = torch.stack([effect.apply(train[k], null[k : k + 1])[0] for k in range(n)])
     gen = np.random.default_rng(seed)

@@ -13,6 +13,11 @@ simulation), and for every simulated curve an inner GA fits the effect genes on 
 starts from the null and from the effect genes of its fold's best individual so far, so
 that it refines rather than searches afresh.
 
+A mechanical effect changes the simulation itself, so it does not separate: its arm's
+outer GA searches the baseline genes and the effect's together (7 + g genes; each
+individual one simulation with its mechanical extensions, one batch per arm and
+generation), starting from the null effect.
+
 For a fair comparison the baseline alone is refitted the same way: one more *arm* with
 the effect switched off. Every arm starts from the fold's fitted genes (the first member)
 and a cloud around them, and the arms share their random numbers (the same GA keys and
@@ -35,6 +40,7 @@ the data's noise level, several starts or a global search would be needed.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from pathlib import Path
@@ -42,7 +48,7 @@ from pathlib import Path
 import torch
 
 from torchcell import ga
-from torchcell.diagnose.effects import Curve, Effect, compose, with_null_rest
+from torchcell.diagnose.effects import Curve, Effect, compose, evaluate, with_null_rest
 from torchcell.diagnose.gap import (
     Baseline,
     _profile_fit,
@@ -70,16 +76,30 @@ class JointFit:
     effects: dict[str, Effect]  # the effect of each arm after the before arm, by name
 
 
-def _start(base: Baseline, search: ga.Search, spread: float, seed: int) -> torch.Tensor:
+def _start(base: Baseline, search: ga.Search, spread: float, seed: int, arm=None) -> torch.Tensor:
     """The first population ``u [F, P, G]``: each fold's fitted genes, then a Gaussian
-    cloud of sd ``spread`` (unit coordinates) around them, clipped to the bounds."""
+    cloud of sd ``spread`` (unit coordinates) around them, clipped to the bounds. For a
+    mechanical ``arm`` its effect genes follow, at the null in the first member and in a
+    cloud around it (the baseline genes' cloud is the other arms')."""
     problem = base.problem
     centre = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
     gens = [torch.Generator().manual_seed(seed * 7919 + k) for k in search.keys]
-    cloud = torch.stack([torch.randn(search.u.shape[1:], generator=g) for g in gens])
+    shape = (search.u.shape[1], centre.shape[1])
+    cloud = torch.stack([torch.randn(shape, generator=g) for g in gens])
     u = (centre[:, None, :] + spread * cloud.to(centre)).clamp(0.0, 1.0)
     u[:, 0] = centre
+    if _searches_effect(arm):
+        null = _unit_null(arm).to(u)
+        extra = torch.stack([torch.randn((shape[0], len(null)), generator=g) for g in gens])
+        eff = (null + spread * extra.to(u)).clamp(0.0, 1.0)
+        eff[:, 0] = null
+        u = torch.cat([u, eff], 2)
     return u
+
+
+def _searches_effect(arm) -> bool:
+    """Whether the outer GA searches ``arm``'s genes itself (a mechanical effect)."""
+    return arm is not None and arm.kind == "mechanical"
 
 
 def joint_refit(
@@ -122,17 +142,23 @@ def joint_refit(
     }
     if given is not None:
         settings["given"] = [given.name, given_values.tolist()]
-    searches = [ga.Search(n_folds, base.params.shape[1], outer, seed, keys) for _ in arms]
-    start = _start(base, searches[0], spread, seed)
-    for s in searches:
-        s.u = start.clone()
+    n_base = base.params.shape[1]
+    searches = [
+        ga.Search(n_folds, n_base + (len(a.genes) if _searches_effect(a) else 0), outer, seed, keys)
+        for a in arms
+    ]
+    for s, arm in zip(searches, arms, strict=True):
+        s.u = _start(base, s, spread, seed, arm)
     # Inner-fit unit genes of every evaluated individual, by arm, fold and its unit genes.
     found: list[dict] = [{} for _ in arms]
     if given is not None:  # every arm's first member starts with the given effect's genes
         for a, arm in enumerate(arms):
-            unit = arm.encode(with_null_rest(arm, given_values))
+            unit = arm.encode(with_null_rest(arm, given_values)).clamp(0.0, 1.0)
+            if _searches_effect(arm):
+                searches[a].u[:, 0, n_base:] = unit
+                continue
             for k in range(n_folds):
-                found[a][(k, _key(start[k, 0]))] = unit[k].clamp(0.0, 1.0)
+                found[a][(k, _key(searches[a].u[k, 0]))] = unit[k]
     generation = 0
     polished = None
     if checkpoint is not None and checkpoint.exists():
@@ -152,11 +178,18 @@ def joint_refit(
     while not all(s.done for s in searches):
         pending = [s.pending() for s in searches]
         rows = [s.u[fo, me] for s, (fo, me) in zip(searches, pending, strict=True)]
-        fold_all = torch.cat([fo for fo, _ in pending])
-        # Every search still running has unevaluated children, so the batch is not empty.
-        force = simulate_folds(problem, problem.params(torch.cat(rows)), fold_all, t)
+        # The output arms' individuals in one batch (a mechanical arm simulates its own).
+        plain = [a for a, arm in enumerate(arms) if not _searches_effect(arm)]
+        fold_all = torch.cat([pending[a][0] for a in plain])
+        u_all = torch.cat([rows[a] for a in plain])
+        force = simulate_folds(problem, problem.params(u_all), fold_all, t) if len(u_all) else None
         start_row = 0
         for a, (arm, (fo, _), u) in enumerate(zip(arms, pending, rows, strict=True)):
+            if _searches_effect(arm):
+                if not searches[a].done:
+                    f = _evaluate_mechanical(base, arm, u, fo, targets[fo], t, found[a])
+                    searches[a].generation(lambda u, fold, f=f: f)
+                continue
             f_arm = force[start_row : start_row + len(u)]
             start_row += len(u)
             if searches[a].done:
@@ -182,9 +215,12 @@ def joint_refit(
     u_eff = [
         None
         if arm is None
+        else winners[a][0][:, n_base:]
+        if _searches_effect(arm)
         else torch.stack([found[a][(k, _key(winners[a][0][k]))] for k in range(n_folds)])
         for a, arm in enumerate(arms)
     ]
+    winners = [(u[:, :n_base], m) for u, m in winners]
     if polish > 0 and polished is None:
         polished = polish_arms(
             problem, arms, [u for u, _ in winners], u_eff, t, targets, polish, log
@@ -264,15 +300,27 @@ def polish_arms(problem, arms, u_base, u_eff, t, targets, iterations: int, log=p
     arm_of = torch.arange(n_arms).repeat_interleave(n_folds)
     fold_of = torch.arange(n_folds).repeat(n_arms)
     grids = [torch.as_tensor(f.grid, dtype=torch.float64) for f in folds]
+    mechanical = torch.tensor([_searches_effect(a) for a in arms])
 
     def residual(x, row):
         fold = fold_of[row]
-        key = torch.cat([x[:, :n_base], fold[:, None].to(x)], 1)
+        out = torch.empty(len(x), targets.shape[1], dtype=torch.float64)
+        mech = mechanical[arm_of[row]]
+        for a in arm_of[row][mech].unique().tolist():  # one simulation per mechanical arm
+            rows = (arm_of[row] == a).nonzero()[:, 0]
+            arm = arms[a]
+            values = arm.decode(x[rows, n_base : n_base + len(arm.genes)])
+            curves = _curves(problem, x[rows, :n_base], fold[rows], t)
+            out[rows] = evaluate(arm, curves, values) - targets[fold[rows]]
+        plain = (~mech).nonzero()[:, 0]
+        if len(plain) == 0:
+            return out
+        key = torch.cat([x[plain, :n_base], fold[plain, None].to(x)], 1)
         unique, inverse = torch.unique(key, dim=0, return_inverse=True)
         force = simulate_folds(problem, problem.params(unique[:, :n_base]), unique[:, -1].long(), t)
-        out = torch.empty(len(x), targets.shape[1], dtype=torch.float64)
-        for i, (k, a) in enumerate(zip(fold.tolist(), arm_of[row].tolist(), strict=True)):
-            curve = Curve(folds[k].speed, t, force[inverse[i]], grids[k])
+        for j, i in enumerate(plain.tolist()):
+            k, a = int(fold[i]), int(arm_of[row][i])
+            curve = Curve(folds[k].speed, t, force[inverse[j]], grids[k])
             arm = arms[a]
             genes = x[i : i + 1, n_base : n_base + (len(arm.genes) if arm else 0)]
             values = arm.decode(genes) if arm is not None else None
@@ -293,6 +341,38 @@ def polish_arms(problem, arms, u_base, u_eff, t, targets, iterations: int, log=p
 
 def _key(u: torch.Tensor) -> bytes:
     return u.numpy().tobytes()
+
+
+def _curves(problem, u: torch.Tensor, fold: torch.Tensor, t) -> list[Curve]:
+    """Curves of baseline unit genes ``u [n, 7]`` on the folds ``fold [n]``, at times ``t``,
+    read at their training grids, not yet simulated: for a mechanical effect's
+    :func:`~torchcell.diagnose.effects.evaluate`, which simulates them with its genes."""
+    params = problem.params(u)
+    sim = functools.partial(simulate_folds, problem)
+    return [
+        Curve(
+            problem.folds[k].speed,
+            t,
+            torch.full_like(t, math.nan),
+            torch.as_tensor(problem.folds[k].grid, dtype=torch.float64),
+            genes=params[i],
+            fold=k,
+            simulate=sim,
+        )
+        for i, k in enumerate(fold.tolist())
+    ]
+
+
+def _evaluate_mechanical(base, arm, u, fold, targets, t, found) -> torch.Tensor:
+    """Training MSE ``[n]`` of the individuals ``u [n, 7 + g]`` of a mechanical arm (its
+    baseline and effect genes together; one batch), inf where the simulation failed."""
+    n_base = base.params.shape[1]
+    curves = _curves(base.problem, u[:, :n_base], fold, t)
+    force = evaluate(arm, curves, arm.decode(u[:, n_base:]))
+    mse = ((force - targets) ** 2).mean(1)
+    for i in range(len(u)):
+        found[(int(fold[i]), _key(u[i]))] = u[i, n_base:]
+    return torch.where(torch.isfinite(mse), mse, math.inf)
 
 
 def _incumbents(search: ga.Search, found: dict, arm) -> torch.Tensor | None:

@@ -124,7 +124,7 @@ def diagnose(
         if r["verdict"] == "accepted"
     ]
     not_tested = [
-        {"effect": e.name, "kind": e.kind, "why": "mechanical effect: not implemented yet"}
+        {"effect": e.name, "kind": e.kind, "why": "not implemented in the simulator yet"}
         for e in effects.REGISTRY.values()
         if not e.implemented
     ]
@@ -203,6 +203,11 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
         given, base = arms[top["effect"]], jf.after[top["effect"]]
         given_values = jf.values[top["effect"]]
         remaining = [e for n, e in zip(arms, remaining, strict=True) if n != top["effect"]]
+        if given.kind == "mechanical":  # two mechanical effects at once: not supported yet
+            skipped = [e.name for e in remaining if e.kind == "mechanical"]
+            if skipped:
+                log(f"round {r + 1}: {', '.join(skipped)} not refitted on top of {given.name}")
+            remaining = [e for e in remaining if e.kind != "mechanical"]
     return rounds
 
 
@@ -212,9 +217,10 @@ def _refit_lines(refit: dict) -> list[str]:
     mse = ", ".join(f"{k} {v:.3g}" for k, v in refit["train_mse_mN2"].items())
     return [
         f"Joint refits: an outer GA of {refit['outer_population']} × "
-        f"{refit['outer_generations']} generations over the baseline genes per effect, and "
-        "for the baseline alone (the 'before'), each from the fold's fit; inner GAs of "
-        f"{refit['inner_population']} × {refit['inner_generations']} over the effect genes; "
+        f"{refit['outer_generations']} generations over the baseline genes per effect (a "
+        "mechanical effect's genes with them), and for the baseline alone (the 'before'), "
+        "each from the fold's fit; for an output effect inner GAs of "
+        f"{refit['inner_population']} × {refit['inner_generations']} over its genes; "
         f"then {refit.get('polish_iterations', 0)} Levenberg–Marquardt iterations over all "
         "genes of every arm. "
         f"Mean training MSE (mN²): LOOCV fit {refit['train_mse_loocv_fit_mN2']:.3g}; "
@@ -299,7 +305,7 @@ def _markdown(payload, report) -> str:
     lines += [
         "Not tested: "
         + ", ".join(f"`{e['effect']}`" for e in payload["not_tested"])
-        + " (mechanical effects, not implemented yet).",
+        + " (mechanical effects the simulator does not implement yet).",
         "",
         f"Validation on withheld-effect data: {payload['validation_on_withheld_effect_data']}.",
         "",

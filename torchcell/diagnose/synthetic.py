@@ -9,8 +9,9 @@ deformation_um, force_mN``) from baseline genes per speed, with
   which the force collapses (so the pre-processing cuts the curve as it cuts real ones);
 - correlated noise like the real residuals': AR(1) with lag-1 correlation ``phi`` and
   marginal sd ``noise_mN`` at the samples (~13 Hz, as in the data);
-- one hidden effect applied to the simulated force: a catalogue output effect
-  (:mod:`torchcell.diagnose.effects`) with given gene values, ``"softening"`` (outside the
+- one hidden effect: a catalogue effect (:mod:`torchcell.diagnose.effects`) with given
+  gene values — an output effect applied to the simulated force, a mechanical one
+  simulated (the same values in every embryo) — ``"softening"`` (outside the
   catalogue: the force eased by a fraction ``s`` over the last quarter before
   penetration), or none.
 """
@@ -65,6 +66,11 @@ def make_dataset(
             speed_of.append(speed)
             depth_of.append(float(np.clip(rng.normal(mean, sd), 0.5 * mean, 1.5 * mean)))
     params = torch.stack(genes)
+    hidden = get(effect) if effect is not None and effect not in OUT_OF_CATALOGUE else None
+    if hidden is not None:
+        hidden_values = torch.tensor([[values[g.name] for g in hidden.genes]], dtype=torch.float64)
+        if hidden.kind == "mechanical":
+            params = torch.cat([params, hidden.mechanics(hidden_values).expand(len(params), -1)], 1)
     t_end = max(d / s for d, s in zip(depth_of, speed_of, strict=True)) * 1.1
     t = torch.arange(0, math.ceil(t_end / dt) + 1, dtype=torch.float64) * dt
     speed_t = torch.tensor(speed_of, dtype=torch.float64)
@@ -79,11 +85,9 @@ def make_dataset(
         if effect in OUT_OF_CATALOGUE:
             f = curve_force = np.interp(d, speed * t.numpy(), curve.force_mN.numpy())
             f = _softening(d, curve_force, depth, values["s"])
-        elif effect is not None:
-            e = get(effect)
-            v = torch.tensor([[values[g.name] for g in e.genes]], dtype=torch.float64)
-            f = e.apply(curve, v)[0].numpy()
-        else:
+        elif hidden is not None and hidden.kind == "output":
+            f = hidden.apply(curve, hidden_values)[0].numpy()
+        else:  # no effect, or a mechanical one (already in the simulation)
             f = np.interp(d, speed * t.numpy(), curve.force_mN.numpy())
         noise = np.empty(len(d))
         noise[0] = rng.standard_normal()

@@ -1,0 +1,159 @@
+"""Mechanical candidate effects in the diagnosis: simulated anew from a curve's baseline genes,
+exactly the baseline at the null, batched, tabulated for the bootstrap, found by a joint refit."""
+
+import numpy as np
+import pytest
+import torch
+
+from torchcell import ga
+from torchcell.data import IndentationSeries
+from torchcell.diagnose import effects, gap, joint
+from torchcell.diagnose.synthetic import make_dataset
+from torchcell.forces import ModelConfig
+from torchcell.loocv import Fold
+from torchcell.mesh import build_mesh
+from torchcell.params import make_params
+from torchcell.simulate import simulate
+
+SPEED = 100.0
+TRUE_A, TRUE_P, TRUE_BETA = 0.3, 1.5, 60.0
+
+
+class StiffeningPowerLaw:
+    """A stand-in for :class:`torchcell.loocv.Problem`: force ``a (d/100)^p`` mN, genes
+    ``(a, p)``, stiffened by ``(1 + β (d / 300 µm)² / 100)`` when a row carries the
+    mechanical columns (β the first): cheap, and a stiffened power law is not a power law."""
+
+    def __init__(self, folds):
+        self.folds, self.dt = folds, 0.01
+        self.lower = torch.tensor([0.01, 1.0], dtype=torch.float64)
+        self.upper = torch.tensor([1.0, 3.0], dtype=torch.float64)
+
+    def params(self, u):
+        return ga.decode(u.to(torch.float64), self.lower, self.upper)
+
+    def force_mN(self, params, fold, deformation):
+        force = params[:, :1] * (deformation / 100.0) ** params[:, 1:2]
+        if params.shape[1] > 2:
+            force = force * (1 + params[:, 2:3] / 100 * (deformation / 300.0) ** 2)
+        return force
+
+
+def _truth(d):
+    return TRUE_A * (d / 100.0) ** TRUE_P * (1 + TRUE_BETA / 100 * (d / 300.0) ** 2)
+
+
+def _folds(n=4):
+    grid = np.linspace(0.0, 300.0, 40)
+    d = np.linspace(0.0, 320.0, 60)
+    out = []
+    for k in range(1, n + 1):
+        test = IndentationSeries(SPEED, k, d / SPEED * 1000, d, _truth(d))
+        out.append(Fold(SPEED, k, (), grid, _truth(grid), np.zeros_like(grid), test))
+    return out
+
+
+def _absorbed_baseline(folds):
+    """The best unstiffened power law: it absorbs what it can of the stiffening into p."""
+    problem = StiffeningPowerLaw(folds)
+    a, p = np.meshgrid(np.linspace(0.1, 0.8, 141), np.linspace(1.0, 3.0, 201))
+    genes = torch.tensor(np.stack([a.ravel(), p.ravel()], 1))
+    grid = torch.tensor(folds[0].grid).expand(len(genes), -1)
+    mse = ((problem.force_mN(genes, None, grid) - torch.tensor(folds[0].target)) ** 2).mean(1)
+    best = genes[mse.argmin()].expand(len(folds), -1).clone()
+    return gap.predict(problem, best)
+
+
+def test_a_mechanical_effect_is_simulated_from_the_curves_genes_and_is_the_baseline_at_null():
+    base = _absorbed_baseline(_folds(2))
+    stiff = effects.get("stiffening")
+    curve = base.curve(0, torch.linspace(0, 300, 7).double())
+    assert torch.allclose(stiff.apply(curve, stiff.null(2)), gap.grid_curve(curve).expand(2, -1))
+    values = torch.tensor([[TRUE_BETA]], dtype=torch.float64)
+    d = curve.query_d
+    expected = base.params[0, 0] * (d / 100) ** base.params[0, 1] * (1 + 0.6 * (d / 300) ** 2)
+    assert torch.allclose(stiff.apply(curve, values)[0], expected, rtol=1e-3)
+    bare = effects.Curve(SPEED, base.t_s, base.force_mN[0], d)  # no genes: refused clearly
+    with pytest.raises(ValueError, match="stiffening.*mechanical.*baseline genes"):
+        stiff.apply(bare, values)
+
+
+def test_evaluating_many_curves_at_once_equals_each_alone_and_a_table_is_exact_at_its_nodes():
+    base = _absorbed_baseline(_folds(3))
+    stiff = effects.get("stiffening")
+    curves = [base.curve(k, torch.linspace(0, 300, 9).double()) for k in range(3)]
+    values = torch.tensor([[0.0], [25.0], [100.0]], dtype=torch.float64)
+    together = effects.evaluate(stiff, curves, values)
+    alone = torch.cat([stiff.apply(c, values[i : i + 1]) for i, c in enumerate(curves)])
+    assert torch.equal(together, alone)
+    table = effects.tabulate(stiff, curves, nodes=5)  # β = 0, 25, 50, 75, 100
+    assert torch.allclose(effects.evaluate(stiff, table, values), together, atol=1e-12)
+    between = torch.tensor([[12.5]] * 3, dtype=torch.float64)  # linear in β: exact too
+    assert torch.allclose(
+        effects.evaluate(stiff, table, between), effects.evaluate(stiff, curves, between)
+    )
+
+
+def test_a_joint_refit_recovers_a_stiffening_the_baseline_absorbed():
+    folds = _folds()
+    base = _absorbed_baseline(folds)
+    stiff = effects.get("stiffening")
+    outer = ga.GAConfig(population=12, max_generations=10, tolerance=0.0)
+    inner = ga.GAConfig(population=8, max_generations=4, tolerance=0.0)
+    fit = joint.joint_refit(
+        base, [stiff], outer, inner, seed=0, spread=0.1, polish=10, log=lambda *_: None
+    )
+    assert (fit.mse["stiffening"] < 1e-3 * fit.mse[None]).all()
+    assert torch.allclose(
+        fit.values["stiffening"][:, 0], torch.tensor(TRUE_BETA).double(), rtol=0.05
+    )
+    assert torch.allclose(
+        fit.after["stiffening"].params[:, 1], torch.tensor(TRUE_P).double(), rtol=0.02
+    )
+    # Judged like any effect: the held-out curve is the stiffened simulation.
+    jacobian = gap.baseline_jacobian(fit.before)
+    cfg = ga.GAConfig(population=12, max_generations=6, tolerance=0.0)
+    judged = gap.assess(
+        fit.before, fit.after["stiffening"], stiff, fit.values["stiffening"],
+        fit.mse[None], fit.mse["stiffening"], cfg, seed=0, n_rep=9, jacobian=jacobian,
+    )  # fmt: skip
+    assert (judged.test_rmse_after < 0.05 * judged.test_rmse_before).all()
+    assert (judged.p_value <= 0.1).all()  # the smallest p of 9 replicates
+
+
+def test_composing_a_mechanical_and_an_output_effect_simulates_then_transforms():
+    base = _absorbed_baseline(_folds(1))
+    stiff, offset = effects.get("stiffening"), effects.get("offset")
+    both = effects.compose(stiff, offset)
+    assert both.kind == "mechanical" and both.name == "stiffening+offset"
+    curve = base.curve(0, torch.linspace(0, 300, 7).double())
+    beta = torch.tensor([[40.0]], dtype=torch.float64)
+    shift = torch.tensor([[0.0, 0.02]], dtype=torch.float64)
+    out = both.apply(curve, torch.cat([beta, shift], 1))
+    assert torch.allclose(out, stiff.apply(curve, beta) + 0.02, atol=1e-9)
+
+
+@pytest.mark.parametrize(
+    "name, values",
+    [
+        ("stiffening", {"beta": 50.0}),
+        ("prestress", {"p0": 1e-3}),
+        ("holder_compliance", {"c_h": 0.05}),
+    ],
+)
+def test_a_synthetic_cohort_with_a_hidden_mechanical_effect_is_its_simulation(name, values):
+    base = make_params(m=1e-7, m_c=1e-7, k1=1.0, k2=0.5, b1=1e-3, b2=1e-2, kappa=1.0)
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    clean = dict(scatter=0.0, noise_mN=0.0, seed=3, n_embryos=1, dt=1e-2)
+    null = make_dataset({100.0: base}, mesh, None, None, **clean)
+    hidden = make_dataset({100.0: base}, mesh, name, values, **clean)
+    inside = null.index[1:-6]  # before the penetration's collapse
+    effect = effects.get(name)
+    ext = effect.mechanics(torch.tensor([[values[g.name] for g in effect.genes]]))
+    row = torch.cat([base[None], ext], 1)
+    d = torch.tensor(hidden["deformation_um"].to_numpy()[inside])
+    expected = simulate(row, 100.0, d, mesh, ModelConfig(), dt=1e-2).force[0] / 1000
+    assert np.allclose(hidden["force_mN"].to_numpy()[inside], expected.numpy(), rtol=1e-9)
+    assert not np.allclose(
+        hidden["force_mN"].to_numpy()[inside], null["force_mN"].to_numpy()[inside], rtol=1e-3
+    )
