@@ -13,8 +13,10 @@ or on top of the fold's fit (--refit profile), and judged on the left-out embryo
 (torchcell/diagnose/gap.py); after an accepted effect, the rest again on top of it
 (OUT/joint_checkpoint_round2.pt, ...). Writes OUT/report.md and OUT/report.json.
 
-Only the output effects (offset, sensor_filter, periodic_disturbance) are implemented; the
-mechanical ones are listed in the report as not tested.
+Implemented: the output effects offset, sensor_filter, periodic_disturbance and the
+mechanical effects stiffening, prestress, holder_compliance (simulated anew with their
+genes). relaxation and tip_contact are not implemented in the simulator yet and are listed
+in the report as not tested.
 """
 
 from __future__ import annotations

@@ -43,6 +43,12 @@ STRENGTHS = {
         "strong": {"A": 0.05, "f": 1.5, "phi": 0.5},
     },
     "softening": {"strong": {"s": 0.3}},
+    # Mechanical effects (after the others, so that the earlier cohorts keep their seeds).
+    # Strong: the held-out RMS change is about that of the strong offset, 0.04 mN, at the
+    # slower speed; p0 = 7e-4 already folds the 6 x 12 truth mesh under the deepest curves.
+    "stiffening": {"weak": {"beta": 15.0}, "strong": {"beta": 50.0}},
+    "prestress": {"weak": {"p0": 2e-4}, "strong": {"p0": 5e-4}},
+    "holder_compliance": {"weak": {"c_h": 0.01}, "strong": {"c_h": 0.03}},
 }
 
 

@@ -1,8 +1,9 @@
-"""Which effect causes the gap, and how far it shrinks: refits of the output effects.
+"""Which effect causes the gap, and how far it shrinks: refits of the candidate effects.
 
 For every leave-one-out fold the baseline model's prediction (its fitted genes) is
-simulated once on a fine time grid. Each output effect (:mod:`torchcell.diagnose.effects`)
-is then refitted on every fold's training target, in one of two ways:
+simulated once on a fine time grid. Each effect (:mod:`torchcell.diagnose.effects`; an
+output effect transforms that curve, a mechanical one is simulated anew from the fold's
+genes) is then refitted on every fold's training target, in one of two ways:
 
 - a *profile* fit (:func:`profile_fit`): its extra genes only, the baseline genes held at
   the fold's fit, by the batched GA, all folds at once; the null individual is in the
@@ -32,7 +33,10 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     the fold's baseline residual (the residuals are strongly correlated; white noise would
     make any smooth correction look significant), each refitted by a profile fit (all
     replicates of all folds in one batched GA; for a joint refit the baseline genes are
-    refitted too, linearised about the refitted baseline, see :func:`assess`). The fold's
+    refitted too, linearised about the refitted baseline, see :func:`assess`; a mechanical
+    effect's replicate refits interpolate its curves tabulated at 17 values of its gene,
+    :func:`~torchcell.diagnose.effects.tabulate`, where simulating every replicate's every
+    candidate would cost some 10⁵ simulations). The fold's
     p-value is
     ``(1 + #{LR_rep ≥ LR}) / (1 + n_rep)``; the effect must reach ``p ≤ alpha`` in a
     majority of folds. The bootstrap needs no χ² calibration, which fails where a null
@@ -82,6 +86,16 @@ SEPARATING_EXPERIMENT = {
     "time: a disturbance moves with the clock, an offset with the contact",
     frozenset({"sensor_filter", "periodic_disturbance"}): "record the load cell unloaded "
     "while the stage moves: a stage or sensor disturbance shows there, a filter does not",
+    frozenset({"stiffening", "prestress"}): "indent to several depths: a prestress stiffens "
+    "the cell from the first contact, strain-stiffening only once the membrane stretches",
+    frozenset({"holder_compliance", "offset"}): "film the holding pipette during the "
+    "indentation: a compliant holder moves in proportion to the force, an offset not at all",
+    frozenset({"holder_compliance", "sensor_filter"}): "indent at several speeds: a filter's "
+    "lag in deformation grows with speed, a holder's give (c_h F) does not",
+    frozenset({"holder_compliance", "stiffening"}): "film the holding pipette: its give "
+    "softens the curve, while stiffening is in the cell's own strain",
+    frozenset({"prestress", "offset"}): "resolve the first 20 µm of contact: a prestress "
+    "raises the initial slope, a touch-point offset shifts the curve's start",
 }
 
 

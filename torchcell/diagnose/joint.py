@@ -221,6 +221,7 @@ def joint_refit(
         for a, arm in enumerate(arms)
     ]
     winners = [(u[:, :n_base], m) for u, m in winners]
+    winners, u_eff = _nested(arms, winners, u_eff)
     if polish > 0 and polished is None:
         polished = polish_arms(
             problem, arms, [u for u, _ in winners], u_eff, t, targets, polish, log
@@ -249,6 +250,25 @@ def joint_refit(
         best={n: s.best for n, s in zip(names, searches, strict=True)},
         effects={names[a]: arms[a] for a in range(1, len(arms))},
     )
+
+
+def _nested(arms, winners, u_eff):
+    """Every effect arm contains the before arm's model (its own effect at the null): on a
+    fold where the before arm's GA winner fits better than the effect arm's (their GAs
+    searched differently), the effect arm takes that winner with its effect at the null,
+    so that no arm ends worse than the model it extends. ``winners`` per arm ``(u [F, 7],
+    mse [F])``, ``u_eff`` per arm its unit effect genes ``[F, g]``."""
+    (u0, m0), before = winners[0], arms[0]
+    out_w, out_e = [winners[0]], [u_eff[0]]
+    for arm, (u, m), e in zip(arms[1:], winners[1:], u_eff[1:], strict=True):
+        if before is None:
+            null = _unit_null(arm).to(e).expand_as(e)
+        else:  # the given effect's genes, the candidate's at its null
+            null = arm.encode(with_null_rest(arm, before.decode(u_eff[0]))).clamp(0.0, 1.0)
+        worse = m > m0
+        out_w.append((torch.where(worse[:, None], u0, u), torch.where(worse, m0, m)))
+        out_e.append(torch.where(worse[:, None], null.to(e), e))
+    return out_w, out_e
 
 
 def fit_times(base: Baseline, arms) -> torch.Tensor:
