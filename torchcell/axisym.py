@@ -573,7 +573,8 @@ def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
 def step_matrix(q, qd, params, geo: Axisym, config: ModelConfig, h) -> torch.Tensor:
     """``M − h ∂F/∂q̇ − h² ∂F/∂q`` ``[B, D, D]``, the matrix of the linearly implicit steps,
     assembled in one scatter (the same entries as :func:`jacobians`); ``h`` a float or one
-    step per individual ``[B]``."""
+    step per individual ``[B]``. (The holder's spring of a :func:`compliant` row is not an
+    internal force: the step adds its ``h²/c_h`` to the top pole's diagonal.)"""
     h = torch.as_tensor(h, dtype=q.dtype, device=q.device).expand(q.shape[0])
     layout = geo.jacobian_layout.setdefault(("step", config, q.device), [])
     a = _Assembly(q.shape[1], layout, q.shape[0], q)

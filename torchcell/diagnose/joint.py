@@ -79,8 +79,9 @@ class JointFit:
 def _start(base: Baseline, search: ga.Search, spread: float, seed: int, arm=None) -> torch.Tensor:
     """The first population ``u [F, P, G]``: each fold's fitted genes, then a Gaussian
     cloud of sd ``spread`` (unit coordinates) around them, clipped to the bounds. For a
-    mechanical ``arm`` its effect genes follow, at the null in the first member and in a
-    cloud around it (the baseline genes' cloud is the other arms')."""
+    mechanical ``arm`` its effect genes follow: the null in the first member, uniform over
+    their bounds in the others (the effect's size is unknown; the baseline genes' cloud is
+    the other arms')."""
     problem = base.problem
     centre = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
     gens = [torch.Generator().manual_seed(seed * 7919 + k) for k in search.keys]
@@ -90,8 +91,7 @@ def _start(base: Baseline, search: ga.Search, spread: float, seed: int, arm=None
     u[:, 0] = centre
     if _searches_effect(arm):
         null = _unit_null(arm).to(u)
-        extra = torch.stack([torch.randn((shape[0], len(null)), generator=g) for g in gens])
-        eff = (null + spread * extra.to(u)).clamp(0.0, 1.0)
+        eff = torch.stack([torch.rand((shape[0], len(null)), generator=g) for g in gens]).to(u)
         eff[:, 0] = null
         u = torch.cat([u, eff], 2)
     return u
