@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import pytest
 import torch
+from standin import PowerLaw, best_on_grid, folds_of
 
 from torchcell import ga
 from torchcell.data import IndentationSeries
@@ -16,47 +17,20 @@ TRUE_A, TRUE_P = 0.3, 2.0  # force = a (d / 100 µm)^p mN
 D0, F0 = 20.0, 0.03  # the planted touch-point offset
 
 
-class PowerLaw:
-    """A stand-in for :class:`torchcell.loocv.Problem` whose model is a power law in the
-    deformation, genes ``(a, p)``: cheap, and a shifted power law is not a power law."""
-
-    def __init__(self, folds):
-        self.folds, self.dt = folds, 0.01
-        self.lower = torch.tensor([0.01, 1.0], dtype=torch.float64)
-        self.upper = torch.tensor([1.0, 3.0], dtype=torch.float64)
-
-    def params(self, u):
-        return ga.decode(u.to(torch.float64), self.lower, self.upper)
-
-    def force_mN(self, params, fold, deformation):
-        return params[:, :1] * (deformation / 100.0) ** params[:, 1:]
-
-
 def _truth(d):
     shifted = np.clip(d - D0, 0.0, None)
     return TRUE_A * (shifted / 100.0) ** TRUE_P + F0  # the effect's F0: a zero error
 
 
 def _folds(n=4):
-    grid = np.linspace(0.0, 300.0, 40)
-    d = np.linspace(0.0, 320.0, 60)
-    out = []
-    for k in range(1, n + 1):
-        test = IndentationSeries(SPEED, k, d / SPEED * 1000, d, _truth(d))
-        out.append(Fold(SPEED, k, (), grid, _truth(grid), np.zeros_like(grid), test))
-    return out
+    return folds_of(_truth, n)
 
 
 def _absorbed_baseline(folds):
-    """The best power law without an offset (what a blind baseline fit returns): it has
-    absorbed what it can of the offset into a and p."""
-    problem = PowerLaw(folds)
-    a, p = np.meshgrid(np.linspace(0.2, 0.6, 201), np.linspace(1.0, 2.5, 151))
-    genes = torch.tensor(np.stack([a.ravel(), p.ravel()], 1))
-    grid = torch.tensor(folds[0].grid).expand(len(genes), -1)
-    mse = ((problem.force_mN(genes, None, grid) - torch.tensor(folds[0].target)) ** 2).mean(1)
-    best = genes[mse.argmin()].expand(len(folds), -1).clone()
-    return gap.predict(problem, best)
+    """The best power law without an offset: it has absorbed what it can of the offset."""
+    return best_on_grid(
+        PowerLaw(folds), folds, np.linspace(0.2, 0.6, 201), np.linspace(1.0, 2.5, 151)
+    )
 
 
 def test_a_joint_refit_finds_an_offset_the_baseline_absorbed_where_a_profile_fit_cannot():

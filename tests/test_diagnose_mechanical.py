@@ -4,13 +4,12 @@ exactly the baseline at the null, batched, tabulated for the bootstrap, found by
 import numpy as np
 import pytest
 import torch
+from standin import PowerLaw, best_on_grid, folds_of
 
 from torchcell import ga
-from torchcell.data import IndentationSeries
 from torchcell.diagnose import effects, gap, joint
 from torchcell.diagnose.synthetic import make_dataset
 from torchcell.forces import ModelConfig
-from torchcell.loocv import Fold
 from torchcell.mesh import build_mesh
 from torchcell.params import make_params
 from torchcell.simulate import simulate
@@ -19,49 +18,19 @@ SPEED = 100.0
 TRUE_A, TRUE_P, TRUE_BETA = 0.3, 1.5, 60.0
 
 
-class StiffeningPowerLaw:
-    """A stand-in for :class:`torchcell.loocv.Problem`: force ``a (d/100)^p`` mN, genes
-    ``(a, p)``, stiffened by ``(1 + β (d / 300 µm)² / 100)`` when a row carries the
-    mechanical columns (β the first): cheap, and a stiffened power law is not a power law."""
-
-    def __init__(self, folds):
-        self.folds, self.dt = folds, 0.01
-        self.lower = torch.tensor([0.01, 1.0], dtype=torch.float64)
-        self.upper = torch.tensor([1.0, 3.0], dtype=torch.float64)
-
-    def params(self, u):
-        return ga.decode(u.to(torch.float64), self.lower, self.upper)
-
-    def force_mN(self, params, fold, deformation):
-        force = params[:, :1] * (deformation / 100.0) ** params[:, 1:2]
-        if params.shape[1] > 2:
-            force = force * (1 + params[:, 2:3] / 100 * (deformation / 300.0) ** 2)
-        return force
-
-
 def _truth(d):
     return TRUE_A * (d / 100.0) ** TRUE_P * (1 + TRUE_BETA / 100 * (d / 300.0) ** 2)
 
 
 def _folds(n=4):
-    grid = np.linspace(0.0, 300.0, 40)
-    d = np.linspace(0.0, 320.0, 60)
-    out = []
-    for k in range(1, n + 1):
-        test = IndentationSeries(SPEED, k, d / SPEED * 1000, d, _truth(d))
-        out.append(Fold(SPEED, k, (), grid, _truth(grid), np.zeros_like(grid), test))
-    return out
+    return folds_of(_truth, n)
 
 
 def _absorbed_baseline(folds):
     """The best unstiffened power law: it absorbs what it can of the stiffening into p."""
-    problem = StiffeningPowerLaw(folds)
-    a, p = np.meshgrid(np.linspace(0.1, 0.8, 141), np.linspace(1.0, 3.0, 201))
-    genes = torch.tensor(np.stack([a.ravel(), p.ravel()], 1))
-    grid = torch.tensor(folds[0].grid).expand(len(genes), -1)
-    mse = ((problem.force_mN(genes, None, grid) - torch.tensor(folds[0].target)) ** 2).mean(1)
-    best = genes[mse.argmin()].expand(len(folds), -1).clone()
-    return gap.predict(problem, best)
+    return best_on_grid(
+        PowerLaw(folds), folds, np.linspace(0.1, 0.8, 141), np.linspace(1.0, 3.0, 201)
+    )
 
 
 def test_a_mechanical_effect_is_simulated_from_the_curves_genes_and_is_the_baseline_at_null():
