@@ -344,8 +344,13 @@ def evaluate(effect: Effect, curves: list[Curve], values: torch.Tensor) -> torch
     batch from each curve's baseline genes (or read from its :func:`tabulate` table); then
     the output transform, if any, acts on each."""
     if effect.kind == "mechanical":
+        if effect.post is None and all(c.table is not None for c in curves):
+            return _read_tables(curves, effect.mechanics(values))
         curves = _mechanical_curves(effect, curves, values)
     if effect.post is None:
+        if all(c.t_s is curves[0].t_s for c in curves):  # one interpolation for all rows
+            x = torch.stack([c.query_t for c in curves])
+            return _interp(x, curves[0].t_s, torch.stack([c.force_mN for c in curves]))
         return torch.cat([_read(c, values[i : i + 1]) for i, c in enumerate(curves)])
     if len({id(c) for c in curves}) == 1:  # one curve: the transform is batched over rows
         return effect.post(curves[0], values)
@@ -388,6 +393,25 @@ def tabulate(effect: Effect, curves: list[Curve], nodes: int = 17) -> list[Curve
     for k, c in enumerate(curves):
         force = torch.stack([m.force_mN for m in made[k * nodes : (k + 1) * nodes]])
         out.append(replace(c, table=(column, gene, force)))
+    return out
+
+
+def _read_tables(curves: list[Curve], ext: torch.Tensor) -> torch.Tensor:
+    """``[n, Q]``: each row's tabulated curve (:func:`_from_table`) at its query points, for
+    many rows at once (a bootstrap's replicates share their fold's curve and table): each
+    table is read at the query points once, then mixed between nodes row by row."""
+    out = torch.empty(len(curves), len(curves[0].query_d), dtype=torch.float64)
+    groups: dict[int, list[int]] = {}
+    for i, c in enumerate(curves):
+        groups.setdefault(id(c), []).append(i)
+    for rows in groups.values():
+        c = curves[rows[0]]
+        column, gene, force = c.table
+        nodes = _interp(c.query_t[None, :].expand(len(force), -1), c.t_s, force)  # [K, Q]
+        u = gene.encode(ext[rows, column].double()) * (len(force) - 1)
+        lo = u.floor().long().clamp(0, len(force) - 2)
+        w = (u - lo).clamp(0.0, 1.0)[:, None]
+        out[rows] = nodes[lo] * (1 - w) + nodes[lo + 1] * w
     return out
 
 
