@@ -410,11 +410,11 @@ def assess(
     if given is not None:  # only the candidate's genes move; the given effect's stay the fold's
         transferred[:, : len(given.genes)] = values[:, : len(given.genes)]
     test_before, test_after, test_transfer, res_b, res_a = [], [], [], [], []
+    predicted = _heldout_predictions(effect, before, after, null, values, transferred)
     for k, f in enumerate(folds):
         d, measured = f.test.deformation_um, f.test.force_mN
         inside = (d >= f.grid[0]) & (d <= f.grid[-1])
-        (pb,) = effect.apply(before.curve(k, d), null[k : k + 1]).numpy()
-        pa, pt = effect.apply(after.curve(k, d), torch.stack([values[k], transferred[k]])).numpy()
+        pb, pa, pt = predicted[k]
         test_before.append(float(np.sqrt(np.mean((pb - measured)[inside] ** 2))))
         test_after.append(float(np.sqrt(np.mean((pa - measured)[inside] ** 2))))
         test_transfer.append(float(np.sqrt(np.mean((pt - measured)[inside] ** 2))))
@@ -433,6 +433,36 @@ def assess(
         residual_before=res_b,
         residual_after=res_a,
     )
+
+
+def _heldout_predictions(effect, before, after, null, values, transferred) -> list:
+    """Per fold, the force (mN) at its left-out embryo's deformations of ``before`` with
+    ``effect`` at ``null``, and of ``after`` with the fold's ``values`` and with the other
+    speed's ``transferred`` genes. A mechanical effect's 3 F curves are simulated in one
+    batch on the fine time grid (then read at each embryo's samples: linear between steps,
+    as the simulator reads them)."""
+    folds = before.problem.folds
+    if effect.kind != "mechanical":
+        out = []
+        for k, f in enumerate(folds):
+            d = f.test.deformation_um
+            (pb,) = effect.apply(before.curve(k, d), null[k : k + 1]).numpy()
+            both = torch.stack([values[k], transferred[k]])
+            pa, pt = effect.apply(after.curve(k, d), both).numpy()
+            out.append((pb, pa, pt))
+        return out
+    fine = [
+        b.curve(k, b.t_s * f.speed) for k, f in enumerate(folds) for b in (before, after, after)
+    ]
+    rows = torch.stack([v for k in range(len(folds)) for v in (null[k], values[k], transferred[k])])
+    force = evaluate(effect, fine, rows.to(torch.float64)).numpy()
+    return [
+        tuple(
+            np.interp(f.test.deformation_um, fine[3 * k + j].query_d.numpy(), force[3 * k + j])
+            for j in range(3)
+        )
+        for k, f in enumerate(folds)
+    ]
 
 
 def signature(residuals, bin_um: float = 50.0) -> float:
