@@ -18,7 +18,7 @@ from torchcell import axisym, integrate
 from torchcell.forces import ModelConfig, indentation_force, internal_force, rest_volume, volume
 from torchcell.integrate import COLLAPSE_FRACTION, OK, guard
 from torchcell.mesh import Mesh
-from torchcell.params import check_params, is_baseline
+from torchcell.params import check_params, extend, is_baseline
 
 DEFAULT_DT = 2.5e-3  # s: 1,800 steps for the 4.5 s of a 450 µm curve at 100 µm/s
 MODELS = ("axisymmetric", "full")
@@ -102,6 +102,7 @@ def simulate(
         # and at stiff κ the pressure, by up to tens of % of the peak force. The dtype then
         # sets only the outputs' precision.
         mesh = mesh.to(dtype=torch.float64)
+        params = extend(params)  # the compiled step reads 10 columns: pad once, not per step
     params = params.to(device=mesh.x0.device, dtype=mesh.x0.dtype)
     batch = params.shape[0]
     speed = _as_batch(speed, batch, "speed", mesh.x0)
