@@ -358,12 +358,19 @@ def pipette_path(t: float, speed, geo: Axisym) -> torch.Tensor:
     return geo.radius - speed * t
 
 
+def holder_stiffness(params: torch.Tensor) -> torch.Tensor:
+    """``[B]``: the holder spring's stiffness ``1 / c_h`` (µN/µm), 0 for a row without
+    compliance."""
+    if params.shape[1] < N_EXTENDED:
+        return params.new_zeros(params.shape[0])
+    c_h = params[:, C_H]
+    return torch.where(c_h > 0, 1.0 / c_h.clamp_min(1e-300), 0.0)
+
+
 def pipette_spring(params: torch.Tensor, z_top, z_path) -> torch.Tensor:
     """The holder's spring force on the top pole ``[B]`` (µN, upward positive):
     ``(z_path − z_top) / c_h``, zero for a row without compliance."""
-    c_h = params[:, C_H] if params.shape[1] == N_EXTENDED else torch.zeros_like(z_top)
-    stiffness = torch.where(c_h > 0, 1.0 / c_h.clamp_min(1e-300), 0.0)
-    return stiffness * (z_path - z_top)
+    return holder_stiffness(params) * (z_path - z_top)
 
 
 def enforce_boundary(q, qd, t: float, speed, geo: Axisym, config: ModelConfig, params=None):
@@ -822,8 +829,7 @@ def _linearly_implicit(
         path = pipette_path(state.t + h, speed, geo)
         spring = pipette_spring(params, q_star[:, geo.ztop], path)
         rhs[:, geo.ztop] = rhs[:, geo.ztop] + bh * spring
-        stiffness = pipette_spring(params, torch.zeros_like(path), torch.ones_like(path))
-        a[:, geo.ztop, geo.ztop] = a[:, geo.ztop, geo.ztop] + bh * bh * stiffness
+        a[:, geo.ztop, geo.ztop] = a[:, geo.ztop, geo.ztop] + bh * bh * holder_stiffness(params)
     # Held coordinates: the top pole keeps its speed; a ring on the floor ends on it.
     rings_z = slice(geo.n_rings, geo.zc)
     held_qd = torch.zeros_like(qd)

@@ -516,6 +516,16 @@ def _solve_dense(a, u, v, rhs, free, held, x):
         x[i] = acc / ri[i]
 
 
+@_jit
+def _pipette_force(q, f, params, speed, t, r, radius):
+    """:func:`torchcell.axisym._measured`: the top pole's internal force ``f[top]``, or the
+    holder spring's tension where the row has a compliance ``c_h`` > 0."""
+    c_h = params[9]
+    if c_h > 0.0:
+        return (q[2 * r + 1] - (radius - speed * t)) / c_h
+    return f[2 * r + 1]
+
+
 def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_prev,
                 end_prev, model, floor, q_out, qd_out, start_out, free_out, top_force):  # fmt: skip
     """:func:`torchcell.axisym._linearly_implicit` for every individual ``b`` (in parallel)
@@ -527,11 +537,8 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
     for b in _prange(q.shape[0]):
         f = np.empty(d_n)
         _force(q[b], qd[b], params[b], model, True, f)
+        top_force[b] = _pipette_force(q[b], f, params[b], speed[b], t, r, radius)
         c_h = params[b, 9]  # holder compliance: the top pole free on the holder's spring
-        if c_h > 0.0:  # torchcell.axisym._measured
-            top_force[b] = (q[b, top] - (radius - speed[b] * t)) / c_h
-        else:
-            top_force[b] = f[top]
         free = np.ones(d_n)  # torchcell.axisym.dof_mask
         free[top] = 1.0 if c_h > 0.0 else 0.0
         if floor:
@@ -601,11 +608,7 @@ def _top_force_batch(q, qd, params, speed, t, model, out):
     for b in _prange(q.shape[0]):
         f = np.empty(2 * r + 2)
         _force(q[b], qd[b], params[b], model, True, f)
-        c_h = params[b, 9]
-        if c_h > 0.0:
-            out[b] = (q[b, 2 * r + 1] - (radius - speed[b] * t)) / c_h
-        else:
-            out[b] = f[2 * r + 1]
+        out[b] = _pipette_force(q[b], f, params[b], speed[b], t, r, radius)
 
 
 if numba is not None:
