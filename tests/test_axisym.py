@@ -238,7 +238,7 @@ def test_bdf2_step_solves_its_linearised_system(config, backend):
     status = torch.zeros(3, dtype=torch.long)
     q_prev, qd_prev = q - h * qd, qd * 0.9  # a past one step back
     free = axisym.dof_mask(q, axisym.generalized_force(q, qd, p, geo, cfg), geo, cfg)
-    state = axisym.State(x=q, v=qd, t=0.0, status=status, warm=(q_prev, qd_prev, free, free))
+    state = axisym.State(x=q, v=qd, t=0.0, status=status, warm=(q_prev, qd_prev, free, free, None))
     new, _ = axisym.bdf2_step(state, p, speed, geo, cfg, h, backend=backend)
     q_star, v_star, bh = (4 * q - q_prev) / 3, (4 * qd - qd_prev) / 3, 2 * h / 3
     force, jq, jv = axisym.jacobians(q_star, qd, p, geo, cfg)
@@ -275,11 +275,11 @@ def test_bdf2_restarts_with_an_euler_step_first_and_when_contacts_change(backend
     )
     assert (smooth.x - euler.x).abs().amax(1).min() > 1e-9
     # ... but an individual whose held set changed in the last step (a landing) restarts.
-    q_prev, qd_prev, held_start, held_end = first.warm
+    q_prev, qd_prev, held_start, held_end, _ = first.warm
     landed = held_end.clone()
     landed[1, geo.n_rings] = 0.0
     kicked, _ = axisym.bdf2_step(
-        replace(first, warm=(q_prev, qd_prev, held_start, landed)),
+        replace(first, warm=(q_prev, qd_prev, held_start, landed, None)),
         p,
         speed,
         geo,

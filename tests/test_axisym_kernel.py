@@ -32,11 +32,36 @@ def _cohort(batch=6, seed=0):
 
 
 def _mechanical(p: torch.Tensor) -> torch.Tensor:
-    """``p`` extended with the mechanical effects (torchcell.params.MECHANICS), row by row:
-    none, stiffening, prestress, holder compliance, all three, then cycling."""
-    sets = [(0.0, 0.0, 0.0), (50.0, 0.0, 0.0), (0.0, 1e-3, 0.0), (0.0, 0.0, 0.3), (20.0, 5e-4, 0.1)]
+    """``p`` extended with the mechanical effects (torchcell.params.MECHANICS: beta, p0, c_h,
+    k_r, tau_r), row by row: none, stiffening, prestress, holder compliance, relaxation,
+    all four, then cycling."""
+    sets = [
+        (0.0, 0.0, 0.0, 0.0, 1.0),
+        (50.0, 0.0, 0.0, 0.0, 0.0),
+        (0.0, 1e-3, 0.0, 0.0, 0.0),
+        (0.0, 0.0, 0.3, 0.0, 0.0),
+        (0.0, 0.0, 0.0, 0.5, 0.3),
+        (20.0, 5e-4, 0.1, 0.2, 2.0),
+    ]
     extra = torch.tensor([sets[i % len(sets)] for i in range(p.shape[0])], dtype=p.dtype)
     return torch.cat([p, extra], 1)
+
+
+def _rows(state: State, rows) -> State:
+    """The individuals ``rows`` of ``state`` (its history and internal variables too)."""
+
+    def take(t):
+        return None if t is None else t[rows]
+
+    warm = None if state.warm is None else tuple(take(w) for w in state.warm)
+    return State(
+        x=state.x[rows],
+        v=state.v[rows],
+        t=state.t,
+        status=state.status[rows],
+        warm=warm,
+        internal=take(state.internal),
+    )
 
 
 @pytest.mark.parametrize("method", list(STEPS))
@@ -84,9 +109,16 @@ def _assert_kernel_follows_eager(method, config, centre, p):
         pressure = 1e-15 / p[ok, KAPPA] * 10 * geo.area
         tol = 1e-8 * (f_eager[ok].abs() + 1.0) + pressure
         assert ((f_kernel - f_eager)[ok].abs() / tol).max() < 1.0
+        if p.shape[1] > 7 and bool((p[:, 10] > 0).any()):  # the relaxation arms
+            s_tol = rounding * eager.internal[ok].abs().amax(1) + 1e-12 * geo.radius
+            assert ((kernel.internal - eager.internal)[ok].abs().amax(1) / s_tol).max() < 1.0
+        else:
+            assert kernel.internal is None and eager.internal is None
         if method == "bdf2":
             for w_kernel, w_eager in zip(kernel.warm, eager.warm, strict=True):
-                assert torch.equal(w_kernel[ok], w_eager[ok])
+                assert (w_kernel is None and w_eager is None) or torch.equal(
+                    w_kernel[ok], w_eager[ok]
+                )
             landings += int((eager.warm[3][ok, geo.n_rings : geo.zc] == 0).sum())
         state = eager
     if config.floor and method == "bdf2":
@@ -103,19 +135,18 @@ def test_a_batch_equals_its_individuals_stepped_alone_bit_for_bit():
     for _ in range(20):
         state, _ = axisym.bdf2_step(state, p, speed, geo, config, 1e-2, backend="kernel")
     batch, f_batch = axisym.bdf2_step(state, p, speed, geo, config, 1e-2, backend="kernel")
+    assert batch.internal is not None  # the cohort has relaxing rows
     for i in range(p.shape[0]):
-        one = State(
-            x=state.x[i : i + 1],
-            v=state.v[i : i + 1],
-            t=state.t,
-            status=state.status[i : i + 1],
-            warm=tuple(w[i : i + 1] for w in state.warm),
-        )
+        one = _rows(state, slice(i, i + 1))
         alone, f_alone = axisym.bdf2_step(
             one, p[i : i + 1], speed[i : i + 1], geo, config, 1e-2, backend="kernel"
         )
         assert torch.equal(batch.x[i], alone.x[0]) and torch.equal(batch.v[i], alone.v[0])
         assert torch.equal(f_batch[i], f_alone[0])
+        if alone.internal is not None:
+            assert torch.equal(batch.internal[i], alone.internal[0])
+        else:  # a row that does not relax keeps no extensions
+            assert not batch.internal[i].any()
 
 
 def test_a_float32_state_is_stepped_in_float64_and_stored_back_in_float32():
@@ -133,7 +164,7 @@ def test_a_float32_state_is_stepped_in_float64_and_stored_back_in_float32():
         v=state.v.double(),
         t=state.t,
         status=state.status,
-        warm=tuple(w.double() for w in state.warm),
+        warm=tuple(None if w is None else w.double() for w in state.warm),
     )
     high, f_high = axisym.bdf2_step(
         as64, p.float().double(), speed.double(), geo, config, 1e-2, backend="kernel"
@@ -181,18 +212,23 @@ def _kernel_matrices(config, centre, seed):
     mesh = build_mesh(5, 10, centre=centre, dtype=torch.float64)
     geo = axisym.axisym_geometry(mesh, config)
     gen = torch.Generator().manual_seed(seed)
-    p = _mechanical(log_uniform(4, gen))  # stiffening and prestress enter the matrix
-    q = axisym.rest_state(geo, 4) + 15 * torch.randn(
-        4, geo.n_dof, generator=gen, dtype=torch.float64
+    p = _mechanical(log_uniform(6, gen))  # stiffening, prestress, arms enter the matrix
+    q = axisym.rest_state(geo, 6) + 15 * torch.randn(
+        6, geo.n_dof, generator=gen, dtype=torch.float64
     )
-    qd = 40 * torch.randn(4, geo.n_dof, generator=gen, dtype=torch.float64)
+    qd = 40 * torch.randn(6, geo.n_dof, generator=gen, dtype=torch.float64)
     h = 2.5e-3
-    eager = axisym.step_matrix(q, qd, p, geo, config, h)
+    extension = 3 * torch.randn(6, 2 * geo.n_rings + 1, generator=gen, dtype=torch.float64)
+    k_arm, arm_rest = axisym.arms(p, extension, geo, h)
+    eager = axisym.step_matrix(q, qd, p, geo, config, h, (k_arm, arm_rest))
     out = []
-    for b in range(4):
+    for b in range(6):
         a, u, v = np.empty((geo.n_dof, geo.n_dof)), np.empty(geo.n_dof), np.empty(geo.n_dof)
         model = axisym_kernel._model(geo, config)
-        axisym_kernel._step_matrix(q[b].numpy(), qd[b].numpy(), p[b].numpy(), h, model, a, u, v)
+        axisym_kernel._step_matrix(
+            q[b].numpy(), qd[b].numpy(), p[b].numpy(), h, model, float(k_arm[b, 0]),
+            arm_rest[b].numpy(), a, u, v,
+        )  # fmt: skip
         out.append((a, u, v))
     return geo, eager, out
 

@@ -20,7 +20,7 @@ ELASTIC = make_params(m=1e-9, m_c=1e-9, k1=1.0, k2=0.05, b1=1e-6, b2=1e-5, kappa
 
 def _with(p: torch.Tensor, beta=0.0, p0=0.0, c_h=0.0) -> torch.Tensor:
     row = extend(p[None] if p.ndim == 1 else p).clone()
-    row[:, 7:] = torch.tensor([beta, p0, c_h], dtype=row.dtype)
+    row[:, 7:10] = torch.tensor([beta, p0, c_h], dtype=row.dtype)
     return row
 
 
@@ -166,7 +166,7 @@ def test_mechanical_extensions_are_checked_and_refused_where_not_implemented():
         check_params(bad)
     with pytest.raises(ValueError, match="row 0 gene p0 is nan"):
         check_params(_with(ELASTIC, p0=float("nan")))
-    with pytest.raises(ValueError, match=r"\[batch, 7\].*\[batch, 10\]"):
+    with pytest.raises(ValueError, match=r"\[batch, 7\].*\[batch, 12\]"):
         check_params(torch.ones(1, 8))
     mesh = build_mesh(4, 8, dtype=torch.float64)
     with pytest.raises(ValueError, match="axisymmetric model only"):

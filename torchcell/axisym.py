@@ -36,7 +36,21 @@ from torchcell import axisym_kernel
 from torchcell.forces import ModelConfig
 from torchcell.integrate import COLLAPSE_FRACTION, State
 from torchcell.mesh import Mesh
-from torchcell.params import B1, B2, BETA, C_H, K1, K2, KAPPA, M_C, N_EXTENDED, P0, M
+from torchcell.params import (
+    B1,
+    B2,
+    BETA,
+    C_H,
+    K1,
+    K2,
+    K_R,
+    KAPPA,
+    M_C,
+    N_EXTENDED,
+    P0,
+    TAU_R,
+    M,
+)  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -184,15 +198,21 @@ def collapsed(q: torch.Tensor, geo: Axisym) -> torch.Tensor:
 
 
 def generalized_force(
-    q: torch.Tensor, qd: torch.Tensor, params: torch.Tensor, geo: Axisym, config: ModelConfig
+    q: torch.Tensor,
+    qd: torch.Tensor,
+    params: torch.Tensor,
+    geo: Axisym,
+    config: ModelConfig,
+    arm: tuple | None = None,
 ) -> torch.Tensor:
     """The full model's force on each representative particle, ``[B, 2R+2]`` (µN).
 
     Entries: radial and vertical force on one particle of each ring, the vertical force on
     the centre particle, and the vertical internal force on the top pole (the indentation
-    force, eq. 3.31). ``params [B, 7]`` or ``[B, 10]`` (with the stiffening ``beta`` and the
+    force, eq. 3.31). ``params [B, 7]`` or ``[B, 12]`` (with the stiffening ``beta`` and the
     prestress ``p0`` of :mod:`torchcell.params` in the membrane links and the pressure; the
-    holder's spring is not an internal force, :func:`pipette_spring`).
+    holder's spring is not an internal force, :func:`pipette_spring`). ``arm``: the
+    relaxation arms as springs (:func:`arms`; ``None``: none).
     """
     r, n = geo.n_rings, geo.n_per_ring
     k1, k2 = params[:, K1, None], params[:, K2, None]
@@ -207,7 +227,9 @@ def generalized_force(
     # Meridian springs between consecutive levels: force on the upper level of each band.
     d_rho, d_z = rho[:, 1:] - rho[:, :-1], z[:, 1:] - z[:, :-1]
     length = torch.hypot(d_rho, d_z)
-    tension = _link_tension(length, geo.meridian_rest, k1, beta, pre_meridian) / length
+    arm_meridian, arm_hoop = _arm_parts(arm)
+    tension = _link_tension(length, geo.meridian_rest, k1, beta, pre_meridian, arm_meridian)
+    tension = tension / length
     band_rho, band_z = tension * d_rho, tension * d_z  # [B, R+1]
     f_rho = band_rho[:, 1:] - band_rho[:, :-1]  # rings: band below minus band above
     f_z = band_z[:, 1:] - band_z[:, :-1]
@@ -216,7 +238,7 @@ def generalized_force(
     # Hoop springs to the two ring neighbours: their sum points to the axis.
     hoop = 2.0 * geo.half_angle_sin * q[:, :r]
     f_rho = f_rho - 2.0 * geo.half_angle_sin * _link_tension(
-        hoop, geo.hoop_rest, k1, beta, pre_hoop
+        hoop, geo.hoop_rest, k1, beta, pre_hoop, arm_hoop
     )
 
     # Isotropic membrane damping.
@@ -266,21 +288,90 @@ def _membrane(params: torch.Tensor, geo: Axisym):
     )
 
 
-def _link_tension(length, rest, k, beta, pre=None):
-    """A membrane link's tension ``k (l − L)(1 + β ε²) + T_pre``, ``ε = (l − L)/L`` (β and
-    the pretension ``pre`` ``None``: 0)."""
+def _link_tension(length, rest, k, beta, pre=None, arm=None):
+    """A membrane link's tension ``k (l − L)(1 + β ε²) + T_pre + k_a (l − L_a)``,
+    ``ε = (l − L)/L`` (β, the pretension ``pre`` and the relaxation ``arm = (k_a, L_a)``
+    ``None``: 0)."""
     stretch = length - rest
     if beta is None:
-        return k * stretch
-    elastic = k * stretch * (1.0 + beta * (stretch / rest) ** 2)
-    return elastic if pre is None else elastic + pre
+        elastic = k * stretch
+    else:
+        elastic = k * stretch * (1.0 + beta * (stretch / rest) ** 2)
+    if pre is not None:
+        elastic = elastic + pre
+    return elastic if arm is None else elastic + arm[0] * (length - arm[1])
 
 
-def _link_stiffness(length, rest, k, beta):
-    """``d tension / d l`` of :func:`_link_tension`: ``k (1 + 3 β ε²)``."""
+def _link_stiffness(length, rest, k, beta, arm=None):
+    """``d tension / d l`` of :func:`_link_tension`: ``k (1 + 3 β ε²) + k_a``."""
     if beta is None:
-        return k.expand_as(length)
-    return k * (1.0 + 3.0 * beta * ((length - rest) / rest) ** 2)
+        stiffness = k.expand_as(length)
+    else:
+        stiffness = k * (1.0 + 3.0 * beta * ((length - rest) / rest) ** 2)
+    return stiffness if arm is None else stiffness + arm[0]
+
+
+def relaxing(params: torch.Tensor) -> torch.Tensor:
+    """``[B]`` bool: rows with a relaxation arm ``k_r`` > 0 on their membrane links."""
+    if params.shape[1] < N_EXTENDED:
+        return torch.zeros(params.shape[0], dtype=torch.bool, device=params.device)
+    return params[:, K_R] > 0
+
+
+def membrane_lengths(q: torch.Tensor, geo: Axisym) -> torch.Tensor:
+    """``[B, 2R+1]``: every membrane link's length, the R + 1 meridian links (top pole
+    down) then the R hoop links; :func:`rest_lengths` at rest."""
+    rho, z = levels(q, geo)
+    meridian = torch.hypot(rho[:, 1:] - rho[:, :-1], z[:, 1:] - z[:, :-1])
+    return torch.cat([meridian, 2.0 * geo.half_angle_sin * q[:, : geo.n_rings]], 1)
+
+
+def rest_lengths(geo: Axisym) -> torch.Tensor:
+    """``[2R+1]``: the membrane links' rest lengths in the order of :func:`membrane_lengths`."""
+    return torch.cat([geo.meridian_rest, geo.hoop_rest])
+
+
+def arms(params: torch.Tensor, internal, geo: Axisym, bh=None):
+    """The relaxation arms (:data:`torchcell.params.MECHANICS` ``k_r``, ``tau_r``) as springs
+    ``(stiffness [B, 1], rest lengths [B, 2R+1])`` added to the membrane links, or ``None``
+    where no row relaxes.
+
+    An arm is a spring ``k_r`` in series with a dashpot ``η = k_r τ_r``; ``internal [B, 2R+1]``
+    holds its dashpot's extension ``s`` (``None``: 0), so its tension is
+    ``k_r (l − L − s)`` (``bh`` None: the tension at that state). Over a step ``bh`` of the
+    linearly implicit methods the dashpot's law ``η ṡ = k_r (l − L − s)`` is taken implicitly
+    at the step's end: ``s' = (τ s* + βh (l' − L)) / (τ + βh)`` (:func:`relax`), so the
+    arm's tension at the end is ``k_r τ / (τ + βh) · (l' − L − s*)``, a spring in ``l'`` of
+    that stiffness and rest length ``L + s*``; that spring is what the step linearises."""
+    if not bool(relaxing(params).any()):
+        return None
+    k = params[:, K_R, None]
+    if bh is not None:
+        tau = params[:, TAU_R, None]
+        k = k * tau / (tau + torch.as_tensor(bh, dtype=k.dtype, device=k.device).reshape(-1, 1))
+    rest = rest_lengths(geo).expand(params.shape[0], -1)
+    return k, rest if internal is None else rest + internal
+
+
+def relax(internal, q_new: torch.Tensor, params: torch.Tensor, geo: Axisym, bh) -> torch.Tensor:
+    """The arms' dashpot extensions ``[B, 2R+1]`` at the end of a step of size ``bh`` (a
+    float or ``[B]``) from ``internal`` (at ``q*``; ``None``: 0) to ``q_new``, by the
+    implicit law of :func:`arms`; 0 in rows that do not relax."""
+    tau = params[:, TAU_R, None]
+    bh = torch.as_tensor(bh, dtype=q_new.dtype, device=q_new.device).reshape(-1, 1)
+    stretch = membrane_lengths(q_new, geo) - rest_lengths(geo)
+    start = torch.zeros_like(stretch) if internal is None else internal
+    return torch.where(relaxing(params)[:, None], (tau * start + bh * stretch) / (tau + bh), 0.0)
+
+
+def _arm_parts(arm):
+    """The meridian and hoop parts ``(k_a, L_a)`` of :func:`arms`' springs (``None``, ``None``
+    for no arm)."""
+    if arm is None:
+        return None, None
+    k, rest = arm
+    r = (rest.shape[1] - 1) // 2
+    return (k, rest[:, : r + 1]), (k, rest[:, r + 1 :])
 
 
 def _pressure_direction(rho, z, geo: Axisym, config: ModelConfig):
@@ -426,6 +517,8 @@ def rk4_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: f
     a :func:`compliant` row is refused)."""
     if bool(compliant(params).any()):
         raise ValueError("axisym rk4_step: holder compliance (c_h > 0) needs bdf2 or semi_implicit")
+    if bool(relaxing(params).any()):
+        raise ValueError("axisym rk4_step: relaxation (k_r > 0) needs bdf2 or semi_implicit")
 
     def accel(q, qd):
         f = generalized_force(q, qd, params, geo, config)
@@ -449,7 +542,7 @@ def rk4_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: f
 rk4_step.order = 4
 
 
-def jacobians_autodiff(q, qd, params, geo: Axisym, config: ModelConfig):
+def jacobians_autodiff(q, qd, params, geo: Axisym, config: ModelConfig, arm=None):
     """``F``, ``∂F/∂q`` and ``∂F/∂q̇`` ``[B, D, D]`` by forward-mode autodiff.
 
     Exact but slow (2D tangent directions per individual); the oracle the tests hold
@@ -462,8 +555,11 @@ def jacobians_autodiff(q, qd, params, geo: Axisym, config: ModelConfig):
     tq = torch.cat([eye, zero]).repeat_interleave(b, 0)
     tv = torch.cat([zero, eye]).repeat_interleave(b, 0)
 
+    if arm is not None:
+        arm = (arm[0].repeat(2 * d, 1), arm[1].repeat(2 * d, 1))
+
     def f(qq, vv):
-        return generalized_force(qq, vv, params.repeat(2 * d, 1), geo, config)
+        return generalized_force(qq, vv, params.repeat(2 * d, 1), geo, config, arm)
 
     force, jvp = torch.func.jvp(f, (q.repeat(2 * d, 1), qd.repeat(2 * d, 1)), (tq, tv))
     cols = jvp.reshape(2 * d, b, d).permute(1, 2, 0)  # [B, D(row), 2D(col)]
@@ -547,21 +643,22 @@ def _outer(u: torch.Tensor) -> torch.Tensor:
 
 
 def _spring_block(
-    d: torch.Tensor, k: torch.Tensor, rest: torch.Tensor, beta=None, pre=None
+    d: torch.Tensor, k: torch.Tensor, rest: torch.Tensor, beta=None, pre=None, arm=None
 ) -> torch.Tensor:
     """``∂f_a/∂x_b`` of a spring ``T(|d|) d/|d|``, ``d = x_b − x_a`` ``[B, E, 2]``, with
-    ``T`` the tension :func:`_link_tension` (linear, ``k (|d| − L)``, for ``beta`` None)."""
+    ``T`` the tension :func:`_link_tension` (linear, ``k (|d| − L)``, for ``beta`` and
+    ``arm`` None)."""
     length = d.norm(dim=-1)
     uu = _outer(d / length[..., None])
     eye = torch.eye(2, dtype=d.dtype, device=d.device)
-    if beta is None:
+    if beta is None and arm is None:
         return k[..., None, None] * (uu + (1.0 - rest / length)[..., None, None] * (eye - uu))
-    along = _link_stiffness(length, rest, k, beta)
-    across = _link_tension(length, rest, k, beta, pre) / length
+    along = _link_stiffness(length, rest, k, beta, arm)
+    across = _link_tension(length, rest, k, beta, pre, arm) / length
     return along[..., None, None] * uu + across[..., None, None] * (eye - uu)
 
 
-def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
+def jacobians(q, qd, params, geo: Axisym, config: ModelConfig, arm=None):
     """``F [B, D]``, ``∂F/∂q`` and ``∂F/∂q̇`` ``[B, D, D]``, assembled analytically.
 
     Term by term as in :func:`generalized_force`: meridian springs and centre links as
@@ -572,12 +669,12 @@ def jacobians(q, qd, params, geo: Axisym, config: ModelConfig):
     """
     layout = geo.jacobian_layout.setdefault(("jacobians", config, q.device), ([], []))
     jq, jv = (_Assembly(q.shape[1], part, q.shape[0], q) for part in layout)
-    g, dp_dq = _jacobian_terms(q, qd, params, geo, config, jq, jv)
-    force = generalized_force(q, qd, params, geo, config)
+    g, dp_dq = _jacobian_terms(q, qd, params, geo, config, jq, jv, arm)
+    force = generalized_force(q, qd, params, geo, config, arm)
     return force, jq.matrix() + g[:, :, None] * dp_dq[:, None, :], jv.matrix()
 
 
-def step_matrix(q, qd, params, geo: Axisym, config: ModelConfig, h) -> torch.Tensor:
+def step_matrix(q, qd, params, geo: Axisym, config: ModelConfig, h, arm=None) -> torch.Tensor:
     """``M − h ∂F/∂q̇ − h² ∂F/∂q`` ``[B, D, D]``, the matrix of the linearly implicit steps,
     assembled in one scatter (the same entries as :func:`jacobians`); ``h`` a float or one
     step per individual ``[B]``. (The holder's spring of a :func:`compliant` row is not an
@@ -585,15 +682,15 @@ def step_matrix(q, qd, params, geo: Axisym, config: ModelConfig, h) -> torch.Ten
     h = torch.as_tensor(h, dtype=q.dtype, device=q.device).expand(q.shape[0])
     layout = geo.jacobian_layout.setdefault(("step", config, q.device), [])
     a = _Assembly(q.shape[1], layout, q.shape[0], q)
-    g, dp_dq = _jacobian_terms(q, qd, params, geo, config, a.scaled(-h * h), a.scaled(-h))
+    g, dp_dq = _jacobian_terms(q, qd, params, geo, config, a.scaled(-h * h), a.scaled(-h), arm)
     diagonal = torch.arange(q.shape[1], device=q.device)
     a.add(diagonal, diagonal, coordinate_mass(params, geo))
     return a.matrix().addcmul_(g[:, :, None] * (-h * h)[:, None, None], dp_dq[:, None, :])
 
 
-def _jacobian_terms(q, qd, params, geo: Axisym, config: ModelConfig, jq, jv):
+def _jacobian_terms(q, qd, params, geo: Axisym, config: ModelConfig, jq, jv, arm=None):
     """Add the local entries of ``∂F/∂q`` to ``jq`` and of ``∂F/∂q̇`` to ``jv``; return the
-    pressure's rank-one factors ``g, ∂ΔP/∂q`` ``[B, D]``."""
+    pressure's rank-one factors ``g, ∂ΔP/∂q`` ``[B, D]`` (``arm``: :func:`arms`)."""
     r = geo.n_rings
     n = geo.n_per_ring
     rho_dof, z_dof, mult = _level_dofs(geo)
@@ -604,14 +701,20 @@ def _jacobian_terms(q, qd, params, geo: Axisym, config: ModelConfig, jq, jv):
     beta, pre_meridian, _, p0 = _membrane(params, geo)
 
     # Meridian springs between consecutive levels.
+    arm_meridian, arm_hoop = _arm_parts(arm)
     s = _spring_block(
-        x[:, 1:] - x[:, :-1], k1.expand(-1, r + 1), geo.meridian_rest, beta, pre_meridian
+        x[:, 1:] - x[:, :-1],
+        k1.expand(-1, r + 1),
+        geo.meridian_rest,
+        beta,
+        pre_meridian,
+        arm_meridian,
     )
     # A pole has n meridian links (one per particle of its ring), a ring particle one each way.
     _add_pair(jq, dofs[:-1], dofs[1:], n / mult[:-1], n / mult[1:], s)
     ring_rho = torch.arange(r, device=q.device)
     hoop = 2.0 * geo.half_angle_sin * q[:, :r]
-    stiffness = _link_stiffness(hoop, geo.hoop_rest, k1, beta)  # the pretension is constant
+    stiffness = _link_stiffness(hoop, geo.hoop_rest, k1, beta, arm_hoop)  # pretension: constant
     jq.add(ring_rho, ring_rho, -4.0 * geo.half_angle_sin**2 * stiffness)
 
     # Membrane damping on rings and the top pole (not on the centre).
@@ -774,7 +877,8 @@ def top_force(state: State, params, speed, geo: Axisym, config: ModelConfig, bac
     spring's (what a load cell in series reads)."""
     if use_kernel(backend, state.x, state.v, params, speed):
         return axisym_kernel.top_force(state, params, speed, geo, config)
-    internal = generalized_force(state.x, state.v, params, geo, config)[:, geo.ztop]
+    arm = arms(params, state.internal, geo)
+    internal = generalized_force(state.x, state.v, params, geo, config, arm)[:, geo.ztop]
     return _measured(state, internal, params, speed, geo)
 
 
@@ -805,23 +909,28 @@ def _linearly_implicit(
     volume (and with a stiff κ the pressure) sees no jump; a projection after the step
     instead pumped energy into light, stiff cells until they blew up.
     """
-    q, qd = state.x, state.v
+    q, qd, internal = state.x, state.v, state.internal
     if use_kernel(backend, q, qd, params, speed):
         return axisym_kernel.linearly_implicit(state, params, speed, geo, config, h, bdf)
-    force = generalized_force(q, qd, params, geo, config)
+    force = generalized_force(q, qd, params, geo, config, arms(params, internal, geo))
     free = dof_mask(q, force, geo, config, params)
     held_start = free.clone()
+    s_star = internal
     if bdf and state.warm is not None:
-        q_prev, qd_prev, start_prev, end_prev = state.warm
+        q_prev, qd_prev, start_prev, end_prev, s_prev = state.warm
         # Smooth past: no landing during the last step and no contact made or left since.
         smooth = ((start_prev == end_prev) & (end_prev == free)).all(1, keepdim=True).to(q.dtype)
         q_star, v_star = q + smooth / 3 * (q - q_prev), qd + smooth / 3 * (qd - qd_prev)
+        if internal is not None:
+            before = torch.zeros_like(internal) if s_prev is None else s_prev
+            s_star = internal + smooth / 3 * (internal - before)
         bh = h * (1.0 - smooth[:, 0] / 3)
     else:  # Euler (and BDF2's start)
         q_star, v_star, bh = q, qd, torch.full_like(q[:, 0], h)
-    a = step_matrix(q_star, qd, params, geo, config, bh)
+    step_arm = arms(params, s_star, geo, bh)  # the arms as springs over this step
+    a = step_matrix(q_star, qd, params, geo, config, bh, step_arm)
     rhs = coordinate_mass(params, geo) * v_star + bh[:, None] * generalized_force(
-        q_star, torch.zeros_like(qd), params, geo, config
+        q_star, torch.zeros_like(qd), params, geo, config, step_arm
     )
     if bool(compliant(params).any()):
         # The holder's spring on a free top pole, at the step's end time: its force at q* is
@@ -852,9 +961,10 @@ def _linearly_implicit(
     warm = None
     if bdf:  # a held ring ends at rest, not at its held velocity
         qd_new[:, rings_z] = torch.where(free[:, rings_z] > 0, qd_new[:, rings_z], 0.0)
-        warm = (q, qd, held_start, free)
+        warm = (q, qd, held_start, free, internal)
     q_new, qd_new = enforce_boundary(q_new, qd_new, state.t + h, speed, geo, config, params)
-    new = replace(state, x=q_new, v=qd_new, t=state.t + h, warm=warm)
+    relaxed = None if step_arm is None else relax(s_star, q_new, params, geo, bh)
+    new = replace(state, x=q_new, v=qd_new, t=state.t + h, warm=warm, internal=relaxed)
     return new, _measured(state, force[:, geo.ztop], params, speed, geo)
 
 

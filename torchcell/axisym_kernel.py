@@ -137,23 +137,35 @@ def _pressure_vectors(rho, z, r, n, shape, area, gradient, g, dv):
 
 
 @_jit
-def _link_tension(length, rest, k, beta, pre):
-    """:func:`torchcell.axisym._link_tension`: ``k (l − L)(1 + β ε²) + T_pre``."""
+def _link_tension(length, rest, k, beta, pre, k_arm, arm_rest):
+    """:func:`torchcell.axisym._link_tension`: ``k (l − L)(1 + β ε²) + T_pre + k_a (l − L_a)``."""
     stretch = length - rest
-    return k * stretch * (1.0 + beta * (stretch / rest) ** 2) + pre
+    return k * stretch * (1.0 + beta * (stretch / rest) ** 2) + pre + k_arm * (length - arm_rest)
 
 
 @_jit
-def _link_stiffness(length, rest, k, beta):
-    """:func:`torchcell.axisym._link_stiffness`: ``k (1 + 3 β ε²)``."""
-    return k * (1.0 + 3.0 * beta * ((length - rest) / rest) ** 2)
+def _link_stiffness(length, rest, k, beta, k_arm):
+    """:func:`torchcell.axisym._link_stiffness`: ``k (1 + 3 β ε²) + k_a``."""
+    return k * (1.0 + 3.0 * beta * ((length - rest) / rest) ** 2) + k_arm
 
 
 @_jit
-def _force(q, qd, params, model, with_velocity, f):
+def _membrane_lengths(q, r, radius, half, rho, z, out):
+    """:func:`torchcell.axisym.membrane_lengths` into ``out [2R+1]`` (``rho``, ``z``: level
+    buffers ``[R+2]``)."""
+    _levels(q, r, radius, rho, z)
+    for i in range(r + 1):
+        out[i] = math.hypot(rho[i + 1] - rho[i], z[i + 1] - z[i])
+    for j in range(r):
+        out[r + 1 + j] = 2.0 * half * q[j]
+
+
+@_jit
+def _force(q, qd, params, model, with_velocity, f, k_arm, arm_rest):
     """:func:`torchcell.axisym.generalized_force` into ``f [D]`` (the velocities taken as
-    zero unless ``with_velocity``); ``params [10]`` (:func:`torchcell.params.extend`),
-    ``model`` from :func:`_model`."""
+    zero unless ``with_velocity``); ``params [12]`` (:func:`torchcell.params.extend`),
+    ``model`` from :func:`_model`; the relaxation arms (:func:`torchcell.axisym.arms`) as
+    springs of stiffness ``k_arm`` and rest lengths ``arm_rest [2R+1]``."""
     r, n, radius, meridian_rest, hoop_rest, half, shape, area, v0, centre, gradient = model[:11]
     pre_meridian, pre_hoop = model[11:]
     m_levels = r + 2
@@ -177,7 +189,8 @@ def _force(q, qd, params, model, with_velocity, f):
         d_rho, d_z = rho[i + 1] - rho[i], z[i + 1] - z[i]
         length = math.hypot(d_rho, d_z)
         pre = p0 * pre_meridian[i]
-        tension = _link_tension(length, meridian_rest[i], k1, beta, pre) / length
+        tension = _link_tension(length, meridian_rest[i], k1, beta, pre, k_arm, arm_rest[i])
+        tension /= length
         if i >= 1:  # on ring i (level i): the band below pulls it down the meridian
             f[i - 1] += tension * d_rho
             f[r + i - 1] += tension * d_z
@@ -189,7 +202,10 @@ def _force(q, qd, params, model, with_velocity, f):
     for j in range(r):
         # Hoop springs, and membrane damping.
         pre = p0 * pre_hoop[j]
-        f[j] -= 2.0 * half * _link_tension(2.0 * half * q[j], hoop_rest[j], k1, beta, pre)
+        hoop = _link_tension(
+            2.0 * half * q[j], hoop_rest[j], k1, beta, pre, k_arm, arm_rest[r + 1 + j]
+        )
+        f[j] -= 2.0 * half * hoop
         if with_velocity:
             f[j] -= b1 * qd[j]
             f[r + j] -= b1 * qd[r + j]
@@ -248,16 +264,16 @@ def _add_pair(mat, r, lev_a, lev_b, mult_a, mult_b, s, scale):
 
 
 @_jit
-def _spring_block(d_rho, d_z, k, rest, beta, pre, s):
-    """:func:`torchcell.axisym._spring_block` into ``s [2, 2]`` (``beta`` and the pretension
-    ``pre`` 0: linear)."""
+def _spring_block(d_rho, d_z, k, rest, beta, pre, k_arm, arm_rest, s):
+    """:func:`torchcell.axisym._spring_block` into ``s [2, 2]`` (``beta``, the pretension
+    ``pre`` and the arm ``k_arm`` 0: linear)."""
     length = math.hypot(d_rho, d_z)
     u = (d_rho / length, d_z / length)
-    if beta == 0.0 and pre == 0.0:
+    if beta == 0.0 and pre == 0.0 and k_arm == 0.0:
         along, across = k, k * (1.0 - rest / length)
     else:
-        along = _link_stiffness(length, rest, k, beta)
-        across = _link_tension(length, rest, k, beta, pre) / length
+        along = _link_stiffness(length, rest, k, beta, k_arm)
+        across = _link_tension(length, rest, k, beta, pre, k_arm, arm_rest) / length
     for i in range(2):
         for j in range(2):
             uu = u[i] * u[j]
@@ -265,7 +281,7 @@ def _spring_block(d_rho, d_z, k, rest, beta, pre, s):
 
 
 @_jit
-def _step_matrix(q, qd, params, bh, model, a, u, v):
+def _step_matrix(q, qd, params, bh, model, k_arm, arm_rest, a, u, v):
     """:func:`torchcell.axisym.step_matrix` ``M − βh D − β²h² K`` as ``a + u vᵀ``: ``a [D, D]``
     the masses and the local terms of :func:`torchcell.axisym._jacobian_terms`, ``u, v [D]``
     the pressure's rank-one term ``−β²h² g ⊗ ∂ΔP/∂q``."""
@@ -293,10 +309,11 @@ def _step_matrix(q, qd, params, bh, model, a, u, v):
 
     for i in range(r + 1):  # meridian springs
         d_rho, d_z = rho[i + 1] - rho[i], z[i + 1] - z[i]
-        _spring_block(d_rho, d_z, k1, meridian_rest[i], beta, p0 * pre_meridian[i], s)
+        pre = p0 * pre_meridian[i]
+        _spring_block(d_rho, d_z, k1, meridian_rest[i], beta, pre, k_arm, arm_rest[i], s)
         _add_pair(a, r, i, i + 1, n / mult[i], n / mult[i + 1], s, hq)
     for j in range(r):  # hoop springs; damping of rings and top pole
-        hoop = _link_stiffness(2.0 * half * q[j], hoop_rest[j], k1, beta)  # pretension: constant
+        hoop = _link_stiffness(2.0 * half * q[j], hoop_rest[j], k1, beta, k_arm)  # pre: constant
         a[j, j] += -4.0 * half * half * hoop * hq
         a[j, j] -= b1 * hv
         a[r + j, r + j] -= b1 * hv
@@ -319,7 +336,7 @@ def _step_matrix(q, qd, params, bh, model, a, u, v):
                 proj[0, 0] * dv[0] + proj[0, 1] * dv[1],
                 proj[1, 0] * dv[0] + proj[1, 1] * dv[1],
             )
-            _spring_block(d0, d1, k2, radius, 0.0, 0.0, s)
+            _spring_block(d0, d1, k2, radius, 0.0, 0.0, 0.0, 0.0, s)
             for i in range(2):
                 for j in range(2):
                     s[i, j] += b2 * (e[i] * proj_dv[j] + along * proj[i, j])
@@ -527,16 +544,21 @@ def _pipette_force(q, f, params, speed, t, r, radius):
 
 
 def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_prev,
-                end_prev, model, floor, q_out, qd_out, start_out, free_out, top_force):  # fmt: skip
+                end_prev, internal, s_prev, model, floor, q_out, qd_out, start_out, free_out,
+                s_out, top_force):  # fmt: skip
     """:func:`torchcell.axisym._linearly_implicit` for every individual ``b`` (in parallel)
-    from time ``t`` to ``t + h``."""
-    r, radius = model[0], model[2]
+    from time ``t`` to ``t + h``; ``internal``, ``s_prev``, ``s_out [B, 2R+1]``: the
+    relaxation arms' dashpot extensions now, a step ago and at the step's end."""
+    r, radius, half = model[0], model[2], model[5]
+    rest = _rest_lengths(model)
     d_n = 2 * r + 2
     top = 2 * r + 1
     t_next = t + h
     for b in _prange(q.shape[0]):
         f = np.empty(d_n)
-        _force(q[b], qd[b], params[b], model, True, f)
+        k_r, tau = params[b, 10], params[b, 11]
+        arm_rest = rest + internal[b]
+        _force(q[b], qd[b], params[b], model, True, f, k_r, arm_rest)
         top_force[b] = _pipette_force(q[b], f, params[b], speed[b], t, r, radius)
         c_h = params[b, 9]  # holder compliance: the top pole free on the holder's spring
         free = np.ones(d_n)  # torchcell.axisym.dof_mask
@@ -555,11 +577,15 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
         q_star = q[b] + smooth / 3.0 * (q[b] - q_prev[b])
         v_star = qd[b] + smooth / 3.0 * (qd[b] - qd_prev[b])
         bh = h * (1.0 - smooth / 3.0)
+        # The arms as springs over the step (torchcell.axisym.arms).
+        s_star = internal[b] + smooth / 3.0 * (internal[b] - s_prev[b])
+        k_step = k_r * tau / (tau + bh) if k_r > 0.0 else 0.0
+        arm_rest = rest + s_star
         a = np.empty((d_n, d_n))
         u = np.empty(d_n)
         v = np.empty(d_n)
-        _step_matrix(q_star, qd[b], params[b], bh, model, a, u, v)
-        _force(q_star, qd[b], params[b], model, False, f)
+        _step_matrix(q_star, qd[b], params[b], bh, model, k_step, arm_rest, a, u, v)
+        _force(q_star, qd[b], params[b], model, False, f, k_step, arm_rest)
         rhs = np.empty(d_n)
         for i in range(d_n):
             rhs[i] = (params[b, 1] if i == 2 * r else params[b, 0]) * v_star[i] + bh * f[i]
@@ -599,15 +625,33 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
                 if q_out[b, r + j] < -radius:
                     q_out[b, r + j] = -radius
                     qd_out[b, r + j] = max(qd_out[b, r + j], 0.0)
+        # torchcell.axisym.relax
+        if k_r > 0.0:
+            _membrane_lengths(q_out[b], r, radius, half, np.empty(r + 2), np.empty(r + 2), s_out[b])
+            for i in range(2 * r + 1):
+                s_out[b, i] = (tau * s_star[i] + bh * (s_out[b, i] - rest[i])) / (tau + bh)
+        else:
+            s_out[b] = 0.0
 
 
-def _top_force_batch(q, qd, params, speed, t, model, out):
+@_jit
+def _rest_lengths(model):
+    """:func:`torchcell.axisym.rest_lengths` ``[2R+1]`` of ``model``."""
+    r, meridian_rest, hoop_rest = model[0], model[3], model[4]
+    out = np.empty(2 * r + 1)
+    out[: r + 1] = meridian_rest
+    out[r + 1 :] = hoop_rest
+    return out
+
+
+def _top_force_batch(q, qd, params, speed, t, internal, model, out):
     """The pipette's force (:func:`torchcell.axisym.top_force`) of every individual at time
     ``t`` into ``out [B]``."""
     r, radius = model[0], model[2]
+    rest = _rest_lengths(model)
     for b in _prange(q.shape[0]):
         f = np.empty(2 * r + 2)
-        _force(q[b], qd[b], params[b], model, True, f)
+        _force(q[b], qd[b], params[b], model, True, f, params[b, 10], rest + internal[b])
         out[b] = _pipette_force(q[b], f, params[b], speed[b], t, r, radius)
 
 
@@ -641,13 +685,20 @@ def _params(params: torch.Tensor) -> np.ndarray:
     return _numpy(extend(params))
 
 
+def _internal(internal, batch: int, geo) -> np.ndarray:
+    """The arms' dashpot extensions ``[B, 2R+1]`` in float64 (zero for ``None``)."""
+    if internal is None:
+        return np.zeros((batch, 2 * geo.n_rings + 1))
+    return _numpy(internal)
+
+
 def top_force(state, params, speed, geo, config) -> torch.Tensor:
     """:func:`torchcell.axisym.top_force` through the compiled force (``[B]``, µN)."""
     q = state.x
     out = np.empty(q.shape[0])
     _top_force_batch(
         _numpy(q), _numpy(state.v), _params(params), _numpy(speed.expand(q.shape[0])),
-        float(state.t), _model(geo, config), out,
+        float(state.t), _internal(state.internal, q.shape[0], geo), _model(geo, config), out,
     )  # fmt: skip
     return torch.from_numpy(out).to(q.dtype)
 
@@ -659,22 +710,29 @@ def linearly_implicit(state, params, speed, geo, config, h: float, bdf: bool):
     batch, d_n = q.shape
     q64, qd64 = _numpy(q), _numpy(qd)
     warm = bdf and state.warm is not None
+    internal = _internal(state.internal, batch, geo)
     if warm:
-        q_prev, qd_prev, start_prev, end_prev = (_numpy(w) for w in state.warm)
+        q_prev, qd_prev, start_prev, end_prev = (_numpy(w) for w in state.warm[:4])
+        s_prev = _internal(state.warm[4], batch, geo)
     else:
         q_prev = qd_prev = start_prev = end_prev = np.zeros((batch, d_n))
+        s_prev = internal
     out = [np.empty((batch, d_n)) for _ in range(4)]
+    s_out = np.empty_like(internal)
     top_force = np.empty(batch)
+    params64 = _params(params)
     _step_batch(
-        q64, qd64, _params(params), _numpy(speed.expand(batch)), float(h), float(state.t), bdf, warm, q_prev, qd_prev, start_prev, end_prev, _model(geo, config),
-        bool(config.floor), *out, top_force,
+        q64, qd64, params64, _numpy(speed.expand(batch)), float(h), float(state.t), bdf, warm, q_prev, qd_prev, start_prev, end_prev, internal, s_prev, _model(geo, config),
+        bool(config.floor), *out, s_out, top_force,
     )  # fmt: skip
     q_new, qd_new, start, free = (torch.from_numpy(o).to(q.dtype) for o in out)
+    relaxes = bool((params64[:, 10] > 0).any())  # torchcell.axisym.relaxing
     new = replace(
         state,
         x=q_new,
         v=qd_new,
         t=state.t + h,
-        warm=(q, qd, start, free) if bdf else None,
+        warm=(q, qd, start, free, state.internal) if bdf else None,
+        internal=torch.from_numpy(s_out).to(q.dtype) if relaxes else None,
     )
     return new, torch.from_numpy(top_force).to(q.dtype)

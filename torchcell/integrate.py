@@ -55,7 +55,10 @@ class State:
     """One instant of a batch: ``x, v [B, P, 3]``, time ``t`` (s), ``status [B]`` (int).
 
     ``warm`` carries what a step function keeps for the next step: the full model's last CG
-    solutions ``[B, 2, P, 3]`` (warm start), the axisymmetric model's Jacobians and their age.
+    solutions ``[B, 2, P, 3]`` (warm start), the axisymmetric model's BDF2 history.
+    ``internal`` the model's internal variables, if it has any: the axisymmetric model's
+    relaxation arms' dashpot extensions ``[B, 2R+1]`` (µm; ``None`` is all zero, the rest
+    state; see :func:`torchcell.axisym.arms`).
     """
 
     x: torch.Tensor
@@ -63,6 +66,7 @@ class State:
     t: float
     status: torch.Tensor
     warm: object = None
+    internal: torch.Tensor | None = None
 
 
 def initial_state(mesh: Mesh, speed: torch.Tensor) -> State:
@@ -350,10 +354,15 @@ def guard(
     warm = new.warm
     if isinstance(warm, torch.Tensor):
         warm = torch.where(bad[:, None], torch.zeros_like(warm), warm)
+    internal = new.internal
+    if internal is not None:
+        kept = torch.zeros_like(internal) if old.internal is None else old.internal
+        internal = torch.where(bad.reshape(-1, 1), kept, internal)
     return State(
         x=torch.where(bad, old.x, new.x),
         v=torch.where(bad, old.v, new.v),
         t=new.t,
         status=status,
         warm=warm,
+        internal=internal,
     )

@@ -23,8 +23,9 @@ Bounds, from the data's scale (peak forces ~1 mN = 1000 µN after 300–450 µm 
 
 All genes are positive and searched in log space.
 
-Mechanical extensions (:data:`MECHANICS`): three more columns a parameter row may carry,
-``[batch, 10]``, each at its null (0) the baseline model exactly. They are what the
+Mechanical extensions (:data:`MECHANICS`): five more columns a parameter row may carry,
+``[batch, 12]``, each at its null (0) the baseline model exactly (``tau_r`` matters only
+where ``k_r`` > 0). They are what the
 mechanical candidate effects of :mod:`torchcell.diagnose.effects` fit; the simulator
 (:mod:`torchcell.axisym`, :mod:`torchcell.axisym_kernel`) implements them:
 
@@ -35,7 +36,12 @@ mechanical candidate effects of :mod:`torchcell.diagnose.effects` fit; the simul
   that keeps the rest sphere exactly in equilibrium, :func:`torchcell.axisym.prestress_pattern`);
 - ``c_h`` (µm/µN): holder compliance, a spring of stiffness ``1/c_h`` in series with the cell
   (the holding pipette's give). A series spring passes the same force wherever it sits, so
-  it is put between the pipette's path and the top pole, which then moves freely.
+  it is put between the pipette's path and the top pole, which then moves freely;
+- ``k_r`` (µN/µm) and ``tau_r`` (s): relaxation, a Maxwell arm (a spring ``k_r`` in series
+  with a dashpot ``k_r tau_r``) beside every membrane link's spring, which makes the link a
+  standard linear solid: stiffness ``k1 + k_r`` to a fast stretch, ``k1`` once it has
+  relaxed for a few ``tau_r``. The arms' dashpot extensions are the model's internal
+  variables (:attr:`torchcell.integrate.State.internal`).
 """
 
 from __future__ import annotations
@@ -57,8 +63,8 @@ UPPER = {"m": 1e-5, "m_c": 1e-5, "k1": 1e2, "k2": 1e1, "b1": 1e-1, "b2": 1e0, "k
 
 M, M_C, K1, K2, B1, B2, KAPPA = range(7)
 
-MECHANICS = ("beta", "p0", "c_h")
-BETA, P0, C_H = range(7, 10)
+MECHANICS = ("beta", "p0", "c_h", "k_r", "tau_r")
+BETA, P0, C_H, K_R, TAU_R = range(7, 12)
 N_EXTENDED = len(GENES) + len(MECHANICS)
 
 
@@ -89,7 +95,7 @@ def log_uniform(n: int, generator: torch.Generator, dtype=torch.float64) -> torc
 
 def check_params(params: torch.Tensor) -> None:
     """Raise ``ValueError`` unless ``params`` is ``[batch, 7]`` finite and positive, or
-    ``[batch, 10]`` with the :data:`MECHANICS` columns finite and ≥ 0."""
+    ``[batch, 12]`` with the :data:`MECHANICS` columns finite and ≥ 0."""
     names = GENES + MECHANICS
     if params.ndim != 2 or params.shape[1] not in (len(GENES), N_EXTENDED):
         raise ValueError(
@@ -109,7 +115,7 @@ def check_params(params: torch.Tensor) -> None:
 
 
 def extend(params: torch.Tensor) -> torch.Tensor:
-    """``[batch, 10]``: ``params`` with the :data:`MECHANICS` columns at their null (0) if
+    """``[batch, 12]``: ``params`` with the :data:`MECHANICS` columns at their null (0) if
     it has none (``[batch, 7]``); an extended row as it is."""
     if params.shape[-1] == N_EXTENDED:
         return params
@@ -117,5 +123,6 @@ def extend(params: torch.Tensor) -> torch.Tensor:
 
 
 def is_baseline(params: torch.Tensor) -> bool:
-    """Whether every row's mechanical extensions are at their null (or absent)."""
-    return params.shape[-1] == len(GENES) or not bool(params[:, len(GENES) :].any())
+    """Whether every row's mechanical extensions are at their null (or absent); ``tau_r``
+    is free there (it matters only where ``k_r`` > 0)."""
+    return params.shape[-1] == len(GENES) or not bool(params[:, [BETA, P0, C_H, K_R]].any())
