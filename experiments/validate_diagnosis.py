@@ -49,6 +49,9 @@ STRENGTHS = {
     "stiffening": {"weak": {"beta": 15.0}, "strong": {"beta": 50.0}},
     "prestress": {"weak": {"p0": 2e-4}, "strong": {"p0": 5e-4}},
     "holder_compliance": {"weak": {"c_h": 0.01}, "strong": {"c_h": 0.03}},
+    # k_r 0.1 µN/µm relaxing in 1 s changes the best real fits' curves by 0.040 / 0.044 mN
+    # RMS at 100 / 120 µm/s (6 x 12), k_r 0.03 by 0.013 / 0.014.
+    "relaxation": {"weak": {"k_r": 0.03, "tau_r": 1.0}, "strong": {"k_r": 0.1, "tau_r": 1.0}},
 }
 
 

@@ -17,7 +17,8 @@ class PowerLaw:
     deformation, ``a (d / 100 µm)^p`` mN with genes ``(a, p)``: cheap, and neither a shifted
     nor a stiffened power law is a power law. A row with the mechanical columns
     (:data:`torchcell.params.MECHANICS`, after the two genes) is stiffened by
-    ``1 + β (d / 300 µm)² / 100``."""
+    ``1 + β (d / 300 µm)² / 100``, and its relaxation arm adds what a Maxwell arm stretched
+    at a constant rate carries, ``k_r τ_r (1 − exp(−t / τ_r))`` mN at ``t = d / speed``."""
 
     def __init__(self, folds):
         self.folds, self.dt = folds, 0.01
@@ -31,6 +32,9 @@ class PowerLaw:
         force = params[:, :1] * (deformation / 100.0) ** params[:, 1:2]
         if params.shape[1] > 2:
             force = force * (1 + params[:, 2:3] / 100 * (deformation / 300.0) ** 2)
+            k_r, tau_r = params[:, 5:6], params[:, 6:7]
+            rate = deformation / SPEED / tau_r.clamp_min(1e-300)
+            force = force + k_r * tau_r * (1 - torch.exp(-rate))
         return force
 
 

@@ -62,10 +62,10 @@ def test_a_periodic_disturbance_adds_its_sine_at_the_sample_times():
 def test_unknown_and_unimplemented_effects_are_refused_clearly():
     with pytest.raises(ValueError, match="unknown effect 'wobble'"):
         effects.get("wobble")
-    for name in ("relaxation", "tip_contact"):
-        with pytest.raises(NotImplementedError, match=f"{name}.*not implemented"):
-            effects.get(name)
-    assert {"stiffening", "prestress", "holder_compliance"} <= set(effects.implemented())
+    with pytest.raises(NotImplementedError, match="tip_contact.*not implemented"):
+        effects.get("tip_contact")
+    mechanical = {"stiffening", "prestress", "holder_compliance", "relaxation"}
+    assert mechanical <= set(effects.implemented())
     assert set(effects.REGISTRY) >= {
         "stiffening",
         "prestress",

@@ -63,6 +63,31 @@ def test_evaluating_many_curves_at_once_equals_each_alone_and_a_table_is_exact_a
     )
 
 
+def test_a_two_gene_table_is_exact_at_its_nodes_and_multilinear_between():
+    base = _absorbed_baseline(_folds(2))
+    relax = effects.get("relaxation")
+    curves = [base.curve(k, torch.linspace(0, 300, 9).double()) for k in range(2)]
+    table = effects.tabulate(relax, curves, nodes=5)
+    assert table[0].table[2].shape[0] == 25  # 5 k_r × 5 tau_r nodes
+    assert effects.tabulate(relax, curves[:1])[0].table[2].shape[0] == 81  # 9 × 9 by default
+    u = torch.tensor([[0.25, 0.5], [1.0, 0.75], [0.0, 0.0]], dtype=torch.float64)  # nodes
+    at_nodes = relax.decode(u)
+    exact = effects.evaluate(relax, curves[:1] * 3, at_nodes)
+    assert torch.allclose(effects.evaluate(relax, table[:1] * 3, at_nodes), exact, atol=1e-12)
+    linear = relax.decode(torch.tensor([[0.6, 0.5]], dtype=torch.float64))  # in k_r only
+    assert torch.allclose(
+        effects.evaluate(relax, table[1:], linear), effects.evaluate(relax, curves[1:], linear)
+    )
+    # Anywhere else: the bilinear mix of the four surrounding nodes' curves.
+    off = relax.decode(torch.tensor([[0.6, 0.4]], dtype=torch.float64))  # w = 0.4 and 0.6
+    corners = torch.tensor([[0.5, 0.25], [0.5, 0.5], [0.75, 0.25], [0.75, 0.5]]).double()
+    weights = torch.tensor([0.6 * 0.4, 0.6 * 0.6, 0.4 * 0.4, 0.4 * 0.6]).double()
+    node_curves = effects.evaluate(relax, curves[1:] * 4, relax.decode(corners))
+    bilinear = (weights[:, None] * node_curves).sum(0)
+    assert torch.allclose(effects.evaluate(relax, table[1:], off)[0], bilinear, atol=1e-12)
+    assert not torch.allclose(bilinear, effects.evaluate(relax, curves[1:], off)[0])
+
+
 def test_a_joint_refit_recovers_a_stiffening_the_baseline_absorbed():
     folds = _folds()
     base = _absorbed_baseline(folds)

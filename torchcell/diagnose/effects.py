@@ -9,11 +9,11 @@ which it reduces exactly to the baseline model. Two kinds:
 - ``"mechanical"`` effects change the particle system itself, through the simulator's
   mechanical extensions (:data:`torchcell.params.MECHANICS`, implemented in
   :mod:`torchcell.axisym` and its compiled step): ``stiffening`` (β), ``prestress``
-  (p0) and ``holder_compliance`` (c_h). Their curve is simulated anew for every gene
-  value, from the baseline genes the :class:`Curve` carries. ``relaxation`` and
-  ``tip_contact`` are registered with their genes and bounds but **not implemented yet**
-  (no extension in the simulator); :func:`get` refuses them with that message rather than
-  returning a stub.
+  (p0), ``holder_compliance`` (c_h) and ``relaxation`` (k_r, τ_r). Their curve is
+  simulated anew for every gene value, from the baseline genes the :class:`Curve`
+  carries. ``tip_contact`` is registered with its gene and bounds but **not implemented**
+  (the meshes cannot resolve a 15 µm tip; see the README); :func:`get` refuses it with
+  that message rather than returning a stub.
 
 Adding an effect is one entry in :data:`REGISTRY`: for an output effect one function
 ``apply(curve, values) -> force``, for a mechanical one the simulator columns its genes set.
@@ -84,7 +84,7 @@ class Curve:
     for pipette ``speed`` (µm/s), read at ``query_d [Q]`` (µm).
 
     For mechanical effects it also carries the baseline ``genes [7]`` that made it, its
-    ``fold`` and ``simulate(params [n, 10], fold [n], t_s) -> force_mN [n, T]`` (the fold's
+    ``fold`` and ``simulate(params [n, 12], fold [n], t_s) -> force_mN [n, T]`` (the fold's
     speed, mesh and step); ``table`` optionally holds a mechanical effect's curves
     tabulated over its gene (:func:`tabulate`)."""
 
@@ -191,7 +191,7 @@ class Effect:
         return self.post is not None or any(c is not None for c in self.columns)
 
     def mechanics(self, values: torch.Tensor) -> torch.Tensor:
-        """The simulator's extension columns ``[n, 3]`` of gene values ``values [n, g]``
+        """The simulator's extension columns ``[n, 5]`` of gene values ``values [n, g]``
         (zero, the null, where no gene sets them)."""
         out = torch.zeros(len(values), len(MECHANICS), dtype=torch.float64)
         for i, column in enumerate(self.columns):
@@ -278,11 +278,17 @@ REGISTRY: dict[str, Effect] = {
         Effect(
             "relaxation",
             "mechanical",
-            "standard linear solid on the membrane links (a Maxwell arm k_r, tau_r)",
+            "standard linear solid on the membrane links: a Maxwell arm (spring k_r, "
+            "relaxation time tau_r) beside every link's spring",
+            # k_r up to 1 µN/µm, 100 times the real fits' k1 (0.001-0.01): a link whose
+            # stiffness to a fast stretch relaxes to a hundredth (cells relax several-fold).
+            # tau_r spans 0.05-10 s around the 2.5-4.5 s of an indentation; at k_r = 0 it
+            # is idle, so its null (1 s) is arbitrary.
             (
-                Gene("k_r", 1e-4, 1e2, 1e-4, True, "µN/µm"),
-                Gene("tau_r", 1e-2, 1e1, 1.0, True, "s"),
+                Gene("k_r", 0.0, 1.0, 0.0, False, "µN/µm"),
+                Gene("tau_r", 0.05, 10.0, 1.0, True, "s"),
             ),
+            columns=("k_r", "tau_r"),
         ),
         Effect(
             "holder_compliance",
@@ -373,27 +379,48 @@ def _mechanical_curves(effect: Effect, curves: list[Curve], values: torch.Tensor
     return [c.reading(force[i]) for i, c in enumerate(curves)]
 
 
-def tabulate(effect: Effect, curves: list[Curve], nodes: int = 17) -> list[Curve]:
-    """``curves`` with ``effect``'s curves simulated at ``nodes`` values of its one
-    mechanical gene, evenly spaced in unit coordinates (one batch for all curves), so that
-    :func:`evaluate` interpolates them linearly instead of simulating: for the many refits
-    of a parametric bootstrap. Exact at the nodes."""
+def tabulate(effect: Effect, curves: list[Curve], nodes: int | None = None) -> list[Curve]:
+    """``curves`` with ``effect``'s curves simulated on a grid of its mechanical genes,
+    ``nodes`` values per gene evenly spaced in unit coordinates (17 for one gene, 9 per
+    gene for two; one batch for all curves), so that :func:`evaluate` interpolates them
+    (multi)linearly instead of simulating: for the many refits of a parametric bootstrap.
+    Exact at the nodes."""
     mech = [i for i, c in enumerate(effect.columns) if c is not None]
-    if len(mech) != 1:
-        raise ValueError(f"tabulate: {effect.name!r} needs exactly one mechanical gene")
-    (i,) = mech
-    gene = effect.genes[i]
-    u = torch.linspace(0.0, 1.0, nodes, dtype=torch.float64)
-    values = effect.null(nodes)
-    values[:, i] = gene.decode(u)
-    rows = [c for c in curves for _ in range(nodes)]
+    if not mech or effect.post is not None:
+        raise ValueError(f"tabulate: {effect.name!r} is not a purely mechanical effect")
+    per_gene = nodes if nodes is not None else (17 if len(mech) == 1 else 9)
+    u = torch.linspace(0.0, 1.0, per_gene, dtype=torch.float64)
+    grid = torch.cartesian_prod(*[u] * len(mech)).reshape(-1, len(mech))  # [K, d], last fastest
+    values = effect.null(len(grid))
+    for j, i in enumerate(mech):
+        values[:, i] = effect.genes[i].decode(grid[:, j])
+    rows = [c for c in curves for _ in range(len(grid))]
     made = _mechanical_curves(effect, rows, values.repeat(len(curves), 1))
-    column = MECHANICS.index(effect.columns[i])
+    columns = tuple(MECHANICS.index(effect.columns[i]) for i in mech)
+    genes = tuple(effect.genes[i] for i in mech)
     out = []
     for k, c in enumerate(curves):
-        force = torch.stack([m.force_mN for m in made[k * nodes : (k + 1) * nodes]])
-        out.append(replace(c, table=(column, gene, force)))
+        force = torch.stack([m.force_mN for m in made[k * len(grid) : (k + 1) * len(grid)]])
+        out.append(replace(c, table=(columns, genes, force)))
     return out
+
+
+def _table_weights(table: tuple, ext: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The grid nodes ``[n, 2^d]`` (flat indices into the table) and weights ``[n, 2^d]``
+    of the multilinear interpolation of :func:`tabulate`'s table at extension columns
+    ``ext [n, len(MECHANICS)]``."""
+    columns, genes, force = table
+    d = len(columns)
+    per_gene = round(len(force) ** (1.0 / d))
+    index = torch.zeros(len(ext), 1, dtype=torch.long)
+    weight = torch.ones(len(ext), 1, dtype=torch.float64)
+    for column, gene in zip(columns, genes, strict=True):
+        u = gene.encode(ext[:, column].double()) * (per_gene - 1)
+        lo = u.floor().long().clamp(0, per_gene - 2)
+        w = (u - lo).clamp(0.0, 1.0)
+        index = torch.cat([index * per_gene + lo[:, None], index * per_gene + lo[:, None] + 1], 1)
+        weight = torch.cat([weight * (1 - w[:, None]), weight * w[:, None]], 1)
+    return index, weight
 
 
 def _read_tables(curves: list[Curve], ext: torch.Tensor) -> torch.Tensor:
@@ -406,22 +433,18 @@ def _read_tables(curves: list[Curve], ext: torch.Tensor) -> torch.Tensor:
         groups.setdefault(id(c), []).append(i)
     for rows in groups.values():
         c = curves[rows[0]]
-        column, gene, force = c.table
+        force = c.table[2]
         nodes = _interp(c.query_t[None, :].expand(len(force), -1), c.t_s, force)  # [K, Q]
-        u = gene.encode(ext[rows, column].double()) * (len(force) - 1)
-        lo = u.floor().long().clamp(0, len(force) - 2)
-        w = (u - lo).clamp(0.0, 1.0)[:, None]
-        out[rows] = nodes[lo] * (1 - w) + nodes[lo + 1] * w
+        index, weight = _table_weights(c.table, ext[rows])
+        out[rows] = (nodes[index] * weight[..., None]).sum(1)
     return out
 
 
 def _from_table(table: tuple, ext: torch.Tensor) -> torch.Tensor:
-    """The tabulated force ``[T]`` at extension columns ``ext [3]``: linear between nodes."""
-    column, gene, force = table
-    u = float(gene.encode(ext[column : column + 1].double())[0]) * (len(force) - 1)
-    lo = min(max(int(math.floor(u)), 0), len(force) - 2)
-    w = min(max(u - lo, 0.0), 1.0)
-    return force[lo] * (1 - w) + force[lo + 1] * w
+    """The tabulated force ``[T]`` at extension columns ``ext [len(MECHANICS)]``:
+    multilinear between nodes."""
+    index, weight = _table_weights(table, ext[None])
+    return (table[2][index[0]] * weight[0, :, None]).sum(0)
 
 
 def get(name: str) -> Effect:
@@ -432,7 +455,7 @@ def get(name: str) -> Effect:
     if not effect.implemented:
         raise NotImplementedError(
             f"effect {name!r} ({effect.kind}: {effect.description}) is registered but not "
-            "implemented yet: it changes the particle system and needs its forces and Jacobian"
+            "implemented in the simulator (see the README, sim-to-real gap diagnosis)"
         )
     return effect
 

@@ -124,7 +124,7 @@ def diagnose(
         if r["verdict"] == "accepted"
     ]
     not_tested = [
-        {"effect": e.name, "kind": e.kind, "why": "not implemented in the simulator yet"}
+        {"effect": e.name, "kind": e.kind, "why": "not implemented in the simulator"}
         for e in effects.REGISTRY.values()
         if not e.implemented
     ]
