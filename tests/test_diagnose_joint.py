@@ -229,3 +229,19 @@ def test_the_refit_simulates_as_far_as_any_arms_offset_reads():
     # an accepted offset), the model is read up to 30 µm past the grid: 0.3 s more.
     for arms in ([None, offset], [offset, effects.compose(offset, ripple)]):
         assert joint.fit_times(base, arms)[-1] == pytest.approx(3.3, abs=base.problem.dt)
+
+
+def test_the_baseline_arm_takes_an_effect_arms_better_baseline_genes():
+    # An effect arm's GA searches the baseline genes too; where it found a better baseline
+    # (its effect at the null), the baseline arm must have it, or the effect is credited.
+    folds = folds_of(lambda d: 0.3 * (d / 100.0) ** 1.5, 3)
+    problem = PowerLaw(folds)
+    truth = ga.encode(torch.tensor([[0.3, 1.5]]).double(), problem.lower, problem.upper)
+    off = ga.encode(torch.tensor([[0.25, 1.6]]).double(), problem.lower, problem.upper)
+    t = torch.linspace(0.0, 3.2, 321, dtype=torch.float64)
+    targets = gap.fold_targets(folds)
+    own = (torch.cat([truth, off, off]), torch.tensor([0.0, 1e-3, 1e-3], dtype=torch.float64))
+    found = (torch.cat([off, truth, off]), torch.full((3,), 5.0, dtype=torch.float64))  # its
+    u, mse = joint._best_baseline(problem, [own, found], t, targets, log=lambda *_: None)
+    assert torch.equal(u, torch.cat([truth, truth, off]))  # fold 1 takes the truth
+    assert mse[0] == 0.0 and mse[1] < 1e-10 and mse[2] == 1e-3  # (interpolated)

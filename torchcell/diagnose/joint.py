@@ -29,6 +29,11 @@ all its genes, the baseline's and the effect's together (:func:`polish_arms`), t
 number of iterations for every arm: the GA alone leaves the arms unequally converged (an
 effect arm gets an inner fit for every outer individual, the baseline arm none).
 
+The arms nest both ways before the polish: the baseline arm takes any effect arm's
+baseline genes (its effect at the null) on a fold where they fit better
+(:func:`_best_baseline`; first round only), and every effect arm takes the baseline arm's
+winner with its effect at the null where that fits better (:func:`_nested`).
+
 A refit writes a checkpoint after every generation and after the polish, and resumes
 from it.
 
@@ -221,6 +226,8 @@ def joint_refit(
         for a, arm in enumerate(arms)
     ]
     winners = [(u[:, :n_base], m) for u, m in winners]
+    if given is None:
+        winners[0] = _best_baseline(problem, winners, t, targets, log)
     winners, u_eff = _nested(arms, winners, u_eff)
     if polish > 0 and polished is None:
         polished = polish_arms(
@@ -269,6 +276,37 @@ def _nested(arms, winners, u_eff):
         out_w.append((torch.where(worse[:, None], u0, u), torch.where(worse, m0, m)))
         out_e.append(torch.where(worse[:, None], null.to(e), e))
     return out_w, out_e
+
+
+def _best_baseline(problem, winners, t, targets, log=print):
+    """The baseline arm's winner ``(u [F, 7], mse [F])``, or on a fold where an effect arm's
+    baseline genes fit better as a plain baseline (its effect at the null) those genes.
+
+    Every effect arm's GA searches the baseline genes too, and may find a better baseline
+    optimum than the baseline arm's own GA did; without this the effect would be credited
+    with that better baseline. (Found on the validation's nulls: the prestress arm's
+    training MSE was 1.6 and 4.7 times the baseline arm's lower, at p0 ≈ 0.) One simulation
+    per fold and effect arm, in one batch."""
+    (u0, m0), others = winners[0], winners[1:]
+    if not others:
+        return u0, m0
+    n_folds = len(u0)
+    u_all = torch.cat([u for u, _ in others])
+    fold = torch.arange(n_folds).repeat(len(others))
+    force = simulate_folds(problem, problem.params(u_all), fold, t)
+    curves = [
+        Curve(problem.folds[k].speed, t, force[i], torch.as_tensor(problem.folds[k].grid))
+        for i, k in enumerate(fold.tolist())
+    ]
+    mse = grid_mse(curves, targets[fold]).reshape(len(others), n_folds)
+    mse = torch.where(torch.isfinite(mse), mse, math.inf)
+    best, arm = mse.min(0)
+    better = best < m0
+    if bool(better.any()):
+        log(f"joint refit: the baseline arm takes an effect arm's baseline genes on folds "
+            f"{better.nonzero()[:, 0].tolist()}")  # fmt: skip
+    u = torch.stack([others[int(a)][0][k] for k, a in enumerate(arm)])
+    return torch.where(better[:, None], u, u0), torch.where(better, best, m0)
 
 
 def fit_times(base: Baseline, arms) -> torch.Tensor:
