@@ -140,7 +140,8 @@ def _pressure_vectors(rho, z, r, n, shape, area, gradient, g, dv):
 def _link_tension(length, rest, k, beta, pre, k_arm, arm_rest):
     """:func:`torchcell.axisym._link_tension`: ``k (l − L)(1 + β ε²) + T_pre + k_a (l − L_a)``."""
     stretch = length - rest
-    return k * stretch * (1.0 + beta * (stretch / rest) ** 2) + pre + k_arm * (length - arm_rest)
+    tension = k * stretch * (1.0 + beta * (stretch / rest) ** 2) + pre
+    return tension + k_arm * (length - arm_rest) if k_arm != 0.0 else tension
 
 
 @_jit
@@ -557,7 +558,8 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
     for b in _prange(q.shape[0]):
         f = np.empty(d_n)
         k_r, tau = params[b, 10], params[b, 11]
-        arm_rest = rest + internal[b]
+        relaxes = k_r > 0.0  # otherwise the arms are idle: no arrays made for them
+        arm_rest = rest + internal[b] if relaxes else rest
         _force(q[b], qd[b], params[b], model, True, f, k_r, arm_rest)
         top_force[b] = _pipette_force(q[b], f, params[b], speed[b], t, r, radius)
         c_h = params[b, 9]  # holder compliance: the top pole free on the holder's spring
@@ -578,9 +580,12 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
         v_star = qd[b] + smooth / 3.0 * (qd[b] - qd_prev[b])
         bh = h * (1.0 - smooth / 3.0)
         # The arms as springs over the step (torchcell.axisym.arms).
-        s_star = internal[b] + smooth / 3.0 * (internal[b] - s_prev[b])
-        k_step = k_r * tau / (tau + bh) if k_r > 0.0 else 0.0
-        arm_rest = rest + s_star
+        if relaxes:
+            s_star = internal[b] + smooth / 3.0 * (internal[b] - s_prev[b])
+            k_step = k_r * tau / (tau + bh)
+            arm_rest = rest + s_star
+        else:
+            s_star, k_step = rest, 0.0  # (s_star unused: typed like the other branch)
         a = np.empty((d_n, d_n))
         u = np.empty(d_n)
         v = np.empty(d_n)
@@ -626,7 +631,7 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
                     q_out[b, r + j] = -radius
                     qd_out[b, r + j] = max(qd_out[b, r + j], 0.0)
         # torchcell.axisym.relax
-        if k_r > 0.0:
+        if relaxes:
             _membrane_lengths(q_out[b], r, radius, half, np.empty(r + 2), np.empty(r + 2), s_out[b])
             for i in range(2 * r + 1):
                 s_out[b, i] = (tau * s_star[i] + bh * (s_out[b, i] - rest[i])) / (tau + bh)
@@ -651,7 +656,8 @@ def _top_force_batch(q, qd, params, speed, t, internal, model, out):
     rest = _rest_lengths(model)
     for b in _prange(q.shape[0]):
         f = np.empty(2 * r + 2)
-        _force(q[b], qd[b], params[b], model, True, f, params[b, 10], rest + internal[b])
+        k_r = params[b, 10]
+        _force(q[b], qd[b], params[b], model, True, f, k_r, rest + internal[b] if k_r > 0 else rest)
         out[b] = _pipette_force(q[b], f, params[b], speed[b], t, r, radius)
 
 
