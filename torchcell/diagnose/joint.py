@@ -367,9 +367,14 @@ def polish_arms(problem, arms, u_base, u_eff, t, targets, iterations: int, log=p
         for a in arm_of[row][mech].unique().tolist():  # one simulation per mechanical arm
             rows = (arm_of[row] == a).nonzero()[:, 0]
             arm = arms[a]
-            values = arm.decode(x[rows, n_base : n_base + len(arm.genes)])
-            curves = _curves(problem, x[rows, :n_base], fold[rows], t)
-            out[rows] = evaluate(arm, curves, values) - targets[fold[rows]]
+            # Each distinct point once: a probe of a column the arm has no gene for (the
+            # polish is as wide as the widest arm) moves nothing.
+            used = torch.cat([x[rows, : n_base + len(arm.genes)], fold[rows, None].to(x)], 1)
+            unique, inverse = torch.unique(used, dim=0, return_inverse=True)
+            values = arm.decode(unique[:, n_base:-1])
+            curves = _curves(problem, unique[:, :n_base], unique[:, -1].long(), t)
+            made = evaluate(arm, curves, values)
+            out[rows] = made[inverse] - targets[fold[rows]]
         plain = (~mech).nonzero()[:, 0]
         if len(plain) == 0:
             return out
