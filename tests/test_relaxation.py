@@ -11,6 +11,7 @@ import torch
 
 from torchcell import axisym, axisym_kernel
 from torchcell.forces import ModelConfig
+from torchcell.integrate import OK, State, guard
 from torchcell.mesh import build_mesh
 from torchcell.params import K1, K_R, TAU_R, extend, log_uniform, make_params
 from torchcell.simulate import simulate
@@ -172,3 +173,15 @@ def test_relaxation_is_refused_where_it_is_not_implemented():
         simulate(p, 100.0, [10.0], mesh, model="full")
     with pytest.raises(ValueError, match="row 0 gene tau_r is -1.0"):
         simulate(_relaxing(ELASTIC, 0.5, -1.0), 100.0, [10.0], mesh)
+
+
+def test_a_failed_individual_keeps_its_arms_where_it_failed():
+    x = torch.zeros(2, 4, dtype=torch.float64)
+    old = State(x=x, v=x, t=0.0, status=torch.zeros(2, dtype=torch.long), internal=None)
+    broken = x.clone()
+    broken[1, 0] = math.nan
+    arms = torch.ones(2, 3, dtype=torch.float64)
+    new = guard(old, State(x=broken, v=x, t=0.1, status=old.status, internal=arms), x[0], 1.0)
+    assert new.status.tolist()[0] == OK and new.status.tolist()[1] != OK
+    assert new.internal[0].tolist() == [1.0] * 3  # moved on
+    assert new.internal[1].tolist() == [0.0] * 3  # frozen at its last good (rest) state
