@@ -14,9 +14,8 @@ or on top of the fold's fit (--refit profile), and judged on the left-out embryo
 (OUT/joint_checkpoint_round2.pt, ...). Writes OUT/report.md and OUT/report.json.
 
 Implemented: the output effects offset, sensor_filter, periodic_disturbance and the
-mechanical effects stiffening, prestress, holder_compliance, relaxation (simulated anew
-with their genes). tip_contact is not implemented (these meshes cannot resolve a 15 µm
-tip) and is listed in the report as not tested.
+mechanical effects stiffening, prestress, holder_compliance, relaxation, tip_contact
+(simulated anew with their genes).
 """
 
 from __future__ import annotations

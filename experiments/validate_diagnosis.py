@@ -52,6 +52,9 @@ STRENGTHS = {
     # k_r 0.1 µN/µm relaxing in 1 s changes the best real fits' curves by 0.040 / 0.044 mN
     # RMS at 100 / 120 µm/s (6 x 12), k_r 0.03 by 0.013 / 0.014.
     "relaxation": {"weak": {"k_r": 0.03, "tau_r": 1.0}, "strong": {"k_r": 0.1, "tau_r": 1.0}},
+    # Below the noise at any physical radius: r_tip 30 / 60 µm changes the best real fits'
+    # curves by 0.0004-0.0008 / 0.004-0.005 mN RMS on 6 x 12 (0.003 / 0.012 on 12 x 24).
+    "tip_contact": {"weak": {"r_tip": 30.0}, "strong": {"r_tip": 60.0}},
 }
 
 

@@ -33,15 +33,16 @@ def _cohort(batch=6, seed=0):
 
 def _mechanical(p: torch.Tensor) -> torch.Tensor:
     """``p`` extended with the mechanical effects (torchcell.params.MECHANICS: beta, p0, c_h,
-    k_r, tau_r), row by row: none, stiffening, prestress, holder compliance, relaxation,
-    all four, then cycling."""
+    k_r, tau_r, r_tip), row by row: none, stiffening, prestress, holder compliance,
+    relaxation, tip contact, all five, then cycling."""
     sets = [
-        (0.0, 0.0, 0.0, 0.0, 1.0),
-        (50.0, 0.0, 0.0, 0.0, 0.0),
-        (0.0, 1e-3, 0.0, 0.0, 0.0),
-        (0.0, 0.0, 0.3, 0.0, 0.0),
-        (0.0, 0.0, 0.0, 0.5, 0.3),
-        (20.0, 5e-4, 0.1, 0.2, 2.0),
+        (0.0, 0.0, 0.0, 0.0, 1.0, 0.0),
+        (50.0, 0.0, 0.0, 0.0, 0.0, 0.0),
+        (0.0, 1e-3, 0.0, 0.0, 0.0, 0.0),
+        (0.0, 0.0, 0.3, 0.0, 0.0, 0.0),
+        (0.0, 0.0, 0.0, 0.5, 0.3, 0.0),
+        (0.0, 0.0, 0.0, 0.0, 0.0, 40.0),
+        (20.0, 5e-4, 0.1, 0.2, 2.0, 30.0),
     ]
     extra = torch.tensor([sets[i % len(sets)] for i in range(p.shape[0])], dtype=p.dtype)
     return torch.cat([p, extra], 1)
@@ -75,7 +76,13 @@ def test_kernel_and_eager_steps_agree_along_a_trajectory_with_floor_landings(
 
 @pytest.mark.parametrize("method", list(STEPS))
 def test_kernel_and_eager_steps_agree_with_the_mechanical_extensions(method):
-    _assert_kernel_follows_eager(method, ModelConfig(), True, _mechanical(_cohort(batch=8)))
+    # Plus genes like the real fits', whose first ring closes in on the axis above the tip
+    # (to 61 µm at 300 µm on 6 x 12), with a pipette wide enough to meet it.
+    real = make_params(m=3e-8, m_c=6e-10, k1=0.0096, k2=3.1, b1=0.015, b2=0.22, kappa=1.6)
+    walled = torch.tensor([[0.0, 0.0, 0.0, 0.0, 0.0, 80.0], [20.0, 5e-4, 0.1, 0.2, 2.0, 80.0]])
+    real = torch.cat([real[None].expand(2, -1), walled.double()], 1)
+    p = torch.cat([_mechanical(_cohort(batch=8)), real])
+    _assert_kernel_follows_eager(method, ModelConfig(), True, p)
 
 
 def _assert_kernel_follows_eager(method, config, centre, p):
@@ -85,7 +92,7 @@ def _assert_kernel_follows_eager(method, config, centre, p):
     state = axisym.initial_state(geo, speed)
     rest = axisym.rest_state(geo, 1)[0]
     step = STEPS[method]
-    landings = 0
+    landings = walls = 0
     for _ in range(250):  # 300 µm of travel at dt 1e-2 s
         eager, f_eager = step(state, p, speed, geo, config, 1e-2, backend="torch")
         kernel, f_kernel = step(state, p, speed, geo, config, 1e-2, backend="kernel")
@@ -120,9 +127,12 @@ def _assert_kernel_follows_eager(method, config, centre, p):
                     w_kernel[ok], w_eager[ok]
                 )
             landings += int((eager.warm[3][ok, geo.n_rings : geo.zc] == 0).sum())
+            walls += int((eager.warm[3][ok, : geo.n_rings] == 0).sum())
         state = eager
     if config.floor and method == "bdf2":
         assert landings > 0  # the comparison covered rings held on the floor
+    if method == "bdf2" and p.shape[1] > 7 and bool((p[:, 12] > 0).any()):
+        assert walls > 0  # and rings held on the pipette's wall
 
 
 def test_a_batch_equals_its_individuals_stepped_alone_bit_for_bit():

@@ -1,5 +1,6 @@
 """Candidate effects: exact null, the right shape, and a planted effect found by the refit."""
 
+import dataclasses
 import math
 from types import SimpleNamespace
 
@@ -62,10 +63,15 @@ def test_a_periodic_disturbance_adds_its_sine_at_the_sample_times():
 def test_unknown_and_unimplemented_effects_are_refused_clearly():
     with pytest.raises(ValueError, match="unknown effect 'wobble'"):
         effects.get("wobble")
-    with pytest.raises(NotImplementedError, match="tip_contact.*not implemented"):
-        effects.get("tip_contact")
-    mechanical = {"stiffening", "prestress", "holder_compliance", "relaxation"}
-    assert mechanical <= set(effects.implemented())
+    unfinished = dataclasses.replace(effects.REGISTRY["tip_contact"], columns=(None,))
+    with pytest.MonkeyPatch.context() as patch:  # a registered effect without its code
+        patch.setitem(effects.REGISTRY, "tip_contact", unfinished)
+        with pytest.raises(NotImplementedError, match="tip_contact.*not implemented"):
+            effects.get("tip_contact")
+    mechanical = {"stiffening", "prestress", "holder_compliance", "relaxation", "tip_contact"}
+    assert mechanical | {"offset", "sensor_filter", "periodic_disturbance"} == set(
+        effects.implemented()
+    )
     assert set(effects.REGISTRY) >= {
         "stiffening",
         "prestress",

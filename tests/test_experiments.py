@@ -68,7 +68,7 @@ def test_mesh_study_refuses_bad_meshes(capsys):
         (["--joint-generations", "0"], "--joint-generations"),
         (["--restarts", "0"], "--restarts"),
         (["--polish", "-2"], "--polish"),
-        (["--effects", "offset,tip_contact"], "--effects"),
+        (["--effects", "offset,wobble"], "--effects"),
     ],
 )
 def test_diagnose_refuses_bad_flags_naming_them(argv, message, capsys):

@@ -166,7 +166,7 @@ def test_mechanical_extensions_are_checked_and_refused_where_not_implemented():
         check_params(bad)
     with pytest.raises(ValueError, match="row 0 gene p0 is nan"):
         check_params(_with(ELASTIC, p0=float("nan")))
-    with pytest.raises(ValueError, match=r"\[batch, 7\].*\[batch, 12\]"):
+    with pytest.raises(ValueError, match=r"\[batch, 7\].*\[batch, 13\]"):
         check_params(torch.ones(1, 8))
     mesh = build_mesh(4, 8, dtype=torch.float64)
     with pytest.raises(ValueError, match="axisymmetric model only"):

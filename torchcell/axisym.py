@@ -48,6 +48,7 @@ from torchcell.params import (
     M_C,
     N_EXTENDED,
     P0,
+    R_TIP,
     TAU_R,
     M,
 )  # fmt: skip
@@ -464,13 +465,29 @@ def pipette_spring(params: torch.Tensor, z_top, z_path) -> torch.Tensor:
     return holder_stiffness(params) * (z_path - z_top)
 
 
+def tip_radius(params: torch.Tensor) -> torch.Tensor:
+    """``[B]``: the pipette's radius ``r_tip`` (µm; 0, a point, for a row without it)."""
+    if params.shape[1] < N_EXTENDED:
+        return params.new_zeros(params.shape[0])
+    return params[:, R_TIP]
+
+
+def inside_pipette(q: torch.Tensor, params: torch.Tensor, geo: Axisym) -> torch.Tensor:
+    """``[B, R]`` bool: rings inside the pipette's body, closer to the axis than its radius
+    :func:`tip_radius` while above its tip (the top pole)."""
+    wall = tip_radius(params)[:, None]
+    above = q[:, geo.n_rings : geo.zc] > q[:, geo.ztop, None]
+    return (q[:, : geo.n_rings] < wall) & above & (wall > 0)
+
+
 def enforce_boundary(q, qd, t: float, speed, geo: Axisym, config: ModelConfig, params=None):
     """The boundary conditions of :func:`torchcell.integrate.enforce_boundary`, in ``q``.
 
     Top pole on the pipette's path (:func:`pipette_path`) at ``−speed`` —
     unless the row of ``params`` is :func:`compliant`, where it moves freely; the bottom
     pole is not a degree of freedom (fixed); ring particles below the floor ``z = −R`` are
-    put back on it and lose their downward velocity.
+    put back on it and lose their downward velocity, and rings inside the pipette
+    (:func:`inside_pipette`) are put back on its wall and lose their inward velocity.
     """
     q, qd = q.clone(), qd.clone()
     path = pipette_path(t, speed, geo)
@@ -486,15 +503,22 @@ def enforce_boundary(q, qd, t: float, speed, geo: Axisym, config: ModelConfig, p
         below = z < -geo.radius
         q[:, geo.n_rings : geo.zc] = torch.where(below, torch.full_like(z, -geo.radius), z)
         qd[:, geo.n_rings : geo.zc] = torch.where(below, zd.clamp_min(0.0), zd)
+    if params is not None and bool((tip_radius(params) > 0).any()):
+        inside = inside_pipette(q, params, geo)
+        rho, rho_d = q[:, : geo.n_rings], qd[:, : geo.n_rings]
+        wall = tip_radius(params)[:, None].expand_as(rho)
+        q[:, : geo.n_rings] = torch.where(inside, wall, rho)
+        qd[:, : geo.n_rings] = torch.where(inside, rho_d.clamp_min(0.0), rho_d)
     return q, qd
 
 
 def dof_mask(q: torch.Tensor, force: torch.Tensor, geo: Axisym, config: ModelConfig, params=None):  # fmt: skip
     """``[B, 2R+2]``: 1 for the coordinates the dynamics move this step.
 
-    Excludes the driven top pole (free in a :func:`compliant` row of ``params``) and the
+    Excludes the driven top pole (free in a :func:`compliant` row of ``params``), the
     heights of rings resting on the floor and pushed into it (the rule of
-    :func:`torchcell.integrate.floor_contact`).
+    :func:`torchcell.integrate.floor_contact`), and the radii of rings above the tip
+    resting on the pipette's wall (:func:`tip_radius`) and pushed into it.
     """
     mask = torch.ones_like(q)
     mask[:, geo.ztop] = 0.0 if params is None else compliant(params).to(q.dtype)
@@ -502,6 +526,12 @@ def dof_mask(q: torch.Tensor, force: torch.Tensor, geo: Axisym, config: ModelCon
         rings = slice(geo.n_rings, geo.zc)
         contact = (q[:, rings] <= -geo.radius * (1.0 - 1e-6)) & (force[:, rings] <= 0)
         mask[:, rings] = (~contact).to(q.dtype)
+    if params is not None and bool((tip_radius(params) > 0).any()):
+        r = geo.n_rings
+        wall = tip_radius(params)[:, None]
+        above = q[:, r : geo.zc] > q[:, geo.ztop, None]
+        on_wall = (q[:, :r] <= wall + 1e-6 * geo.radius) & above & (wall > 0)
+        mask[:, :r] = (~(on_wall & (force[:, :r] <= 0))).to(q.dtype)
     return mask
 
 
@@ -939,28 +969,35 @@ def _linearly_implicit(
         spring = pipette_spring(params, q_star[:, geo.ztop], path)
         rhs[:, geo.ztop] = rhs[:, geo.ztop] + bh * spring
         a[:, geo.ztop, geo.ztop] = a[:, geo.ztop, geo.ztop] + bh * bh * holder_stiffness(params)
-    # Held coordinates: the top pole keeps its speed; a ring on the floor ends on it.
-    rings_z = slice(geo.n_rings, geo.zc)
+    # Held coordinates: the top pole keeps its speed; a ring on the floor ends on it, and
+    # a ring on the pipette's wall ends on the wall.
+    rings_rho, rings_z = slice(0, geo.n_rings), slice(geo.n_rings, geo.zc)
+    wall = tip_radius(params)[:, None]
+    walled = bool((wall > 0).any())
     held_qd = torch.zeros_like(qd)
     held_qd[:, geo.ztop] = -speed
     held_qd[:, rings_z] = (-geo.radius - q_star[:, rings_z]) / bh[:, None]
+    held_qd[:, rings_rho] = (wall - q_star[:, rings_rho]) / bh[:, None]
     qd_new = _solve_with_held(a, rhs, free, held_qd)
     redo = torch.arange(q.shape[0], device=q.device)  # individuals still to settle
-    for _ in range(geo.n_rings if config.floor else 0):  # at most one landing per ring
-        z_new = q_star[redo, rings_z] + bh[redo, None] * qd_new[redo, rings_z]
-        lands = (z_new < -geo.radius) & (free[redo, rings_z] > 0)
-        landed = lands.any(1)
+    contacts = geo.n_rings * (int(config.floor) + int(walled))  # at most one per ring and kind
+    for _ in range(contacts):
+        moved = q_star[redo] + bh[redo, None] * qd_new[redo]
+        lands = (moved[:, rings_z] < -geo.radius) & (free[redo, rings_z] > 0) & config.floor
+        touches = inside_pipette(moved, params[redo], geo) & (free[redo, rings_rho] > 0)
+        landed = lands.any(1) | touches.any(1)
         if not bool(landed.any()):
             break
-        redo, lands = redo[landed], lands[landed]
+        redo, lands, touches = redo[landed], lands[landed], touches[landed]
         free[redo, rings_z] = free[redo, rings_z] * (~lands).to(q.dtype)
+        free[redo, rings_rho] = free[redo, rings_rho] * (~touches).to(q.dtype)
         landing = (-geo.radius - q_star[redo, rings_z]) / bh[redo, None]
         held_qd[redo, rings_z] = torch.where(lands, landing, held_qd[redo, rings_z])
         qd_new[redo] = _solve_with_held(a[redo], rhs[redo], free[redo], held_qd[redo])
     q_new = q_star + bh[:, None] * qd_new
     warm = None
     if bdf:  # a held ring ends at rest, not at its held velocity
-        qd_new[:, rings_z] = torch.where(free[:, rings_z] > 0, qd_new[:, rings_z], 0.0)
+        qd_new[:, : geo.zc] = torch.where(free[:, : geo.zc] > 0, qd_new[:, : geo.zc], 0.0)
         warm = (q, qd, held_start, free, internal)
     q_new, qd_new = enforce_boundary(q_new, qd_new, state.t + h, speed, geo, config, params)
     relaxed = None if step_arm is None else relax(s_star, q_new, params, geo, bh)

@@ -563,12 +563,18 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
         _force(q[b], qd[b], params[b], model, True, f, k_r, arm_rest)
         top_force[b] = _pipette_force(q[b], f, params[b], speed[b], t, r, radius)
         c_h = params[b, 9]  # holder compliance: the top pole free on the holder's spring
+        wall = params[b, 12]  # the pipette's radius (torchcell.axisym.tip_radius)
         free = np.ones(d_n)  # torchcell.axisym.dof_mask
         free[top] = 1.0 if c_h > 0.0 else 0.0
         if floor:
             for j in range(r):
                 if q[b, r + j] <= -radius * (1.0 - 1e-6) and f[r + j] <= 0.0:
                     free[r + j] = 0.0
+        if wall > 0.0:
+            for j in range(r):
+                on_wall = q[b, j] <= wall + 1e-6 * radius and q[b, r + j] > q[b, top]
+                if on_wall and f[j] <= 0.0:
+                    free[j] = 0.0
         start_out[b] = free
         smooth = 0.0
         if bdf and warm:  # smooth past: no landing last step, no contact made or left since
@@ -601,25 +607,32 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
         held[top] = -speed[b]
         for j in range(r):
             held[r + j] = (-radius - q_star[r + j]) / bh
+            held[j] = (wall - q_star[j]) / bh
         x = np.empty(d_n)
         _solve_with_held(a, u, v, rhs, free, held, x)
-        if floor:
-            for _ in range(r):  # at most one landing per ring: re-solve with it held
-                landed = False
-                for j in range(r):
-                    if free[r + j] > 0 and q_star[r + j] + bh * x[r + j] < -radius:
-                        free[r + j] = 0.0
-                        landed = True
-                if not landed:
-                    break
-                _solve_with_held(a, u, v, rhs, free, held, x)
+        contacts = r * ((1 if floor else 0) + (1 if wall > 0.0 else 0))
+        for _ in range(contacts):  # at most one per ring and kind: re-solve with it held
+            landed = False
+            top_new = q_star[top] + bh * x[top]
+            for j in range(r):
+                z_new = q_star[r + j] + bh * x[r + j]
+                if floor and free[r + j] > 0 and z_new < -radius:
+                    free[r + j] = 0.0
+                    landed = True
+                inside = q_star[j] + bh * x[j] < wall and z_new > top_new
+                if wall > 0.0 and free[j] > 0 and inside:
+                    free[j] = 0.0
+                    landed = True
+            if not landed:
+                break
+            _solve_with_held(a, u, v, rhs, free, held, x)
         for i in range(d_n):
             q_out[b, i] = q_star[i] + bh * x[i]
             qd_out[b, i] = x[i]
         if bdf:  # a held ring ends at rest, not at its held velocity
-            for j in range(r):
-                if free[r + j] <= 0:
-                    qd_out[b, r + j] = 0.0
+            for j in range(2 * r):
+                if free[j] <= 0:
+                    qd_out[b, j] = 0.0
         free_out[b] = free
         # torchcell.axisym.enforce_boundary
         if c_h <= 0.0:
@@ -630,6 +643,11 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
                 if q_out[b, r + j] < -radius:
                     q_out[b, r + j] = -radius
                     qd_out[b, r + j] = max(qd_out[b, r + j], 0.0)
+        if wall > 0.0:  # torchcell.axisym.inside_pipette
+            for j in range(r):
+                if q_out[b, j] < wall and q_out[b, r + j] > q_out[b, top]:
+                    q_out[b, j] = wall
+                    qd_out[b, j] = max(qd_out[b, j], 0.0)
         # torchcell.axisym.relax
         if relaxes:
             _membrane_lengths(q_out[b], r, radius, half, np.empty(r + 2), np.empty(r + 2), s_out[b])

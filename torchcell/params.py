@@ -23,8 +23,8 @@ Bounds, from the data's scale (peak forces ~1 mN = 1000 µN after 300–450 µm 
 
 All genes are positive and searched in log space.
 
-Mechanical extensions (:data:`MECHANICS`): five more columns a parameter row may carry,
-``[batch, 12]``, each at its null (0) the baseline model exactly (``tau_r`` matters only
+Mechanical extensions (:data:`MECHANICS`): six more columns a parameter row may carry,
+``[batch, 13]``, each at its null (0) the baseline model exactly (``tau_r`` matters only
 where ``k_r`` > 0). They are what the
 mechanical candidate effects of :mod:`torchcell.diagnose.effects` fit; the simulator
 (:mod:`torchcell.axisym`, :mod:`torchcell.axisym_kernel`) implements them:
@@ -41,7 +41,13 @@ mechanical candidate effects of :mod:`torchcell.diagnose.effects` fit; the simul
   with a dashpot ``k_r tau_r``) beside every membrane link's spring, which makes the link a
   standard linear solid: stiffness ``k1 + k_r`` to a fast stretch, ``k1`` once it has
   relaxed for a few ``tau_r``. The arms' dashpot extensions are the model's internal
-  variables (:attr:`torchcell.integrate.State.internal`).
+  variables (:attr:`torchcell.integrate.State.internal`);
+- ``r_tip`` (µm): tip contact, the pipette's radius. The baseline pushes the top pole with
+  a point: its neighbours are free to close over the pipette, and on the real fits' genes
+  ring 1 comes to 3 µm from the axis, 300 µm above the tip. With ``r_tip`` > 0 the
+  pipette's body (a frictionless cylinder of that radius above the tip) keeps every ring
+  above the tip at ``ρ ≥ r_tip``: the rings that reach it rest on its wall and are held
+  there, as rings on the floor are.
 """
 
 from __future__ import annotations
@@ -63,8 +69,8 @@ UPPER = {"m": 1e-5, "m_c": 1e-5, "k1": 1e2, "k2": 1e1, "b1": 1e-1, "b2": 1e0, "k
 
 M, M_C, K1, K2, B1, B2, KAPPA = range(7)
 
-MECHANICS = ("beta", "p0", "c_h", "k_r", "tau_r")
-BETA, P0, C_H, K_R, TAU_R = range(7, 12)
+MECHANICS = ("beta", "p0", "c_h", "k_r", "tau_r", "r_tip")
+BETA, P0, C_H, K_R, TAU_R, R_TIP = range(7, 13)
 N_EXTENDED = len(GENES) + len(MECHANICS)
 
 
@@ -95,7 +101,7 @@ def log_uniform(n: int, generator: torch.Generator, dtype=torch.float64) -> torc
 
 def check_params(params: torch.Tensor) -> None:
     """Raise ``ValueError`` unless ``params`` is ``[batch, 7]`` finite and positive, or
-    ``[batch, 12]`` with the :data:`MECHANICS` columns finite and ≥ 0."""
+    ``[batch, 13]`` with the :data:`MECHANICS` columns finite and ≥ 0."""
     names = GENES + MECHANICS
     if params.ndim != 2 or params.shape[1] not in (len(GENES), N_EXTENDED):
         raise ValueError(
@@ -115,7 +121,7 @@ def check_params(params: torch.Tensor) -> None:
 
 
 def extend(params: torch.Tensor) -> torch.Tensor:
-    """``[batch, 12]``: ``params`` with the :data:`MECHANICS` columns at their null (0) if
+    """``[batch, 13]``: ``params`` with the :data:`MECHANICS` columns at their null (0) if
     it has none (``[batch, 7]``); an extended row as it is."""
     if params.shape[-1] == N_EXTENDED:
         return params
@@ -125,4 +131,5 @@ def extend(params: torch.Tensor) -> torch.Tensor:
 def is_baseline(params: torch.Tensor) -> bool:
     """Whether every row's mechanical extensions are at their null (or absent); ``tau_r``
     is free there (it matters only where ``k_r`` > 0)."""
-    return params.shape[-1] == len(GENES) or not bool(params[:, [BETA, P0, C_H, K_R]].any())
+    active = [BETA, P0, C_H, K_R, R_TIP]
+    return params.shape[-1] == len(GENES) or not bool(params[:, active].any())

@@ -65,7 +65,7 @@ def simulate(
 ) -> SimResult:
     """Drive the top pole of every individual down to its largest requested deformation.
 
-    ``params [B, 7]`` (genes of :mod:`torchcell.params`; ``[B, 12]`` with its mechanical
+    ``params [B, 7]`` (genes of :mod:`torchcell.params`; ``[B, 13]`` with its mechanical
     extensions, axisymmetric model only), ``speed`` scalar or ``[B]`` (µm/s),
     ``deformation [S]`` or ``[B, S]`` (µm, ≥ 0), ``method`` the step (:data:`METHODS`; by
     default :data:`DEFAULT_METHOD`: linearly implicit BDF2, order 2, for the axisymmetric
@@ -83,7 +83,7 @@ def simulate(
         raise ValueError(f"simulate: model must be one of {MODELS}; got {model!r}")
     if model == "full" and not is_baseline(params):
         raise ValueError(
-            "simulate: the mechanical extensions (params columns 7-11: beta, p0, c_h, k_r) "
+            "simulate: the mechanical extensions (params columns 7-12: beta, p0, c_h, k_r, r_tip) "
             "are implemented in the axisymmetric model only; model='full' needs them at 0"
         )
     method = DEFAULT_METHOD[model] if method is None else method
@@ -102,7 +102,7 @@ def simulate(
         # and at stiff κ the pressure, by up to tens of % of the peak force. The dtype then
         # sets only the outputs' precision.
         mesh = mesh.to(dtype=torch.float64)
-        params = extend(params)  # the compiled step reads 12 columns: pad once, not per step
+        params = extend(params)  # the compiled step reads 13 columns: pad once, not per step
     params = params.to(device=mesh.x0.device, dtype=mesh.x0.dtype)
     batch = params.shape[0]
     speed = _as_batch(speed, batch, "speed", mesh.x0)

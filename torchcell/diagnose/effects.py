@@ -9,11 +9,10 @@ which it reduces exactly to the baseline model. Two kinds:
 - ``"mechanical"`` effects change the particle system itself, through the simulator's
   mechanical extensions (:data:`torchcell.params.MECHANICS`, implemented in
   :mod:`torchcell.axisym` and its compiled step): ``stiffening`` (β), ``prestress``
-  (p0), ``holder_compliance`` (c_h) and ``relaxation`` (k_r, τ_r). Their curve is
-  simulated anew for every gene value, from the baseline genes the :class:`Curve`
-  carries. ``tip_contact`` is registered with its gene and bounds but **not implemented**
-  (the meshes cannot resolve a 15 µm tip; see the README); :func:`get` refuses it with
-  that message rather than returning a stub.
+  (p0), ``holder_compliance`` (c_h), ``relaxation`` (k_r, τ_r) and ``tip_contact``
+  (r_tip). Their curve is simulated anew for every gene value, from the baseline genes the
+  :class:`Curve` carries. :func:`get` refuses an effect registered without an
+  implementation with that message rather than returning a stub (none is left).
 
 Adding an effect is one entry in :data:`REGISTRY`: for an output effect one function
 ``apply(curve, values) -> force``, for a mechanical one the simulator columns its genes set.
@@ -301,8 +300,11 @@ REGISTRY: dict[str, Effect] = {
         Effect(
             "tip_contact",
             "mechanical",
-            "the 30 µm pipette tip in contact with every particle within its radius",
-            (Gene("r_tip", 1.0, 100.0, 1.0, True, "µm"),),
+            "the pipette's body, a frictionless cylinder of radius r_tip above its tip, "
+            "keeps the membrane that closes in over the point load off the axis",
+            # 15 µm for the 30 µm tip; up to 60 µm for a tapered shank, 300 µm up.
+            (Gene("r_tip", 0.0, 60.0, 0.0, False, "µm"),),
+            columns=("r_tip",),
         ),
     ]
 }

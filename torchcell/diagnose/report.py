@@ -302,11 +302,14 @@ def _markdown(payload, report) -> str:
         ]
     if payload["later_rounds"]:
         lines += [f"Accepted in turn: {', '.join(payload['accepted_in_turn'])}.", ""]
+    if payload["not_tested"]:
+        lines += [
+            "Not tested: "
+            + ", ".join(f"`{e['effect']}`" for e in payload["not_tested"])
+            + " (effects the simulator does not implement).",
+            "",
+        ]
     lines += [
-        "Not tested: "
-        + ", ".join(f"`{e['effect']}`" for e in payload["not_tested"])
-        + " (mechanical effects the simulator does not implement yet).",
-        "",
         f"Validation on withheld-effect data: {payload['validation_on_withheld_effect_data']}.",
         "",
     ]

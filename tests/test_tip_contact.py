@@ -1,0 +1,64 @@
+"""Tip contact (torchcell.params.MECHANICS r_tip): the pipette's body, a frictionless
+cylinder of radius r_tip above the driven top pole, which the baseline's point load lets
+the membrane close over. It is the baseline at r_tip = 0, keeps every ring above the tip
+out of the pipette, and both backends hold the rings on its wall alike (the step-by-step
+comparison is in tests/test_axisym_kernel.py)."""
+
+import pytest
+import torch
+
+from torchcell import axisym_kernel
+from torchcell.mesh import build_mesh
+from torchcell.params import R_TIP, extend, log_uniform, make_params
+from torchcell.simulate import simulate
+
+BACKENDS = ["kernel", "torch"] if axisym_kernel.available() else ["torch"]
+# Genes like the real fits' (k1 ≈ 0.01): ring 1 closes in on the axis above the tip.
+REAL = make_params(m=3e-8, m_c=6e-10, k1=0.0096, k2=3.1, b1=0.015, b2=0.22, kappa=1.6)
+TIMES = [d / 120.0 for d in (100.0, 200.0, 300.0)]
+
+
+def _tipped(p: torch.Tensor, r_tip: float) -> torch.Tensor:
+    row = extend(p[None] if p.ndim == 1 else p).clone()
+    row[:, R_TIP] = r_tip
+    return row
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_point_tip_is_the_baseline(backend):
+    mesh = build_mesh(6, 12, dtype=torch.float64)
+    p = log_uniform(3, torch.Generator().manual_seed(12))
+    d = torch.linspace(0.0, 300.0, 7)
+    plain = simulate(p, 120.0, d, mesh, dt=5e-3, backend=backend).force
+    point = simulate(_tipped(p, 0.0), 120.0, d, mesh, dt=5e-3, backend=backend).force
+    if backend == "kernel":
+        assert torch.equal(plain, point)
+    else:
+        assert torch.allclose(plain, point, rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_pipette_keeps_every_ring_above_its_tip_out_of_its_body(backend):
+    mesh = build_mesh(6, 12, dtype=torch.float64)
+    r_tip = 80.0
+
+    def rings(p):  # radius and height above the tip of every ring, [T, R]
+        out = simulate(p, 120.0, [300.0], mesh, dt=5e-3, position_times=TIMES, backend=backend)
+        pos = out.positions[0]
+        ring = pos[:, 1 : 1 + mesh.n_rings * mesh.n_per_ring : mesh.n_per_ring]
+        rho = torch.hypot(ring[..., 0], ring[..., 1])
+        return rho, ring[..., 2] - pos[:, mesh.top, 2, None], out.force
+
+    rho, above, free_force = rings(REAL[None])
+    assert float(rho[-1, 0]) < 0.8 * r_tip  # the baseline's ring 1 goes in (61 µm at 300 µm)
+    rho, above, walled_force = rings(_tipped(REAL, r_tip))
+    assert bool((rho[above > 0] >= r_tip * (1 - 1e-9)).all())
+    assert float(rho[-1, 0]) == pytest.approx(r_tip, rel=1e-9)  # resting on the wall
+    # A frictionless wall pushes sideways only: the force changes through the shape alone.
+    assert not torch.equal(walled_force, free_force)
+
+
+def test_the_wall_needs_the_axisymmetric_model():
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    with pytest.raises(ValueError, match="axisymmetric model only"):
+        simulate(_tipped(REAL, 15.0), 100.0, [10.0], mesh, model="full")
