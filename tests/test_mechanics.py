@@ -11,7 +11,7 @@ import torch
 from torchcell import axisym, axisym_kernel
 from torchcell.forces import ModelConfig
 from torchcell.mesh import build_mesh
-from torchcell.params import check_params, extend, log_uniform, make_params
+from torchcell.params import BETA, K_R, P0, TAU_R, check_params, extend, log_uniform, make_params
 from torchcell.simulate import simulate
 
 BACKENDS = ["kernel", "torch"] if axisym_kernel.available() else ["torch"]
@@ -30,28 +30,40 @@ def test_every_extension_at_its_null_is_the_baseline(backend):
     p = log_uniform(3, torch.Generator().manual_seed(3))
     d = torch.linspace(0.0, 300.0, 7)
     plain = simulate(p, 110.0, d, mesh, dt=5e-3, backend=backend).force
-    extended = simulate(extend(p), 110.0, d, mesh, dt=5e-3, backend=backend).force
-    if backend == "kernel":  # the kernel pads every row to [10] anyway
+    idle = extend(p).clone()
+    idle[:, TAU_R] = 0.7  # a relaxation time without an arm (k_r = 0) is idle too
+    extended = simulate(idle, 110.0, d, mesh, dt=5e-3, backend=backend).force
+    if backend == "kernel":  # the kernel pads every row to [13] anyway
         assert torch.equal(plain, extended)
     else:  # the nonlinear tension law's arithmetic at β = 0: rounding apart
         assert torch.allclose(plain, extended, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("config", [ModelConfig(), ModelConfig(pressure="normal")])
-def test_analytic_jacobians_with_stiffening_and_prestress_equal_the_autodiff_ones(config):
+def test_analytic_jacobians_with_the_membrane_extensions_equal_the_autodiff_ones(config):
+    # Stiffening, prestress and the relaxation arms (as the step's springs, at a random
+    # state of their dashpots), alone and together.
     mesh = build_mesh(5, 10, dtype=torch.float64)
     geo = axisym.axisym_geometry(mesh, config)
     gen = torch.Generator().manual_seed(7)
-    p = extend(log_uniform(3, gen))
-    p[:, 7] = torch.tensor([30.0, 0.0, 100.0])  # beta
-    p[:, 8] = torch.tensor([1e-3, 2e-4, 0.0])  # p0
-    q = axisym.rest_state(geo, 3) + 20 * torch.randn(3, geo.n_dof, generator=gen).double()
-    qd = 50 * torch.randn(3, geo.n_dof, generator=gen).double()
-    f_ad, jq_ad, jv_ad = axisym.jacobians_autodiff(q, qd, p, geo, config)
-    f, jq, jv = axisym.jacobians(q, qd, p, geo, config)
+    p = extend(log_uniform(4, gen))
+    p[:, BETA] = torch.tensor([30.0, 0.0, 100.0, 0.0])
+    p[:, P0] = torch.tensor([1e-3, 2e-4, 0.0, 0.0])
+    p[:, K_R] = torch.tensor([0.0, 2.0, 0.5, 0.5])
+    p[:, TAU_R] = torch.tensor([1.0, 1.0, 0.3, 0.3])
+    extension = 4 * torch.randn(4, 2 * geo.n_rings + 1, generator=gen, dtype=torch.float64)
+    arm = axisym.arms(p, extension, geo, 2.5e-3)
+    q = axisym.rest_state(geo, 4) + 20 * torch.randn(4, geo.n_dof, generator=gen).double()
+    qd = 50 * torch.randn(4, geo.n_dof, generator=gen).double()
+    f_ad, jq_ad, jv_ad = axisym.jacobians_autodiff(q, qd, p, geo, config, arm)
+    f, jq, jv = axisym.jacobians(q, qd, p, geo, config, arm)
     assert torch.allclose(f, f_ad, rtol=1e-14, atol=0)
     assert ((jq - jq_ad).abs() / jq_ad.abs().amax((1, 2), keepdim=True)).max() < 1e-12
     assert ((jv - jv_ad).abs() / jv_ad.abs().amax((1, 2), keepdim=True)).max() < 1e-12
+    # The arms enter the force: without them it differs where k_r > 0.
+    plain = axisym.generalized_force(q, qd, p, geo, config)
+    differs = (plain - f).abs().amax(1) > 1e-9 * f.abs().amax(1)
+    assert differs.tolist() == [False, True, True, True]
 
 
 def test_a_stiffened_link_follows_the_cubic_tension_law():

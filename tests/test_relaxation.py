@@ -1,8 +1,8 @@
 """The relaxation extension (torchcell.params.MECHANICS k_r, tau_r): a Maxwell arm beside
-every membrane link's spring, a standard linear solid. It is the baseline at k_r = 0, its
-dashpot follows the Maxwell law, its limits are the two springs it sits between, its
-Jacobians are exact, and both linearly implicit steps keep their order of convergence
-with its internal variables."""
+every membrane link's spring, a standard linear solid. Its dashpot follows the Maxwell
+law, its limits are the two springs it sits between, and both linearly implicit steps keep
+their order of convergence with its internal variables. (Null = baseline and exact
+Jacobians: tests/test_mechanics.py; kernel = eager: tests/test_axisym_kernel.py.)"""
 
 import math
 
@@ -13,7 +13,7 @@ from torchcell import axisym, axisym_kernel
 from torchcell.forces import ModelConfig
 from torchcell.integrate import OK, State, guard
 from torchcell.mesh import build_mesh
-from torchcell.params import K1, K_R, TAU_R, extend, log_uniform, make_params
+from torchcell.params import K1, K_R, TAU_R, extend, make_params
 from torchcell.simulate import simulate
 
 BACKENDS = ["kernel", "torch"] if axisym_kernel.available() else ["torch"]
@@ -27,44 +27,15 @@ def _relaxing(p: torch.Tensor, k_r: float, tau_r: float) -> torch.Tensor:
     return row
 
 
+def _unrelaxed(k_r: float) -> torch.Tensor:
+    """``ELASTIC`` with the arm's spring added to its links for good: ``k1 + k_r``."""
+    stiffer = ELASTIC.clone()
+    stiffer[K1] += k_r
+    return stiffer[None]
+
+
 def _force(p, mesh, backend="auto", **options) -> torch.Tensor:
     return simulate(p, 110.0, DEPTHS, mesh, backend=backend, **options).force
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_no_arm_is_the_baseline_whatever_its_time_constant(backend):
-    mesh = build_mesh(6, 12, dtype=torch.float64)
-    p = log_uniform(3, torch.Generator().manual_seed(11))
-    plain = _force(p, mesh, backend, dt=5e-3)
-    idle = _force(_relaxing(p, 0.0, 0.7), mesh, backend, dt=5e-3)
-    if backend == "kernel":
-        assert torch.equal(plain, idle)
-    else:
-        assert torch.allclose(plain, idle, rtol=1e-9, atol=1e-9)
-
-
-@pytest.mark.parametrize("config", [ModelConfig(), ModelConfig(pressure="normal")])
-def test_analytic_jacobians_with_relaxation_arms_equal_the_autodiff_ones(config):
-    mesh = build_mesh(5, 10, dtype=torch.float64)
-    geo = axisym.axisym_geometry(mesh, config)
-    gen = torch.Generator().manual_seed(8)
-    p = extend(log_uniform(3, gen))
-    p[:, 7] = torch.tensor([0.0, 40.0, 0.0])  # with and without stiffening
-    p[:, K_R] = torch.tensor([0.5, 2.0, 0.0])
-    p[:, TAU_R] = torch.tensor([0.3, 1.0, 1.0])
-    extension = 4 * torch.randn(3, 2 * geo.n_rings + 1, generator=gen, dtype=torch.float64)
-    arm = axisym.arms(p, extension, geo, 2.5e-3)
-    q = axisym.rest_state(geo, 3) + 20 * torch.randn(3, geo.n_dof, generator=gen).double()
-    qd = 50 * torch.randn(3, geo.n_dof, generator=gen).double()
-    f_ad, jq_ad, jv_ad = axisym.jacobians_autodiff(q, qd, p, geo, config, arm)
-    f, jq, jv = axisym.jacobians(q, qd, p, geo, config, arm)
-    assert torch.allclose(f, f_ad, rtol=1e-14, atol=0)
-    assert ((jq - jq_ad).abs() / jq_ad.abs().amax((1, 2), keepdim=True)).max() < 1e-12
-    assert ((jv - jv_ad).abs() / jv_ad.abs().amax((1, 2), keepdim=True)).max() < 1e-12
-    # The arms enter the force: without them it differs where k_r > 0.
-    plain = axisym.generalized_force(q, qd, p, geo, config)
-    differs = (plain - f).abs().amax(1) > 1e-9 * f.abs().amax(1)
-    assert differs.tolist() == [True, True, False]
 
 
 def test_an_arm_stretched_at_a_constant_rate_follows_the_maxwell_law():
@@ -106,9 +77,7 @@ def test_a_slow_arm_is_an_added_spring_and_a_fast_one_vanishes(backend):
     # first order in t/τ. τ ≪ h: the arm relaxes within a step and the link is k1 alone.
     mesh = build_mesh(6, 12, dtype=torch.float64)
     k_r = 0.5
-    stiffer = ELASTIC.clone()
-    stiffer[K1] += k_r
-    spring = _force(stiffer[None], mesh, backend, dt=5e-3)
+    spring = _force(_unrelaxed(k_r), mesh, backend, dt=5e-3)
     plain = _force(ELASTIC[None], mesh, backend, dt=5e-3)
     assert (spring - plain).abs().max() > 0.1 * plain.abs().max()  # the arm's size matters
     gaps = []
@@ -125,10 +94,8 @@ def test_a_slow_arm_is_an_added_spring_and_a_fast_one_vanishes(backend):
 def test_the_force_lies_between_the_relaxed_and_the_unrelaxed_link_and_grows_with_tau(backend):
     mesh = build_mesh(6, 12, dtype=torch.float64)
     k_r = 0.5
-    stiffer = ELASTIC.clone()
-    stiffer[K1] += k_r
     # From 125 µm on (index 5): before, the contact's transient rings in these light cells.
-    upper = _force(stiffer[None], mesh, backend, dt=5e-3)[0, 5:]
+    upper = _force(_unrelaxed(k_r), mesh, backend, dt=5e-3)[0, 5:]
     lower = _force(ELASTIC[None], mesh, backend, dt=5e-3)[0, 5:]
     taus = (0.1, 0.5, 2.5)
     rows = torch.cat([_relaxing(ELASTIC, k_r, tau) for tau in taus])

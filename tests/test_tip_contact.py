@@ -1,6 +1,6 @@
 """Tip contact (torchcell.params.MECHANICS r_tip): the pipette's body, a frictionless
 cylinder of radius r_tip above the driven top pole, which the baseline's point load lets
-the membrane close over. It is the baseline at r_tip = 0, keeps every ring above the tip
+the membrane close over. It is the baseline at r_tip = 0 (tests/test_mechanics.py), keeps every ring above the tip
 out of the pipette, and both backends hold the rings on its wall alike (the step-by-step
 comparison is in tests/test_axisym_kernel.py)."""
 
@@ -9,7 +9,7 @@ import torch
 
 from torchcell import axisym_kernel
 from torchcell.mesh import build_mesh
-from torchcell.params import R_TIP, extend, log_uniform, make_params
+from torchcell.params import R_TIP, extend, make_params
 from torchcell.simulate import simulate
 
 BACKENDS = ["kernel", "torch"] if axisym_kernel.available() else ["torch"]
@@ -22,19 +22,6 @@ def _tipped(p: torch.Tensor, r_tip: float) -> torch.Tensor:
     row = extend(p[None] if p.ndim == 1 else p).clone()
     row[:, R_TIP] = r_tip
     return row
-
-
-@pytest.mark.parametrize("backend", BACKENDS)
-def test_a_point_tip_is_the_baseline(backend):
-    mesh = build_mesh(6, 12, dtype=torch.float64)
-    p = log_uniform(3, torch.Generator().manual_seed(12))
-    d = torch.linspace(0.0, 300.0, 7)
-    plain = simulate(p, 120.0, d, mesh, dt=5e-3, backend=backend).force
-    point = simulate(_tipped(p, 0.0), 120.0, d, mesh, dt=5e-3, backend=backend).force
-    if backend == "kernel":
-        assert torch.equal(plain, point)
-    else:
-        assert torch.allclose(plain, point, rtol=1e-9, atol=1e-9)
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
