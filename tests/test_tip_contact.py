@@ -45,7 +45,9 @@ def test_the_pipette_keeps_every_ring_above_its_tip_out_of_its_body(backend):
     assert not torch.equal(walled_force, free_force)
 
 
-def test_the_wall_needs_the_axisymmetric_model():
+def test_the_wall_needs_the_axisymmetric_model_and_a_linearly_implicit_step():
     mesh = build_mesh(4, 8, dtype=torch.float64)
     with pytest.raises(ValueError, match="axisymmetric model only"):
         simulate(_tipped(REAL, 15.0), 100.0, [10.0], mesh, model="full")
+    with pytest.raises(ValueError, match="tip contact"):
+        simulate(_tipped(REAL, 15.0), 100.0, [10.0], mesh, method="rk4", dt=1e-5)

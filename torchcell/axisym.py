@@ -549,6 +549,8 @@ def rk4_step(state: State, params, speed, geo: Axisym, config: ModelConfig, h: f
         raise ValueError("axisym rk4_step: holder compliance (c_h > 0) needs bdf2 or semi_implicit")
     if bool(relaxing(params).any()):
         raise ValueError("axisym rk4_step: relaxation (k_r > 0) needs bdf2 or semi_implicit")
+    if bool((tip_radius(params) > 0).any()):
+        raise ValueError("axisym rk4_step: tip contact (r_tip > 0) needs bdf2 or semi_implicit")
 
     def accel(q, qd):
         f = generalized_force(q, qd, params, geo, config)

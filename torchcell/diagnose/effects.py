@@ -190,7 +190,8 @@ class Effect:
         return self.post is not None or any(c is not None for c in self.columns)
 
     def mechanics(self, values: torch.Tensor) -> torch.Tensor:
-        """The simulator's extension columns ``[n, 5]`` of gene values ``values [n, g]``
+        """The simulator's extension columns ``[n, len(MECHANICS)]`` of gene values
+        ``values [n, g]``
         (zero, the null, where no gene sets them)."""
         out = torch.zeros(len(values), len(MECHANICS), dtype=torch.float64)
         for i, column in enumerate(self.columns):
