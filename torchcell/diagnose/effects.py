@@ -191,8 +191,7 @@ class Effect:
 
     def mechanics(self, values: torch.Tensor) -> torch.Tensor:
         """The simulator's extension columns ``[n, len(MECHANICS)]`` of gene values
-        ``values [n, g]``
-        (zero, the null, where no gene sets them)."""
+        ``values [n, g]`` (zero, the null, where no gene sets them)."""
         out = torch.zeros(len(values), len(MECHANICS), dtype=torch.float64)
         for i, column in enumerate(self.columns):
             if column is not None:
