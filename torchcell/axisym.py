@@ -210,7 +210,7 @@ def generalized_force(
 
     Entries: radial and vertical force on one particle of each ring, the vertical force on
     the centre particle, and the vertical internal force on the top pole (the indentation
-    force, eq. 3.31). ``params [B, 7]`` or ``[B, 12]`` (with the stiffening ``beta`` and the
+    force, eq. 3.31). ``params [B, 7]`` or ``[B, 13]`` (with the stiffening ``beta`` and the
     prestress ``p0`` of :mod:`torchcell.params` in the membrane links and the pressure; the
     holder's spring is not an internal force, :func:`pipette_spring`). ``arm``: the
     relaxation arms as springs (:func:`arms`; ``None``: none).

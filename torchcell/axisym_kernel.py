@@ -164,7 +164,7 @@ def _membrane_lengths(q, r, radius, half, rho, z, out):
 @_jit
 def _force(q, qd, params, model, with_velocity, f, k_arm, arm_rest):
     """:func:`torchcell.axisym.generalized_force` into ``f [D]`` (the velocities taken as
-    zero unless ``with_velocity``); ``params [12]`` (:func:`torchcell.params.extend`),
+    zero unless ``with_velocity``); ``params [13]`` (:func:`torchcell.params.extend`),
     ``model`` from :func:`_model`; the relaxation arms (:func:`torchcell.axisym.arms`) as
     springs of stiffness ``k_arm`` and rest lengths ``arm_rest [2R+1]``."""
     r, n, radius, meridian_rest, hoop_rest, half, shape, area, v0, centre, gradient = model[:11]

@@ -83,7 +83,7 @@ class Curve:
     for pipette ``speed`` (µm/s), read at ``query_d [Q]`` (µm).
 
     For mechanical effects it also carries the baseline ``genes [7]`` that made it, its
-    ``fold`` and ``simulate(params [n, 12], fold [n], t_s) -> force_mN [n, T]`` (the fold's
+    ``fold`` and ``simulate(params [n, 13], fold [n], t_s) -> force_mN [n, T]`` (the fold's
     speed, mesh and step); ``table`` optionally holds a mechanical effect's curves
     tabulated over its gene (:func:`tabulate`)."""
 

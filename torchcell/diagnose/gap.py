@@ -144,7 +144,7 @@ def predict(problem: Problem, params: torch.Tensor) -> Baseline:
 
 def simulate_folds(problem: Problem, params: torch.Tensor, fold: torch.Tensor, t) -> torch.Tensor:
     """Force ``[n, T]`` (mN, float64, CPU; NaN after a failure) of genes ``params [n, 7]``
-    (or ``[n, 10]`` with mechanical extensions) at the speeds of ``fold [n]``, at times
+    (or ``[n, 13]`` with mechanical extensions) at the speeds of ``fold [n]``, at times
     ``t [T]`` (s)."""
     d = torch.stack([problem.folds[k].speed * t for k in fold.tolist()])
     return problem.force_mN(params, fold, d).double().cpu()
