@@ -472,12 +472,17 @@ def tip_radius(params: torch.Tensor) -> torch.Tensor:
     return params[:, R_TIP]
 
 
-def inside_pipette(q: torch.Tensor, params: torch.Tensor, geo: Axisym) -> torch.Tensor:
+def inside_pipette(
+    q: torch.Tensor, params: torch.Tensor, geo: Axisym, touching: bool = False
+) -> torch.Tensor:
     """``[B, R]`` bool: rings inside the pipette's body, closer to the axis than its radius
-    :func:`tip_radius` while above its tip (the top pole)."""
+    :func:`tip_radius` while above its tip (the top pole); with ``touching``, also those
+    resting on its wall (within ``1e-6 R``, the floor's tolerance)."""
     wall = tip_radius(params)[:, None]
     above = q[:, geo.n_rings : geo.zc] > q[:, geo.ztop, None]
-    return (q[:, : geo.n_rings] < wall) & above & (wall > 0)
+    rho = q[:, : geo.n_rings]
+    within = rho <= wall + 1e-6 * geo.radius if touching else rho < wall
+    return within & above & (wall > 0)
 
 
 def enforce_boundary(q, qd, t: float, speed, geo: Axisym, config: ModelConfig, params=None):
@@ -528,9 +533,7 @@ def dof_mask(q: torch.Tensor, force: torch.Tensor, geo: Axisym, config: ModelCon
         mask[:, rings] = (~contact).to(q.dtype)
     if params is not None and bool((tip_radius(params) > 0).any()):
         r = geo.n_rings
-        wall = tip_radius(params)[:, None]
-        above = q[:, r : geo.zc] > q[:, geo.ztop, None]
-        on_wall = (q[:, :r] <= wall + 1e-6 * geo.radius) & above & (wall > 0)
+        on_wall = inside_pipette(q, params, geo, touching=True)
         mask[:, :r] = (~(on_wall & (force[:, :r] <= 0))).to(q.dtype)
     return mask
 

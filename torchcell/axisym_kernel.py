@@ -151,6 +151,13 @@ def _link_stiffness(length, rest, k, beta, k_arm):
 
 
 @_jit
+def _inside_pipette(rho, z, z_top, wall, touching, radius):
+    """:func:`torchcell.axisym.inside_pipette` for one ring at ``(rho, z)``."""
+    within = rho <= wall + 1e-6 * radius if touching else rho < wall
+    return within and z > z_top and wall > 0.0
+
+
+@_jit
 def _membrane_lengths(q, r, radius, half, rho, z, out):
     """:func:`torchcell.axisym.membrane_lengths` into ``out [2R+1]`` (``rho``, ``z``: level
     buffers ``[R+2]``)."""
@@ -572,7 +579,7 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
                     free[r + j] = 0.0
         if wall > 0.0:
             for j in range(r):
-                on_wall = q[b, j] <= wall + 1e-6 * radius and q[b, r + j] > q[b, top]
+                on_wall = _inside_pipette(q[b, j], q[b, r + j], q[b, top], wall, True, radius)
                 if on_wall and f[j] <= 0.0:
                     free[j] = 0.0
         start_out[b] = free
@@ -619,8 +626,9 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
                 if floor and free[r + j] > 0 and z_new < -radius:
                     free[r + j] = 0.0
                     landed = True
-                inside = q_star[j] + bh * x[j] < wall and z_new > top_new
-                if wall > 0.0 and free[j] > 0 and inside:
+                rho_new = q_star[j] + bh * x[j]
+                inside = _inside_pipette(rho_new, z_new, top_new, wall, False, radius)
+                if free[j] > 0 and inside:
                     free[j] = 0.0
                     landed = True
             if not landed:
@@ -643,9 +651,11 @@ def _step_batch(q, qd, params, speed, h, t, bdf, warm, q_prev, qd_prev, start_pr
                 if q_out[b, r + j] < -radius:
                     q_out[b, r + j] = -radius
                     qd_out[b, r + j] = max(qd_out[b, r + j], 0.0)
-        if wall > 0.0:  # torchcell.axisym.inside_pipette
+        if wall > 0.0:
             for j in range(r):
-                if q_out[b, j] < wall and q_out[b, r + j] > q_out[b, top]:
+                if _inside_pipette(
+                    q_out[b, j], q_out[b, r + j], q_out[b, top], wall, False, radius
+                ):
                     q_out[b, j] = wall
                     qd_out[b, j] = max(qd_out[b, j], 0.0)
         # torchcell.axisym.relax

@@ -199,10 +199,7 @@ def joint_refit(
             start_row += len(u)
             if searches[a].done:
                 continue
-            curves = [
-                Curve(folds[k].speed, t, f_arm[i], torch.as_tensor(folds[k].grid))
-                for i, k in enumerate(fo.tolist())
-            ]
+            curves = _simulated_curves(folds, f_arm, fo, t)
             incumbent = _incumbents(searches[a], found[a], arm)
             f = _evaluate(
                 arm, curves, targets[fo], u, fo, found[a], incumbent, inner, seed, generation
@@ -294,10 +291,7 @@ def _best_baseline(problem, winners, t, targets, log=print):
     u_all = torch.cat([u for u, _ in others])
     fold = torch.arange(n_folds).repeat(len(others))
     force = simulate_folds(problem, problem.params(u_all), fold, t)
-    curves = [
-        Curve(problem.folds[k].speed, t, force[i], torch.as_tensor(problem.folds[k].grid))
-        for i, k in enumerate(fold.tolist())
-    ]
+    curves = _simulated_curves(problem.folds, force, fold, t)
     mse = grid_mse(curves, targets[fold]).reshape(len(others), n_folds)
     mse = torch.where(torch.isfinite(mse), mse, math.inf)
     best, arm = mse.min(0)
@@ -404,6 +398,15 @@ def polish_arms(problem, arms, u_base, u_eff, t, targets, iterations: int, log=p
 
 def _key(u: torch.Tensor) -> bytes:
     return u.numpy().tobytes()
+
+
+def _simulated_curves(folds, force: torch.Tensor, fold: torch.Tensor, t) -> list[Curve]:
+    """Curves of simulated forces ``force [n, T]`` at times ``t`` on the folds ``fold [n]``,
+    read at their training grids."""
+    return [
+        Curve(folds[k].speed, t, force[i], torch.as_tensor(folds[k].grid))
+        for i, k in enumerate(fold.tolist())
+    ]
 
 
 def _curves(problem, u: torch.Tensor, fold: torch.Tensor, t) -> list[Curve]:
