@@ -11,7 +11,9 @@ refitted on every fold, jointly with the baseline genes and polished (--refit jo
 torchcell/diagnose/joint.py; checkpointed in OUT/joint_checkpoint.pt, resumed on a rerun)
 or on top of the fold's fit (--refit profile), and judged on the left-out embryos
 (torchcell/diagnose/gap.py); after an accepted effect, the rest again on top of it
-(OUT/joint_checkpoint_round2.pt, ...). Writes OUT/report.md and OUT/report.json.
+(OUT/joint_checkpoint_round2.pt, ...); then, unless --no-detect, which candidates data
+like these could show at all (torchcell/diagnose/absorption.py: the baseline refitted to
+clean curves of each at a strong probe strength). Writes OUT/report.md and OUT/report.json.
 
 Implemented: the output effects offset, sensor_filter, periodic_disturbance and the
 mechanical effects stiffening, prestress, holder_compliance, relaxation, tip_contact
@@ -64,6 +66,11 @@ def parse_args(argv=None):
     p.add_argument("--device", default="cpu")
     p.add_argument("--quick", action="store_true", help="6x12 baseline, small GAs: a smoke run")
     p.add_argument("--quiet", action="store_true", help="no progress lines")
+    p.add_argument(
+        "--no-detect",
+        action="store_true",
+        help="skip the check of which candidates these data could show at all",
+    )
     args = p.parse_args(argv)
     names = [n.strip() for n in args.effects.split(",") if n.strip()]
     for n in names:
@@ -112,6 +119,7 @@ def main(argv=None) -> int:
             joint_generations=args.joint_generations,
             seed=args.seed,
             device=args.device,
+            detect=not args.no_detect,
             log=log,
         )
     except (ValueError, OSError) as e:

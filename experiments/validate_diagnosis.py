@@ -5,8 +5,10 @@
 Builds datasets in the data schema (torchcell/diagnose/synthetic.py) from the baseline
 fitted to the real data (per speed, the fold fit with the lowest training error), with
 per-embryo scatter and AR(1) noise like the real residuals, and one hidden effect: each
-implemented catalogue effect at a weak and a strong strength, null datasets (no effect),
-and an effect outside the catalogue (softening before penetration). Each CSV then goes
+implemented catalogue effect at a weak and a strong strength, and a clear one where
+experiments/absorption.py finds a strength inside the effect's bounds that the baseline
+cannot mimic; null datasets (no effect); and an effect outside the catalogue (softening
+before penetration). Each CSV then goes
 through experiments/diagnose.py as a user's file would (baseline LOOCV fit, residuals,
 effect refits — joint by default, --refit profile for the cheaper ones — and verdicts),
 reading nothing but the CSV. Writes OUT/validation.json and
@@ -30,32 +32,11 @@ import torch
 from torchcell.cli import check_mesh, check_minimums
 from torchcell.diagnose import effects, gap
 from torchcell.diagnose.report import REFITS, diagnose
-from torchcell.diagnose.synthetic import make_dataset
+from torchcell.diagnose.synthetic import STRENGTHS, generating_genes, make_dataset
 from torchcell.mesh import build_mesh, parse_mesh_spec
-from torchcell.params import GENES
 from torchcell.runner import load_run
 
-STRENGTHS = {
-    "offset": {"weak": {"d0": 8.0, "F0": 0.015}, "strong": {"d0": 20.0, "F0": 0.04}},
-    "sensor_filter": {"weak": {"tau": 0.05}, "strong": {"tau": 0.2}},
-    "periodic_disturbance": {
-        "weak": {"A": 0.02, "f": 1.5, "phi": 0.5},
-        "strong": {"A": 0.05, "f": 1.5, "phi": 0.5},
-    },
-    "softening": {"strong": {"s": 0.3}},
-    # Mechanical effects (after the others, so that the earlier cohorts keep their seeds).
-    # Strong: the held-out RMS change is about that of the strong offset, 0.04 mN, at the
-    # slower speed; p0 = 7e-4 already folds the 6 x 12 truth mesh under the deepest curves.
-    "stiffening": {"weak": {"beta": 15.0}, "strong": {"beta": 50.0}},
-    "prestress": {"weak": {"p0": 2e-4}, "strong": {"p0": 5e-4}},
-    "holder_compliance": {"weak": {"c_h": 0.01}, "strong": {"c_h": 0.03}},
-    # k_r 0.1 µN/µm relaxing in 1 s changes the best real fits' curves by 0.040 / 0.044 mN
-    # RMS at 100 / 120 µm/s (6 x 12), k_r 0.03 by 0.013 / 0.014.
-    "relaxation": {"weak": {"k_r": 0.03, "tau_r": 1.0}, "strong": {"k_r": 0.1, "tau_r": 1.0}},
-    # Below the noise at any physical radius: r_tip 30 / 60 µm changes the best real fits'
-    # curves by 0.0004-0.0008 / 0.004-0.005 mN RMS on 6 x 12 (0.003 / 0.012 on 12 x 24).
-    "tip_contact": {"weak": {"r_tip": 30.0}, "strong": {"r_tip": 60.0}},
-}
+STRENGTH_NAMES = ("weak", "strong", "clear")
 
 
 def parse_args(argv=None):
@@ -65,7 +46,9 @@ def parse_args(argv=None):
     p.add_argument("--loocv", default="logs/loocv", help="the real data's finished LOOCV fit")
     p.add_argument("--out", default="logs/validate")
     p.add_argument("--nulls", type=int, default=2, help="null datasets")
-    p.add_argument("--strengths", default="weak,strong")
+    p.add_argument(
+        "--strengths", default="weak,strong", help="comma-separated: weak, strong, clear"
+    )
     p.add_argument(
         "--inject",
         default=",".join(list(STRENGTHS)),
@@ -86,8 +69,8 @@ def parse_args(argv=None):
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
     args.strength_list = [s.strip() for s in args.strengths.split(",") if s.strip()]
-    if not set(args.strength_list) <= {"weak", "strong"}:
-        p.error(f"--strengths: use weak and/or strong; got {args.strengths!r}")
+    if not set(args.strength_list) <= set(STRENGTH_NAMES):
+        p.error(f"--strengths: use some of {', '.join(STRENGTH_NAMES)}; got {args.strengths!r}")
     args.inject_list = [s.strip() for s in args.inject.split(",") if s.strip()]
     unknown = [n for n in args.inject_list if n not in STRENGTHS]
     if unknown:
@@ -107,17 +90,6 @@ def parse_args(argv=None):
         ],
     )
     return args
-
-
-def _base_genes(loocv: Path) -> dict[float, torch.Tensor]:
-    rows = json.loads((loocv / "results.json").read_text())["folds"]
-    base = {}
-    for speed in sorted({float(r["speed_um_s"]) for r in rows}):
-        best = min(
-            (r for r in rows if float(r["speed_um_s"]) == speed), key=lambda r: r["train_mse_mN2"]
-        )
-        base[speed] = torch.tensor([best[g] for g in GENES], dtype=torch.float64)
-    return base
 
 
 def _datasets(args):
@@ -155,7 +127,7 @@ def main(argv=None) -> int:
     args = parse_args(argv)
     out = Path(args.out)
     (out / "data").mkdir(parents=True, exist_ok=True)
-    base = _base_genes(Path(args.loocv))
+    base = generating_genes(Path(args.loocv))
     mesh = build_mesh(*parse_mesh_spec(args.mesh), device=args.device)
     cases = []
     for k, name, effect, strength, values in _datasets(args):
@@ -188,12 +160,16 @@ def main(argv=None) -> int:
                 joint_generations=args.joint_generations,
                 seed=args.seed,
                 device=args.device,
+                detect=False,  # what the data can show: experiments/absorption.py
                 log=lambda *_: None,
             )
         report = json.loads((diag / "report.json").read_text())
         fit_mse, truth_mse = _convergence(diag / "loocv", base, args.device)
         found = _diagnosed(report)
-        recovered = next((r["params"] for r in report["ranking"] if r["effect"] == effect), None)
+        row = next((r for r in report["ranking"] if r["effect"] == effect), None)
+        recovered = None if row is None else dict(row["params"])
+        if row is not None and row.get("amplitude_before_smoothing_mN") is not None:
+            recovered["A_before_smoothing"] = row["amplitude_before_smoothing_mN"]
         cases.append(
             {
                 "dataset": name,
@@ -225,7 +201,7 @@ def _score(cases) -> dict:
     for c in cases:
         matrix[c["injected"]][c["diagnosed"] if c["diagnosed"] in columns else "none"] += 1
     acc = {}
-    for strength in ("weak", "strong"):
+    for strength in STRENGTH_NAMES:
         sel = [c for c in cases if c["strength"] == strength and c["injected"] in labels]
         if sel:
             acc[strength] = sum(c["diagnosed"] == c["injected"] for c in sel) / len(sel)

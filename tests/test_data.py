@@ -23,6 +23,7 @@ from torchcell.data import (
     load_indentation_series,
     mean_curve,
     moving_average,
+    moving_average_gain,
     moving_median,
     parse_thesis_appendix,
     preprocess,
@@ -336,6 +337,26 @@ def test_loader_min_samples_is_a_parameter(tmp_path):
 
 
 # --- pre-processing ------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("freq", [0.5, 1.5, 4.0])
+def test_moving_average_gain_is_what_the_average_does_to_a_sine(freq):
+    dt, window = 0.075, 5
+    t = np.arange(200) * dt
+    smoothed = moving_average(np.sin(2 * np.pi * freq * t + 0.3), window)
+    expected = moving_average_gain(freq, dt, window) * np.sin(2 * np.pi * freq * t + 0.3)
+    assert smoothed[window:-window] == pytest.approx(expected[window:-window], abs=1e-12)
+
+
+def test_moving_average_gain_limits_and_errors():
+    assert moving_average_gain(0.0, 0.075, 5) == 1.0
+    assert moving_average_gain(1.5, 0.075, 1) == pytest.approx(1.0)
+    assert moving_average_gain(1.5, 0.075, 5) == pytest.approx(0.567, abs=1e-3)
+    assert moving_average_gain(1 / 0.375, 0.075, 5) == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="interval_s > 0"):
+        moving_average_gain(1.0, 0.0, 5)
+    with pytest.raises(ValueError, match="odd integer"):
+        moving_average_gain(1.0, 0.075, 4)
 
 
 def test_moving_average_known_values_and_edges():

@@ -267,3 +267,35 @@ def test_the_spectral_signature_measures_a_ripple_that_bin_means_smear_out():
     # A periodic disturbance is judged by the spectral signature, the others by bins.
     assert effects.get("periodic_disturbance").signature == "spectral"
     assert effects.get("offset").signature == "binned"
+
+
+def test_a_disturbance_is_reported_with_its_amplitude_before_the_moving_average():
+    # Test samples 75 ms apart, as in the data: the pre-processing's 5-sample average keeps
+    # 0.567 of a 1.5 Hz ripple, so a fitted (smoothed) A of 0.0283 mN was 0.05 mN recorded.
+    d = SPEED * 0.075 * np.arange(50)
+    folds = []
+    for k in range(1, 5):
+        test = IndentationSeries(SPEED, k, d / SPEED * 1000, d, _quadratic(d))
+        grid = np.linspace(0.0, 300.0, 40)
+        folds.append(Fold(SPEED, k, (), grid, _quadratic(grid), np.zeros_like(grid), test))
+    t = d / SPEED
+    ripple = [(d, 0.03 * np.sin(2 * np.pi * 1.5 * t))] * 4
+    fit = gap.EffectFit(
+        effect="periodic_disturbance",
+        params=np.tile([0.0283, 1.5, 0.5], (4, 1)),
+        train_mse_before=np.full(4, 1e-3),
+        train_mse_after=np.full(4, 1e-5),
+        test_rmse_before=np.full(4, 0.1),
+        test_rmse_after=np.full(4, 0.05),
+        test_transfer=np.full(4, 0.05),
+        lr=np.full(4, 50.0),
+        p_value=np.full(4, 0.025),
+        residual_before=ripple,
+        residual_after=[(x, 0.01 * r) for x, r in ripple],
+    )
+    row = gap.judge([fit], folds, effects.REGISTRY)[0]
+    assert row["params"]["A"] == pytest.approx(0.0283)
+    assert row["amplitude_before_smoothing_mN"] == pytest.approx(0.0283 / 0.5667, rel=1e-3)
+    # At 1 / (5 × 75 ms) = 2.67 Hz the average removes the ripple: no amplitude to report.
+    gone = dataclasses.replace(fit, params=np.tile([0.01, 1 / 0.375, 0.5], (4, 1)))
+    assert gap.judge([gone], folds, effects.REGISTRY)[0]["amplitude_before_smoothing_mN"] is None

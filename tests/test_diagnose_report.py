@@ -41,11 +41,19 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
     # The refitted baseline starts from the LOOCV fit, so it cannot be worse on training.
     assert refit["train_mse_mN2"]["baseline"] <= refit["train_mse_loocv_fit_mN2"] * (1 + 1e-6)
     assert "joint refits" in (out / "report.md").read_text()
+    # What the data could show: the candidate probed, the refit leaving no more than it changed.
+    (probe,) = saved["detectability"]
+    assert probe["effect"] == "offset" and set(probe["per_speed"]) == {"100", "120"}
+    for v in probe["per_speed"].values():
+        assert 0.0 <= v["left_mN"] <= v["change_mN"] + 1e-9 and v["needed_mN"] > 0
+        assert v["visible"] == (v["left_mN"] >= v["needed_mN"])
+    assert "What these data can show" in (out / "report.md").read_text()
     lines = []
     again = diagnose(
-        cohort, out, ["offset"], joint_population=3, joint_generations=1,
+        cohort, out, ["offset"], joint_population=3, joint_generations=1, detect=False,
         **{**TINY, "log": lines.append},
     )  # fmt: skip
+    assert again["detectability"] is None
     assert any("reusing the finished baseline fit" in x for x in lines)
     assert any("resumed at generation 1" in x for x in lines)
     assert again["ranking"][0]["params"] == row["params"]

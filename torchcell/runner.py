@@ -278,7 +278,7 @@ def run(
         polished = saved.get("polish") if saved is not None else None
         if polished is None:
             t0 = time.perf_counter()
-            polished = _polish(search, problem, owner, settings.polish, log)
+            polished = polish_winners(search, problem, owner, settings.polish, log)
             elapsed += time.perf_counter() - t0
             _save_checkpoint(checkpoint, settings, search.state_dict(), elapsed, polished)
         results = _finish(search, polished, problem, folds, settings, logdir, writers, elapsed)
@@ -288,7 +288,7 @@ def run(
     return results
 
 
-def _polish(search: Search, problem: Problem, owner, iterations: int, log) -> dict:
+def polish_winners(search: Search, problem: Problem, owner, iterations: int, log) -> dict:
     """Every restart's GA winner, polished by ``iterations`` of Levenberg–Marquardt (none:
     as the GA left it), then each fold's best restart: ``u [F, 7]``, its training MSE and
     the GA's, which restart, and the polish's cost history and stopping reason."""

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import inspect
+import math
 import warnings
 from collections.abc import Sequence
 
@@ -60,6 +61,23 @@ def moving_average(x, window: int) -> np.ndarray:
     csum = np.concatenate([[0.0], np.cumsum(x)])
     i = np.arange(x.size)
     return (csum[i + h + 1] - csum[i - h]) / (2 * h + 1)
+
+
+def moving_average_gain(freq_hz: float, interval_s: float, window: int) -> float:
+    """The factor by which :func:`moving_average` over ``window`` samples ``interval_s``
+    apart scales a sine of ``freq_hz`` (away from the edges):
+    ``sin(π f w Δt) / (w sin(π f Δt))``. At the data's 75 ms and the pre-processing's
+    window of 5, a 1.5 Hz ripple keeps 0.57 of its amplitude."""
+    window = _check_window(window, "moving_average_gain")
+    if not (interval_s > 0 and freq_hz >= 0):
+        raise ValueError(
+            f"moving_average_gain: need interval_s > 0 and freq_hz >= 0; got {interval_s}, "
+            f"{freq_hz}"
+        )
+    x = math.pi * freq_hz * interval_s
+    if math.sin(x) == 0.0:  # the samples all see one phase (the limit for an odd window)
+        return 1.0
+    return math.sin(window * x) / (window * math.sin(x))
 
 
 def moving_median(x, window: int) -> np.ndarray:

@@ -66,6 +66,7 @@ import numpy as np
 import torch
 
 from torchcell import ga
+from torchcell.data import moving_average_gain, preprocess_settings
 from torchcell.diagnose.effects import Curve, Effect, _interp, evaluate, tabulate
 from torchcell.diagnose.residuals import _binned
 from torchcell.loocv import Problem, fitted_params
@@ -497,6 +498,21 @@ def _signatures(fit: EffectFit, effect: Effect, idx: list[int], speed: float):
     return signature(before), signature(after)
 
 
+def _unsmoothed_amplitude(fit: EffectFit, genes, folds) -> float:
+    """The median over folds of a disturbance's amplitude before the pre-processing's
+    moving average: the fit compares the model's ripple with the smoothed data, so its
+    ``A`` is the amplitude as smoothed (:func:`torchcell.data.moving_average_gain`).
+    Folds whose frequency the average all but removes (gain under 0.1) are left out;
+    ``None`` if that is every fold."""
+    names = [g.name for g in genes]
+    interval = float(np.median(np.concatenate([np.diff(f.test.time_ms) for f in folds]))) / 1e3
+    window = preprocess_settings()["smooth_window"]
+    amp, freq = fit.params[:, names.index("A")], fit.params[:, names.index("f")]
+    gains = np.abs([moving_average_gain(float(f), interval, window) for f in freq])
+    keep = gains >= 0.1
+    return float(np.median(amp[keep] / gains[keep])) if keep.any() else None
+
+
 def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[dict]:
     """Criteria and verdicts of each effect, ranked by held-out gain (module docstring)."""
     speeds = sorted({f.speed for f in folds})
@@ -568,6 +584,8 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 },
             }
         )
+        if effects[fit.effect].signature == "spectral":
+            rows[-1]["amplitude_before_smoothing_mN"] = _unsmoothed_amplitude(fit, genes, folds)
     rows.sort(key=lambda r: -r["reduction_pct"])
     passing = [r for r in rows if r["verdict"] == "accepted"]
     if passing:

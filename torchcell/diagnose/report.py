@@ -7,8 +7,9 @@ import time
 from pathlib import Path
 
 from torchcell import figures, ga
-from torchcell.diagnose import effects, gap, joint
+from torchcell.diagnose import absorption, effects, gap, joint
 from torchcell.diagnose.residuals import analyze_residuals, gap_budget, held_out_residuals
+from torchcell.diagnose.synthetic import generating_genes
 from torchcell.runner import RunSettings, file_sha256, load_run, run
 
 
@@ -55,6 +56,7 @@ def diagnose(
     joint_generations: int = 4,
     seed: int = 0,
     device: str = "cpu",
+    detect: bool = True,
     log=print,
 ) -> dict:
     """Diagnose the gap of ``data`` (a CSV in the data schema) into folder ``out``; return
@@ -70,7 +72,11 @@ def diagnose(
     ``population × baseline_generations`` per fold, each winner polished by ``polish``
     Levenberg–Marquardt iterations (:mod:`torchcell.runner`); a joint refit polishes every
     arm by as many. A diagnosis is only as good as the baseline fit's convergence: an
-    unconverged fit leaves a misfit that any effect can patch."""
+    unconverged fit leaves a misfit that any effect can patch.
+
+    ``detect``: also say which candidates these data could show at all
+    (:func:`torchcell.diagnose.absorption.detectability`: the baseline refitted, as it was
+    fitted, to clean curves of each effect at a strong probe strength)."""
     if refit not in REFITS:
         raise ValueError(f"diagnose: refit must be one of {REFITS}; got {refit!r}")
     out = Path(out)
@@ -116,6 +122,25 @@ def diagnose(
                 "train_mse_mN2": {n or "baseline": float(m.mean()) for n, m in jf.mse.items()},
             }
         )
+    visibility = None
+    if detect and ranking:
+        log("what these data can show: the baseline refitted to each effect's probe ...")
+        heldout = {
+            float(k): v["heldout_rmse_before_mN"] for k, v in ranking[0]["per_speed"].items()
+        }
+        visibility = absorption.detectability(
+            names,
+            generating_genes(loocv_dir),
+            folds,
+            heldout,
+            problem.mesh,
+            baseline_ga,
+            restarts,
+            polish,
+            seed,
+            problem.dt,
+            log=lambda *_: None,
+        )
     accepted = [r for r in ranking if r["verdict"] == "accepted"]
     added = [  # the candidate a later round accepted: the last part of its composed name
         r["effect"].split("+")[-1]
@@ -136,6 +161,7 @@ def diagnose(
         "accepted_in_turn": ([accepted[0]["effect"]] if accepted else []) + added,
         "later_rounds": later_rounds,
         "not_tested": not_tested,
+        "detectability": visibility,
         "refit": refit_summary,
         "thresholds": gap.THRESHOLDS,
         "gap_budget": gap_budget(results["folds"]),
@@ -244,6 +270,8 @@ def _ranking_table(ranking) -> list[str]:
             f"{k} {v:.3g} [{r['params_interval'][k][0]:.3g}, {r['params_interval'][k][1]:.3g}]"
             for k, v in r["params"].items()
         )
+        if r.get("amplitude_before_smoothing_mN") is not None:
+            params += f"; A before the moving average {r['amplitude_before_smoothing_mN']:.3g} mN"
         verdict = r["verdict"] + (f" — {r['failed']}" if r.get("failed") else "")
         if r["verdict"] == "ambiguous":
             verdict += f" — cannot be told from {r['confused_with']}; {r['separating_experiment']}"
@@ -252,6 +280,32 @@ def _ranking_table(ranking) -> list[str]:
             f"{r['reduction_pct']:.1f} % | {per} | {r['lr_wins']} folds | {params} |"
         )
     return lines
+
+
+def _detectability_lines(rows) -> list[str]:
+    lines = [
+        "## What these data can show",
+        "",
+        "Each candidate at a strong probe strength (at or near the edge of its bounds), on clean",
+        "curves made from this fit's genes with these data's penetration depths, and the",
+        "baseline refitted to them alone, as it was fitted here. What the refit leaves is all",
+        "that any fit can see of the effect. It is *visible* where that, removed, would gain 5 %",
+        "of the held-out RMSE (criterion (a)); a candidate that is not visible even at its probe",
+        "cannot be accepted on data like these, whatever its true size: the baseline genes",
+        "mimic it.",
+        "",
+        "| effect | probe | per speed: change → left by the refit (needed) (mN RMS) | visible |",
+        "|---|---|---|---|",
+    ]
+    for r in rows:
+        per = "; ".join(
+            f"{s}: {v['change_mN']:.4f} → {v['left_mN']:.4f} ({v['needed_mN']:.4f})"
+            for s, v in r["per_speed"].items()
+        )
+        lines.append(
+            f"| {r['effect']} | {r['probe']} | {per} | {'yes' if r['visible'] else 'no'} |"
+        )
+    return lines + [""]
 
 
 def _markdown(payload, report) -> str:
@@ -309,6 +363,8 @@ def _markdown(payload, report) -> str:
             + " (effects the simulator does not implement).",
             "",
         ]
+    if payload.get("detectability"):
+        lines += _detectability_lines(payload["detectability"])
     lines += [
         f"Validation on withheld-effect data: {payload['validation_on_withheld_effect_data']}.",
         "",

@@ -18,7 +18,9 @@ deformation_um, force_mN``) from baseline genes per speed, with
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -26,12 +28,72 @@ import torch
 
 from torchcell.diagnose.effects import Curve, get
 from torchcell.mesh import Mesh
-from torchcell.params import B1, B2, K1, K2, KAPPA
+from torchcell.params import B1, B2, GENES, K1, K2, KAPPA
 from torchcell.simulate import simulate
 
 DEPTH_UM = {100.0: (444.0, 67.0), 120.0: (380.0, 26.0)}  # the real data's mean ± sd
 SAMPLE_MS = 75.0
 OUT_OF_CATALOGUE = ("softening",)
+
+# The validation's hidden effects and their strengths (experiments/validate_diagnosis.py).
+# "clear": the first strength of LADDER at which the baseline fit leaves >= 0.025 mN RMS at
+# both speeds (experiments/absorption.py, logs/absorption); the other effects have none
+# inside their bounds.
+STRENGTHS = {
+    "offset": {"weak": {"d0": 8.0, "F0": 0.015}, "strong": {"d0": 20.0, "F0": 0.04}},
+    "sensor_filter": {"weak": {"tau": 0.05}, "strong": {"tau": 0.2}},
+    "periodic_disturbance": {
+        "weak": {"A": 0.02, "f": 1.5, "phi": 0.5},
+        "strong": {"A": 0.05, "f": 1.5, "phi": 0.5},
+        "clear": {"A": 0.08, "f": 1.5, "phi": 0.5},
+    },
+    "softening": {"strong": {"s": 0.3}},
+    # Mechanical effects (after the others, so that the earlier cohorts keep their seeds).
+    # Strong: the held-out RMS change is about that of the strong offset, 0.04 mN, at the
+    # slower speed; p0 = 7e-4 already folds the 6 x 12 truth mesh under the deepest curves.
+    "stiffening": {"weak": {"beta": 15.0}, "strong": {"beta": 50.0}, "clear": {"beta": 100.0}},
+    "prestress": {"weak": {"p0": 2e-4}, "strong": {"p0": 5e-4}},
+    "holder_compliance": {"weak": {"c_h": 0.01}, "strong": {"c_h": 0.03}},
+    # k_r 0.1 µN/µm relaxing in 1 s changes the best real fits' curves by 0.040 / 0.044 mN
+    # RMS at 100 / 120 µm/s (6 x 12), k_r 0.03 by 0.013 / 0.014.
+    "relaxation": {"weak": {"k_r": 0.03, "tau_r": 1.0}, "strong": {"k_r": 0.1, "tau_r": 1.0}},
+    # Below the noise at any physical radius: r_tip 30 / 60 µm changes the best real fits'
+    # curves by 0.0004-0.0008 / 0.004-0.005 mN RMS on 6 x 12 (0.003 / 0.012 on 12 x 24).
+    "tip_contact": {"weak": {"r_tip": 30.0}, "strong": {"r_tip": 60.0}},
+}
+
+# Rising strengths of each hidden effect, inside its fitted bounds, for the absorption
+# study (experiments/absorption.py): how much of it the baseline can mimic. Prestress stops
+# below 7e-4 MPa, which folds the 6 x 12 truth mesh under the deepest curves.
+LADDER = {
+    # The offset: the validation's pairs, then the shift and the force offset alone (a shift
+    # of the same sign as F0 partly cancels it).
+    "offset": [
+        {"d0": d0, "F0": f0}
+        for d0, f0 in ((8, 0.015), (20, 0.04), (30, 0.08), (30, 0), (-30, 0), (0, 0.05), (0, 0.1))
+    ],
+    "sensor_filter": [{"tau": tau} for tau in (0.05, 0.2, 0.3, 0.45)],
+    "periodic_disturbance": [{"A": a, "f": 1.5, "phi": 0.5} for a in (0.02, 0.035, 0.05, 0.08)],
+    "softening": [{"s": s} for s in (0.1, 0.3, 0.5)],
+    "stiffening": [{"beta": beta} for beta in (15.0, 50.0, 75.0, 100.0)],
+    "prestress": [{"p0": p0} for p0 in (2e-4, 4e-4, 5e-4, 6.5e-4)],
+    "holder_compliance": [{"c_h": c} for c in (0.01, 0.03, 0.06, 0.1)],
+    "relaxation": [{"k_r": k, "tau_r": 1.0} for k in (0.03, 0.1, 0.3, 0.6)],
+    "tip_contact": [{"r_tip": r} for r in (30.0, 60.0)],
+}
+
+
+def generating_genes(loocv: Path) -> dict[float, torch.Tensor]:
+    """The genes a validation cohort is made from: per speed, the genes of the fold of the
+    finished LOOCV fit in ``loocv`` (its ``results.json``) with the lowest training error."""
+    rows = json.loads((Path(loocv) / "results.json").read_text())["folds"]
+    base = {}
+    for speed in sorted({float(r["speed_um_s"]) for r in rows}):
+        best = min(
+            (r for r in rows if float(r["speed_um_s"]) == speed), key=lambda r: r["train_mse_mN2"]
+        )
+        base[speed] = torch.tensor([best[g] for g in GENES], dtype=torch.float64)
+    return base
 
 
 def _softening(d: np.ndarray, force: np.ndarray, depth: float, s: float) -> np.ndarray:
@@ -50,14 +112,17 @@ def make_dataset(
     noise_mN: float = 0.02,
     phi: float = 0.7,
     dt: float = 2.5e-3,
+    depth_um: dict[float, tuple[float, float]] | None = None,
 ) -> pd.DataFrame:
     """A cohort of ``n_embryos`` per speed of ``base_genes`` (``{speed: [7]}``) with the
-    hidden ``effect`` at ``values`` (module docstring)."""
+    hidden ``effect`` at ``values`` (module docstring); penetration depths per speed drawn
+    from ``depth_um`` (``{speed: (mean, sd)}`` in µm; default the real data's,
+    :data:`DEPTH_UM`)."""
     rng = np.random.default_rng(seed)
     speeds = sorted(base_genes)
     rows, genes, speed_of, depth_of = [], [], [], []
     for speed in speeds:
-        mean, sd = DEPTH_UM.get(speed, DEPTH_UM[100.0])
+        mean, sd = (depth_um or DEPTH_UM).get(speed, DEPTH_UM[100.0])
         for _ in range(n_embryos):
             g = base_genes[speed].clone().double()
             for j in (K1, K2, B1, B2, KAPPA):
