@@ -13,7 +13,10 @@ from the generating genes, keeping the better. Per target it reports
 - ``left_mN``: the RMS of what the best baseline fit leaves: the part of the effect the
   baseline cannot absorb.
 
-All targets of a study are fitted in one batch (every restart of every target).
+All targets of a study are fitted in one batch (every restart of every target). With
+``shared``, each case is also fitted with one gene set for all its speeds at once: what a
+diagnosis that shares the baseline genes across speeds could see. :func:`detectability`
+asks the question of a user's data, for the diagnosis report.
 
 Where ``left_mN`` is small against the embryo-to-embryo scatter that sets the held-out
 error, no criterion of the held-out gain can accept the effect, whatever the refit does:
