@@ -63,6 +63,21 @@ def test_evaluating_many_curves_at_once_equals_each_alone_and_a_table_is_exact_a
     )
 
 
+def test_a_composed_effects_table_holds_its_mechanical_part_and_the_output_acts_after():
+    # Round 2 after an accepted output effect: the bootstrap tabulates the composed effect.
+    base = _absorbed_baseline(_folds(2))
+    both = effects.compose(effects.get("periodic_disturbance"), effects.get("stiffening"))
+    curves = [base.curve(k, torch.linspace(0, 300, 9).double()) for k in range(2)]
+    table = effects.tabulate(both, curves, nodes=5)  # β = 0, 25, 50, 75, 100
+    values = torch.tensor([[0.02, 1.5, 0.5, 50.0], [0.01, 1.0, 0.0, 12.5]], dtype=torch.float64)
+    exact = effects.evaluate(both, curves, values)
+    assert torch.allclose(effects.evaluate(both, table, values), exact, atol=1e-12)
+    ripple = effects.evaluate(both, curves, values * torch.tensor([1.0, 1.0, 1.0, 0.0]))
+    assert not torch.allclose(ripple, exact)  # the table's β is used, not its null
+    with pytest.raises(ValueError, match="no mechanical genes"):
+        effects.tabulate(effects.get("offset"), curves)
+
+
 def test_a_two_gene_table_is_exact_at_its_nodes_and_multilinear_between():
     base = _absorbed_baseline(_folds(2))
     relax = effects.get("relaxation")
