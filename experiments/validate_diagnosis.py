@@ -8,11 +8,10 @@ per-embryo scatter and AR(1) noise like the real residuals, and one hidden effec
 implemented catalogue effect at a weak and a strong strength, and a clear one where
 experiments/absorption.py finds a strength inside the effect's bounds that the baseline
 cannot mimic; null datasets (no effect); and an effect outside the catalogue (softening
-before penetration). Each CSV then goes
-through experiments/diagnose.py as a user's file would (baseline LOOCV fit, residuals,
-effect refits — joint by default, --refit profile for the cheaper ones — and verdicts),
-reading nothing but the CSV. Writes OUT/validation.json and
-OUT/validation.md: the confusion matrix (injected × diagnosed, with `none` and `ambiguous`
+before penetration). Each CSV then goes through experiments/diagnose.py as a user's file
+would (baseline LOOCV fit, residuals, effect refits — joint by default, --refit profile
+for the cheaper ones — and verdicts), reading nothing but the CSV. Writes
+OUT/validation.json and OUT/validation.md: the confusion matrix (injected × diagnosed, with `none` and `ambiguous`
 columns), top-1 accuracy per strength, the false-positive rate on nulls, the rate of forced
 attributions on the out-of-catalogue effect, recovered vs true effect genes, and how
 converged each blind fit is (its training MSE against that of the generating genes).

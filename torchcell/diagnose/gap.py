@@ -498,7 +498,7 @@ def _signatures(fit: EffectFit, effect: Effect, idx: list[int], speed: float):
     return signature(before), signature(after)
 
 
-def _unsmoothed_amplitude(fit: EffectFit, genes, folds) -> float:
+def _unsmoothed_amplitude(fit: EffectFit, genes, folds) -> float | None:
     """The median over folds of a disturbance's amplitude before the pre-processing's
     moving average: the fit compares the model's ripple with the smoothed data, so its
     ``A`` is the amplitude as smoothed (:func:`torchcell.data.moving_average_gain`).
