@@ -119,16 +119,8 @@ def main(argv=None) -> int:
     )
     took = time.perf_counter() - t0
     null, results = results[0], results[1:]
-    rows, clear, clear_shared = [], {}, {}
+    rows = []
     for (name, values), per_speed in zip(cases, results, strict=True):
-        if name not in clear and all(a.left_mN >= args.clear_mN for a in per_speed):
-            clear[name] = values
-        if (
-            args.shared
-            and name not in clear_shared
-            and all(a.left_shared_mN >= args.clear_mN for a in per_speed)
-        ):
-            clear_shared[name] = values
         for a in per_speed:
             rows.append(
                 {
@@ -147,8 +139,10 @@ def main(argv=None) -> int:
         "wall_s": took,
         "null_left_mN": {str(a.speed): a.left_mN for a in null},
         "null_left_shared_mN": {str(a.speed): a.left_shared_mN for a in null},
-        "clear": {name: clear.get(name) for name in args.effect_list},
-        "clear_shared": {name: clear_shared.get(name) for name in args.effect_list}
+        "clear": _first_clear(cases, results, "left_mN", args.clear_mN, args.effect_list),
+        "clear_shared": _first_clear(
+            cases, results, "left_shared_mN", args.clear_mN, args.effect_list
+        )
         if args.shared
         else None,
         "rows": rows,
@@ -157,6 +151,16 @@ def main(argv=None) -> int:
     (out / "absorption.md").write_text(_markdown(payload, args.clear_mN))
     print((out / "absorption.md").read_text())
     return 0
+
+
+def _first_clear(cases, results, left: str, clear_mN: float, names) -> dict:
+    """Per effect of ``names``, its first ladder strength whose fit (``left``: the per-speed
+    or the shared one) leaves at least ``clear_mN`` at every speed, or ``None``."""
+    first = {}
+    for (name, values), per_speed in zip(cases, results, strict=True):
+        if name not in first and all(getattr(a, left) >= clear_mN for a in per_speed):
+            first[name] = values
+    return {name: first.get(name) for name in names}
 
 
 def _markdown(payload, clear_mN: float) -> str:
