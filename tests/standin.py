@@ -38,15 +38,15 @@ class PowerLaw:
         return force
 
 
-def folds_of(truth, n=4):
-    """``n`` folds at 100 µm/s whose training target (0–300 µm) and left-out embryo
-    (0–320 µm) are both ``truth(d)``."""
+def folds_of(truth, n=4, speed=SPEED):
+    """``n`` folds at ``speed`` (µm/s) whose training target (0–300 µm) and left-out
+    embryo (0–320 µm) are both ``truth(d)``."""
     grid = np.linspace(0.0, 300.0, 40)
     d = np.linspace(0.0, 320.0, 60)
     out = []
     for k in range(1, n + 1):
-        test = IndentationSeries(SPEED, k, d / SPEED * 1000, d, truth(d))
-        out.append(Fold(SPEED, k, (), grid, truth(grid), np.zeros_like(grid), test))
+        test = IndentationSeries(speed, k, d / speed * 1000, d, truth(d))
+        out.append(Fold(speed, k, (), grid, truth(grid), np.zeros_like(grid), test))
     return out
 
 

@@ -245,3 +245,56 @@ def test_the_baseline_arm_takes_an_effect_arms_better_baseline_genes():
     u, mse = joint._best_baseline(problem, [own, found], t, targets, log=lambda *_: None)
     assert torch.equal(u, torch.cat([truth, truth, off]))  # fold 1 takes the truth
     assert mse[0] == 0.0 and mse[1] < 1e-10 and mse[2] == 1e-3  # (interpolated)
+
+
+def test_each_fold_also_gets_the_other_speeds_median_fit_as_a_start():
+    folds = folds_of(_truth, 3) + folds_of(_truth, 2, 120.0) + folds_of(_truth, 1, 150.0)
+    problem = PowerLaw(folds)
+    u = torch.tensor([[0.1, 0.1], [0.3, 0.2], [0.2, 0.9], [0.5, 0.5], [0.7, 0.3], [0.9, 0.9]])
+    base = gap.Baseline(problem, ga.decode(u.double(), problem.lower, problem.upper), None, None)
+    starts = joint.other_speed_starts(base)
+    assert len(starts) == 2  # each fold has two other speeds
+    at_100, at_120, at_150 = torch.tensor([0.2, 0.2]), torch.tensor([0.5, 0.3]), u[5]
+    # (torch's median of an even count is the lower of the middle two)
+    expected_first = [at_120] * 3 + [at_100] * 2 + [at_100]
+    expected_second = [at_150] * 3 + [at_150] * 2 + [at_120]
+    assert torch.allclose(starts[0], torch.stack(expected_first).double())
+    assert torch.allclose(starts[1], torch.stack(expected_second).double())
+    one_speed = gap.Baseline(PowerLaw(folds[:3]), base.params[:3], None, None)
+    assert joint.other_speed_starts(one_speed) == []
+
+
+def test_a_fold_stuck_far_from_the_optimum_is_polished_from_the_other_speeds_fits():
+    # The same truth at two speeds; the 100 µm/s folds' fits sit far from it, where a short
+    # search and polish cannot leave, the 120 µm/s folds' at it.
+    folds = folds_of(_truth, 2) + folds_of(_truth, 2, 120.0)
+    problem = PowerLaw(folds)
+    near = torch.tensor([[0.45, 1.55]]).double()
+    far = torch.tensor([[0.9, 2.9]]).double()
+    outer = ga.GAConfig(population=4, max_generations=2, tolerance=0.0)
+    inner = ga.GAConfig(population=6, max_generations=3, tolerance=0.0)
+    offset = effects.get("offset")
+
+    def refit(fits):
+        base = gap.predict(problem, torch.cat(fits))
+        lines = []
+        fit = joint.joint_refit(
+            base, [offset], outer, inner, seed=0, spread=0.01, polish=2, log=lines.append
+        )
+        return fit, lines
+
+    stuck, _ = refit([far, far, far, far])
+    helped, lines = refit([far, far, near, near])
+    # Alone, the 100 µm/s folds stay far from the truth: the baseline arm's error there
+    # is many times what it is from the other speed's start ...
+    assert (stuck.mse[None][:2] > 20 * helped.mse[None][:2]).all()
+    assert (helped.mse["offset"][:2] < 0.05 * stuck.mse["offset"][:2]).all()
+    assert any(
+        "offset arm polished best from another speed's fits on folds [0, 1]" in x for x in lines
+    )
+    # ... and with it both arms end near the truth's power law, the offset arm near the
+    # planted offset.
+    assert (helped.mse["offset"] < 1e-5).all()
+    assert ((helped.values["offset"][:2, 0] - D0).abs() < 5.0).all()
+    # Nested after the polish: no effect arm ends worse than the baseline arm.
+    assert (helped.mse["offset"] <= helped.mse[None]).all()

@@ -27,20 +27,25 @@ individuals of a generation are simulated in one batch.
 With ``polish > 0`` every arm's GA winner is then polished by Levenberg–Marquardt over
 all its genes, the baseline's and the effect's together (:func:`polish_arms`), the same
 number of iterations for every arm: the GA alone leaves the arms unequally converged (an
-effect arm gets an inner fit for every outer individual, the baseline arm none).
+effect arm gets an inner fit for every outer individual, the baseline arm none). Every
+arm is also polished from the median fit of each other speed's folds, its effect genes
+where its GA left them (:func:`other_speed_starts`), and keeps the better end: the GA is
+a local search, and another speed's fits may lie in another basin.
 
 The arms nest both ways before the polish: the baseline arm takes any effect arm's
 baseline genes (its effect at the null) on a fold where they fit better
 (:func:`_best_baseline`; first round only), and every effect arm takes the baseline arm's
-winner with its effect at the null where that fits better (:func:`_nested`).
+winner with its effect at the null where that fits better (:func:`_nested`; again after
+the polish).
 
 A refit writes a checkpoint after every generation and after the polish, and resumes
 from it.
 
-Limits (measured, see the README): the outer GA is a local search from the fold's fit. On
-a cohort whose converged blind fit had absorbed an injected 20 µm offset, it stayed at the
-absorbed fit (d0 ≈ 0): where an effect and the baseline genes are nearly exchangeable at
-the data's noise level, several starts or a global search would be needed.
+Limits (measured, see the README): the outer GA is a local search from the fold's fit,
+and the other speed's fits are the only other start. On a cohort whose converged blind fit
+had absorbed an injected 20 µm offset, it stayed at the absorbed fit (d0 ≈ 0): where an
+effect and the baseline genes are nearly exchangeable at the data's noise level, more
+starts or a global search would be needed.
 """
 
 from __future__ import annotations
@@ -79,6 +84,11 @@ class JointFit:
     mse: dict[str | None, torch.Tensor]
     best: dict[str | None, list[list[float]]]  # per arm and fold, best MSE per generation
     effects: dict[str, Effect]  # the effect of each arm after the before arm, by name
+
+
+# What the polish starts from (kept in the checkpoint): every arm's GA winner and each
+# other speed's fits (:func:`other_speed_starts`).
+POLISH_STARTS = "winners and other speeds"
 
 
 def _start(base: Baseline, search: ga.Search, spread: float, seed: int, arm=None) -> torch.Tensor:
@@ -144,6 +154,7 @@ def joint_refit(
         "spread": spread,
         "params": base.params.tolist(),
         "polish": polish,
+        "polish_starts": POLISH_STARTS,
     }
     if given is not None:
         settings["given"] = [given.name, given_values.tolist()]
@@ -168,14 +179,18 @@ def joint_refit(
     polished = None
     if checkpoint is not None and checkpoint.exists():
         state = torch.load(checkpoint, weights_only=False)
-        if {"polish": 0, **state["settings"]} != settings:  # (older checkpoints: no polish)
+        # Older checkpoints: no polish, or polished from the GA winners alone.
+        old = {"polish": 0, "polish_starts": "winners", **state["settings"]}
+        if {**old, "polish_starts": POLISH_STARTS} != settings:
             raise ValueError(
                 f"{checkpoint}: a checkpoint of a different joint refit (other effects, GA "
                 "settings, seed or baseline genes); remove it or use another --out"
             )
         searches = [ga.Search.from_state_dict(st, outer, seed) for st in state["searches"]]
         found, generation = state["found"], state["generation"]
-        polished = state.get("polished")
+        polished = state.get("polished") if old["polish_starts"] == POLISH_STARTS else None
+        if polished is None and state.get("polished") is not None:
+            log("joint refit: its polish was from the GA winners alone; polishing again")
         log(f"joint refit: resumed at generation {generation}")
     targets = fold_targets(folds)
     t = fit_times(base, arms)
@@ -227,13 +242,12 @@ def joint_refit(
         winners[0] = _best_baseline(problem, winners, t, targets, log)
     winners, u_eff = _nested(arms, winners, u_eff)
     if polish > 0 and polished is None:
-        polished = polish_arms(
-            problem, arms, [u for u, _ in winners], u_eff, t, targets, polish, log
-        )
+        starts = [[u for u, _ in winners], *other_speed_starts(base)]
+        polished = polish_from_starts(problem, arms, starts, u_eff, t, targets, polish, log)
         _save(checkpoint, settings, searches, found, generation, polished)
     if polished is not None:
         winners = [(u, m) for u, m in zip(polished["u"], polished["mse"], strict=True)]
-        u_eff = polished["u_eff"]
+        winners, u_eff = _nested(arms, winners, polished["u_eff"])
     params = torch.cat([problem.params(u) for u, _ in winners])  # every arm's, one batch
     force = simulate_folds(problem, params, torch.arange(n_folds).repeat(len(arms)), base.t_s)
     per_arm = [
@@ -327,6 +341,69 @@ def _save(checkpoint, settings, searches, found, generation, polished) -> None:
     }
     torch.save(state, tmp)
     tmp.replace(checkpoint)
+
+
+def other_speed_starts(base: Baseline) -> list[torch.Tensor]:
+    """Further starts of the polish, ``[F, 7]`` unit baseline genes each: for every fold,
+    the median of the fits of the folds at another speed (one start per other speed; none
+    for data at one speed).
+
+    The fits of one speed share most of their training embryos and land in one basin; the
+    other speed's may lie in another. (Found on a validation cohort with a hidden
+    stiffening: the blind fit at 100 µm/s had mimicked it with k1 ≈ 11 and b1 at its
+    bound, a thousand times the generating k1; polished from there the stiffening arm
+    stayed at β ≈ 0, polished from the 120 µm/s fits' median it found β ≈ 100 and a
+    training MSE 10 to 50 times lower.)"""
+    problem = base.problem
+    u = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
+    speeds = torch.tensor([f.speed for f in problem.folds], dtype=torch.float64)
+    distinct = speeds.unique()
+    medians = {float(s): u[speeds == s].median(0).values for s in distinct}
+    out = []
+    for j in range(len(distinct) - 1):  # the j-th of each fold's other speeds
+        others = [[m for s, m in medians.items() if s != float(own)][j] for own in speeds]
+        out.append(torch.stack(others))
+    return out
+
+
+def polish_from_starts(problem, arms, starts, u_eff, t, targets, iterations: int, log=print):
+    """:func:`polish_arms` of every arm from each of ``starts`` (per start, per arm its
+    baseline unit genes ``[F, 7]``, or one ``[F, 7]`` for every arm; the effect genes start
+    at ``u_eff``), all in one batched polish; per arm and fold the start that ends with
+    the lower training MSE is kept (``"start"``: its index, 0 the first)."""
+    n_arms = len(arms)
+    per_start = [s if isinstance(s, list) else [s] * n_arms for s in starts]
+    flat = polish_arms(
+        problem,
+        list(arms) * len(starts),
+        [u for s in per_start for u in s],
+        list(u_eff) * len(starts),
+        t,
+        targets,
+        iterations,
+        log,
+    )
+    out = {"u": [], "u_eff": [], "mse": [], "start": []}
+    for a in range(n_arms):
+        mse = torch.stack([flat["mse"][j * n_arms + a] for j in range(len(starts))])
+        mse = torch.where(torch.isfinite(mse), mse, math.inf)
+        pick = mse.argmin(0)  # the first start on ties
+
+        def chosen(key, a=a, pick=pick):
+            if flat[key][a] is None:
+                return None
+            stacked = torch.stack([flat[key][j * n_arms + a] for j in range(len(starts))])
+            return stacked[pick, torch.arange(len(pick))]
+
+        out["u"].append(chosen("u"))
+        out["u_eff"].append(chosen("u_eff"))
+        out["mse"].append(mse.min(0).values)
+        out["start"].append(pick)
+    moved = [(a, p.nonzero()[:, 0].tolist()) for a, p in enumerate(out["start"]) if p.any()]
+    for a, folds in moved:
+        name = arms[a].name if arms[a] is not None else "the baseline"
+        log(f"joint refit: {name} arm polished best from another speed's fits on folds {folds}")
+    return out
 
 
 def polish_arms(problem, arms, u_base, u_eff, t, targets, iterations: int, log=print) -> dict:
