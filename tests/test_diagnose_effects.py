@@ -254,6 +254,22 @@ def test_a_composed_effect_is_its_first_part_at_the_second_ones_null():
     assert torch.allclose(both.apply(curve, values), expected, atol=1e-4)
 
 
+def test_the_rows_of_a_composed_effect_are_transformed_at_once_as_each_alone():
+    both = effects.compose(effects.get("offset"), effects.get("sensor_filter"))
+    t = torch.linspace(0, 4, 401, dtype=torch.float64)
+    curve = effects.Curve(
+        100.0, t, 0.002 * (100 * t) ** 1.5 / 100, torch.linspace(0, 350, 30).double()
+    )
+    values = torch.tensor([[12.0, 0.01, 0.1], [0.0, 0.0, 0.0], [-5.0, 0.02, 0.3]]).double()
+    together = both.apply(curve, values)
+    alone = torch.cat([both.apply(curve, values[i : i + 1]) for i in range(3)])
+    assert torch.allclose(together, alone, atol=1e-12)
+    assert torch.allclose(together[1], gap.grid_curve(curve), atol=1e-12)  # both nulls
+    # The filter lags the shifted curve: below it everywhere on the rising part.
+    shifted = effects.get("offset").apply(curve, values[:1, :2])[0]
+    assert (together[0, 5:] < shifted[5:]).all()
+
+
 def test_the_spectral_signature_measures_a_ripple_that_bin_means_smear_out():
     speed, freq, amp = 100.0, 1.5, 0.05
     d = np.linspace(0.0, 300.0, 600)

@@ -74,6 +74,12 @@ def test_a_composed_effects_table_holds_its_mechanical_part_and_the_output_acts_
     assert torch.allclose(effects.evaluate(both, table, values), exact, atol=1e-12)
     ripple = effects.evaluate(both, curves, values * torch.tensor([1.0, 1.0, 1.0, 0.0]))
     assert not torch.allclose(ripple, exact)  # the table's β is used, not its null
+    # Rows that share a curve (a bootstrap's replicates) are read and transformed at once,
+    # as each would be alone.
+    rows = [table[0], table[1], table[0]]
+    three = torch.cat([values, values[:1] * torch.tensor([0.5, 2.0, 1.0, 1.5])])
+    alone = torch.cat([effects.evaluate(both, [c], three[i : i + 1]) for i, c in enumerate(rows)])
+    assert torch.allclose(effects.evaluate(both, rows, three), alone, atol=1e-12)
     with pytest.raises(ValueError, match="no mechanical genes"):
         effects.tabulate(effects.get("offset"), curves)
 

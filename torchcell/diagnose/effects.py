@@ -80,7 +80,9 @@ class Gene:
 @dataclass(frozen=True, eq=False)
 class Curve:
     """One fold's baseline force ``force_mN [T]`` at times ``t_s [T]`` (uniform, from 0)
-    for pipette ``speed`` (µm/s), read at ``query_d [Q]`` (µm).
+    for pipette ``speed`` (µm/s), read at ``query_d [Q]`` (µm). An output transform may
+    also be handed ``force_mN [n, T]``, one curve per row of its gene values (the rows of
+    one fold, :func:`evaluate`).
 
     For mechanical effects it also carries the baseline ``genes [7]`` that made it, its
     ``fold`` and ``simulate(params [n, 13], fold [n], t_s) -> force_mN [n, T]`` (the fold's
@@ -101,7 +103,7 @@ class Curve:
         return self.query_d / self.speed
 
     def reading(self, force_mN: torch.Tensor, query_d=None) -> Curve:
-        """This curve with another force ``[T]`` (and query points)."""
+        """This curve with another force ``[T]`` or ``[n, T]`` (and query points)."""
         query = self.query_d if query_d is None else query_d
         return replace(self, force_mN=force_mN, query_d=query, table=None)
 
@@ -139,20 +141,20 @@ def _sensor_filter(curve: Curve, values: torch.Tensor) -> torch.Tensor:
     """
     tau = values[:, :1]
     h = float(curve.t_s[1] - curve.t_s[0])
+    x = curve.force_mN.expand(len(tau), -1)  # [n, T]
     # A failed simulation is NaN from some sample on; the filter is causal, so the samples
     # before stay exact (the FFT would spread a NaN over the whole curve).
-    bad = ~torch.isfinite(curve.force_mN)
-    x = torch.where(bad, 0.0, curve.force_mN)
+    bad = ~torch.isfinite(x)
+    x = torch.where(bad, 0.0, x)
     alpha = torch.exp(-h / tau.clamp_min(1e-300))  # [n, 1]; 0 where tau = 0
-    slope = torch.diff(x) / h
-    u = torch.cat(
-        [x[:1].expand_as(tau), x[1:] - alpha * x[:-1] - (1 - alpha) * tau * slope], 1
-    )  # [n, T]
-    m = torch.arange(len(x), dtype=x.dtype, device=x.device)
+    slope = torch.diff(x, dim=1) / h
+    u = torch.cat([x[:, :1], x[:, 1:] - alpha * x[:, :-1] - (1 - alpha) * tau * slope], 1)
+    n_t = x.shape[1]
+    m = torch.arange(n_t, dtype=x.dtype, device=x.device)
     kernel = torch.exp(-m * (h / tau.clamp_min(1e-300)))  # α^m, exactly [1, 0, …] at τ = 0
-    size = 2 * len(x)
+    size = 2 * n_t
     filtered = torch.fft.irfft(torch.fft.rfft(u, size) * torch.fft.rfft(kernel, size), size)
-    filtered = torch.where(bad.cumsum(0) > 0, math.nan, filtered[:, : len(x)])
+    filtered = torch.where(bad.cumsum(1) > 0, math.nan, filtered[:, :n_t])
     return _interp(curve.query_t[None, :].expand(len(tau), -1), curve.t_s, filtered)
 
 
@@ -331,8 +333,7 @@ def compose(first: Effect, second: Effect) -> Effect:
             return f(curve, values[:, sl])
         made = f(curve.reading(curve.force_mN, curve.t_s * curve.speed), values[:, sl])
         g, sl2 = rest[0]
-        rows = [g(curve.reading(made[i]), values[i : i + 1, sl2]) for i in range(len(values))]
-        return torch.cat(rows)
+        return g(curve.reading(made), values[:, sl2])  # made: [n, T], a curve per row
 
     kind = "mechanical" if "mechanical" in (first.kind, second.kind) else "output"
     return Effect(
@@ -350,26 +351,47 @@ def evaluate(effect: Effect, curves: list[Curve], values: torch.Tensor) -> torch
     """``[n, Q]``: ``effect`` with gene values ``values [n, g]`` on ``curves`` (one per row,
     sharing their query points' count). A mechanical effect's curves are simulated in one
     batch from each curve's baseline genes (or read from its :func:`tabulate` table); then
-    the output transform, if any, acts on each."""
+    the output transform, if any, acts on the rows of each curve at once."""
     if effect.kind == "mechanical":
         if effect.post is None and all(c.table is not None for c in curves):
             return _read_tables(curves, effect.mechanics(values))
-        curves = _mechanical_curves(effect, curves, values)
+        force = _mechanical_forces(effect, curves, values)  # [n, T]
+    else:
+        force = None
     if effect.post is None:
         if all(c.t_s is curves[0].t_s for c in curves):  # one interpolation for all rows
             x = torch.stack([c.query_t for c in curves])
-            return _interp(x, curves[0].t_s, torch.stack([c.force_mN for c in curves]))
-        return torch.cat([_read(c, values[i : i + 1]) for i, c in enumerate(curves)])
-    if len({id(c) for c in curves}) == 1:  # one curve: the transform is batched over rows
-        return effect.post(curves[0], values)
-    return torch.cat([effect.post(c, values[i : i + 1]) for i, c in enumerate(curves)])
+            return _interp(x, curves[0].t_s, force)
+        return torch.cat(
+            [_read(c.reading(force[i]), values[i : i + 1]) for i, c in enumerate(curves)]
+        )
+    out = torch.empty(len(curves), len(curves[0].query_d), dtype=torch.float64)
+    for rows in _rows_by_curve(curves):
+        c = curves[rows[0]]
+        made = c if force is None else c.reading(force[rows])
+        out[rows] = effect.post(made, values[rows]).to(out)
+    return out
 
 
-def _mechanical_curves(effect: Effect, curves: list[Curve], values: torch.Tensor) -> list[Curve]:
-    """Each row's curve simulated with its mechanical genes (module docstring)."""
+def _rows_by_curve(curves: list[Curve]) -> list[list[int]]:
+    """The row indices of each distinct curve (by identity) in ``curves``."""
+    groups: dict[int, list[int]] = {}
+    for i, c in enumerate(curves):
+        groups.setdefault(id(c), []).append(i)
+    return list(groups.values())
+
+
+def _mechanical_forces(effect: Effect, curves: list[Curve], values: torch.Tensor) -> torch.Tensor:
+    """``[n, T]``: each row's curve simulated with its mechanical genes (module docstring),
+    or read from its curve's table (:func:`tabulate`)."""
     ext = effect.mechanics(values)
     if all(c.table is not None for c in curves):
-        return [c.reading(_from_table(c.table, ext[i])) for i, c in enumerate(curves)]
+        force = torch.empty(len(curves), len(curves[0].t_s), dtype=torch.float64)
+        for rows in _rows_by_curve(curves):
+            table = curves[rows[0]].table
+            index, weight = _table_weights(table, ext[rows])
+            force[rows] = (table[2][index] * weight[..., None]).sum(1)
+        return force
     if any(c.simulate is None or c.genes is None for c in curves):
         raise ValueError(
             f"effect {effect.name!r} is mechanical: it needs curves that carry their baseline "
@@ -377,8 +399,7 @@ def _mechanical_curves(effect: Effect, curves: list[Curve], values: torch.Tensor
         )
     params = torch.cat([torch.stack([c.genes.double() for c in curves]), ext], 1)
     fold = torch.tensor([c.fold for c in curves])
-    force = curves[0].simulate(params, fold, curves[0].t_s)
-    return [c.reading(force[i]) for i, c in enumerate(curves)]
+    return curves[0].simulate(params, fold, curves[0].t_s)
 
 
 def tabulate(effect: Effect, curves: list[Curve], nodes: int | None = None) -> list[Curve]:
@@ -397,15 +418,14 @@ def tabulate(effect: Effect, curves: list[Curve], nodes: int | None = None) -> l
     values = effect.null(len(grid))
     for j, i in enumerate(mech):
         values[:, i] = effect.genes[i].decode(grid[:, j])
-    rows = [c for c in curves for _ in range(len(grid))]
-    made = _mechanical_curves(effect, rows, values.repeat(len(curves), 1))
+    rows = [replace(c, table=None) for c in curves for _ in range(len(grid))]
+    made = _mechanical_forces(effect, rows, values.repeat(len(curves), 1))
     columns = tuple(MECHANICS.index(effect.columns[i]) for i in mech)
     genes = tuple(effect.genes[i] for i in mech)
-    out = []
-    for k, c in enumerate(curves):
-        force = torch.stack([m.force_mN for m in made[k * len(grid) : (k + 1) * len(grid)]])
-        out.append(replace(c, table=(columns, genes, force)))
-    return out
+    n = len(grid)
+    return [
+        replace(c, table=(columns, genes, made[k * n : (k + 1) * n])) for k, c in enumerate(curves)
+    ]
 
 
 def _table_weights(table: tuple, ext: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -427,27 +447,17 @@ def _table_weights(table: tuple, ext: torch.Tensor) -> tuple[torch.Tensor, torch
 
 
 def _read_tables(curves: list[Curve], ext: torch.Tensor) -> torch.Tensor:
-    """``[n, Q]``: each row's tabulated curve (:func:`_from_table`) at its query points, for
-    many rows at once (a bootstrap's replicates share their fold's curve and table): each
-    table is read at the query points once, then mixed between nodes row by row."""
+    """``[n, Q]``: each row's tabulated curve (multilinear between nodes) at its query
+    points, for many rows at once (a bootstrap's replicates share their fold's curve and
+    table): each table is read at the query points once, then mixed between nodes."""
     out = torch.empty(len(curves), len(curves[0].query_d), dtype=torch.float64)
-    groups: dict[int, list[int]] = {}
-    for i, c in enumerate(curves):
-        groups.setdefault(id(c), []).append(i)
-    for rows in groups.values():
+    for rows in _rows_by_curve(curves):
         c = curves[rows[0]]
         force = c.table[2]
         nodes = _interp(c.query_t[None, :].expand(len(force), -1), c.t_s, force)  # [K, Q]
         index, weight = _table_weights(c.table, ext[rows])
         out[rows] = (nodes[index] * weight[..., None]).sum(1)
     return out
-
-
-def _from_table(table: tuple, ext: torch.Tensor) -> torch.Tensor:
-    """The tabulated force ``[T]`` at extension columns ``ext [len(MECHANICS)]``:
-    multilinear between nodes."""
-    index, weight = _table_weights(table, ext[None])
-    return (table[2][index[0]] * weight[0, :, None]).sum(0)
 
 
 def get(name: str) -> Effect:
