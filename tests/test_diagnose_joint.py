@@ -126,6 +126,17 @@ def test_a_finished_polish_is_kept_in_the_checkpoint(tmp_path, monkeypatch):
     again = joint.joint_refit(base, [offset], outer, inner, **kw)
     assert torch.equal(again.values["offset"], first.values["offset"])
     assert torch.equal(again.mse[None], first.mse[None])
+    # A checkpoint of the older polish (from the GA winners alone) keeps its GA and is
+    # polished again.
+    monkeypatch.undo()
+    state = torch.load(kw["checkpoint"], weights_only=False)
+    del state["settings"]["polish_starts"]
+    torch.save(state, kw["checkpoint"])
+    lines = []
+    redone = joint.joint_refit(base, [offset], outer, inner, **{**kw, "log": lines.append})
+    assert any("resumed at generation 2" in x for x in lines)
+    assert any("polishing again" in x for x in lines)
+    assert torch.equal(redone.values["offset"], first.values["offset"])
 
 
 def test_the_baseline_jacobian_matches_the_power_laws_derivatives():
