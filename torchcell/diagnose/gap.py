@@ -52,8 +52,9 @@ Verdict: ``accepted`` for the effect with the largest held-out gain among those 
 (b) and (c) hold; ``rejected`` naming the first failed criterion, or (d) when an effect
 passes but explains clearly less than the top one. An effect whose gain is within
 ``ambiguity_ratio`` (relative) of the top one's makes both ``ambiguous``, each naming the
-other and the experiment that would separate them. (One round: re-judging what remains
-after adding the accepted effect is not done yet.)
+other and the experiment that would separate them. :func:`judge` is one round; the
+report re-judges what remains on top of an accepted effect
+(:func:`torchcell.diagnose.report._joint_rounds`).
 """
 
 from __future__ import annotations
