@@ -353,7 +353,7 @@ def other_speed_starts(base: Baseline) -> list[torch.Tensor]:
     stiffening: the blind fit at 100 µm/s had mimicked it with k1 ≈ 11 and b1 at its
     bound, a thousand times the generating k1; polished from there the stiffening arm
     stayed at β ≈ 0, polished from the 120 µm/s fits' median it found β ≈ 100 and a
-    training MSE 10 to 50 times lower.)"""
+    training MSE at 100 µm/s 11 to 56 times lower in 20 iterations.)"""
     problem = base.problem
     u = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
     speeds = torch.tensor([f.speed for f in problem.folds], dtype=torch.float64)
