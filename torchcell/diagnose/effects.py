@@ -389,8 +389,7 @@ def _mechanical_forces(effect: Effect, curves: list[Curve], values: torch.Tensor
         force = torch.empty(len(curves), len(curves[0].t_s), dtype=torch.float64)
         for rows in _rows_by_curve(curves):
             table = curves[rows[0]].table
-            index, weight = _table_weights(table, ext[rows])
-            force[rows] = (table[2][index] * weight[..., None]).sum(1)
+            force[rows] = _mix_nodes(table[2], table, ext[rows])
         return force
     if any(c.simulate is None or c.genes is None for c in curves):
         raise ValueError(
@@ -418,7 +417,8 @@ def tabulate(effect: Effect, curves: list[Curve], nodes: int | None = None) -> l
     values = effect.null(len(grid))
     for j, i in enumerate(mech):
         values[:, i] = effect.genes[i].decode(grid[:, j])
-    rows = [replace(c, table=None) for c in curves for _ in range(len(grid))]
+    bare = [replace(c, table=None) for c in curves]  # simulated, not read from a table
+    rows = [c for c in bare for _ in range(len(grid))]
     made = _mechanical_forces(effect, rows, values.repeat(len(curves), 1))
     columns = tuple(MECHANICS.index(effect.columns[i]) for i in mech)
     genes = tuple(effect.genes[i] for i in mech)
@@ -446,6 +446,14 @@ def _table_weights(table: tuple, ext: torch.Tensor) -> tuple[torch.Tensor, torch
     return index, weight
 
 
+def _mix_nodes(nodes: torch.Tensor, table: tuple, ext: torch.Tensor) -> torch.Tensor:
+    """``[n, X]``: the rows of ``nodes [K, X]`` (one per node of ``table``: its curves,
+    whole or read at some points) mixed multilinearly at extension columns
+    ``ext [n, len(MECHANICS)]`` (:func:`_table_weights`)."""
+    index, weight = _table_weights(table, ext)
+    return (nodes[index] * weight[..., None]).sum(1)
+
+
 def _read_tables(curves: list[Curve], ext: torch.Tensor) -> torch.Tensor:
     """``[n, Q]``: each row's tabulated curve (multilinear between nodes) at its query
     points, for many rows at once (a bootstrap's replicates share their fold's curve and
@@ -455,8 +463,7 @@ def _read_tables(curves: list[Curve], ext: torch.Tensor) -> torch.Tensor:
         c = curves[rows[0]]
         force = c.table[2]
         nodes = _interp(c.query_t[None, :].expand(len(force), -1), c.t_s, force)  # [K, Q]
-        index, weight = _table_weights(c.table, ext[rows])
-        out[rows] = (nodes[index] * weight[..., None]).sum(1)
+        out[rows] = _mix_nodes(nodes, c.table, ext[rows])
     return out
 
 
