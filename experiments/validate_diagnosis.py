@@ -11,10 +11,11 @@ cannot mimic; null datasets (no effect); and an effect outside the catalogue (so
 before penetration). Each CSV then goes through experiments/diagnose.py as a user's file
 would (baseline LOOCV fit, residuals, effect refits — joint by default, --refit profile
 for the cheaper ones — and verdicts), reading nothing but the CSV. Writes
-OUT/validation.json and OUT/validation.md: the confusion matrix (injected × diagnosed, with `none` and `ambiguous`
-columns), top-1 accuracy per strength, the false-positive rate on nulls, the rate of forced
-attributions on the out-of-catalogue effect, recovered vs true effect genes, and how
-converged each blind fit is (its training MSE against that of the generating genes).
+OUT/validation.json and OUT/validation.md: the confusion matrix (injected × diagnosed,
+with `none` and `ambiguous` columns), top-1 accuracy per strength, the false-positive rate
+on nulls, the rate of forced attributions on the out-of-catalogue effect, recovered vs
+true effect genes, and how converged each blind fit is (its training MSE against that of
+the generating genes).
 Resumable: a dataset whose report exists is not diagnosed again, and a finished blind
 baseline fit (DIR/diag/NAME/loocv) is reused.
 """
