@@ -383,21 +383,21 @@ def polish_from_starts(problem, arms, starts, u_eff, t, targets, iterations: int
         iterations,
         log,
     )
+
+    def of_arm(key: str, a: int):  # arm a's result from every start, [S, F, ...]
+        rows = [flat[key][j * n_arms + a] for j in range(len(starts))]
+        return None if rows[0] is None else torch.stack(rows)  # None: the baseline's effect
+
     out = {"u": [], "u_eff": [], "mse": [], "start": []}
     for a in range(n_arms):
-        mse = torch.stack([flat["mse"][j * n_arms + a] for j in range(len(starts))])
+        mse = of_arm("mse", a)
         mse = torch.where(torch.isfinite(mse), mse, math.inf)
         pick = mse.argmin(0)  # the first start on ties
-
-        def chosen(key, a=a, pick=pick):
-            if flat[key][a] is None:
-                return None
-            stacked = torch.stack([flat[key][j * n_arms + a] for j in range(len(starts))])
-            return stacked[pick, torch.arange(len(pick))]
-
-        out["u"].append(chosen("u"))
-        out["u_eff"].append(chosen("u_eff"))
-        out["mse"].append(mse.min(0).values)
+        folds = torch.arange(len(pick))
+        for key in ("u", "u_eff"):
+            every = of_arm(key, a)
+            out[key].append(None if every is None else every[pick, folds])
+        out["mse"].append(mse[pick, folds])
         out["start"].append(pick)
     moved = [(a, p.nonzero()[:, 0].tolist()) for a, p in enumerate(out["start"]) if p.any()]
     for a, folds in moved:
