@@ -315,3 +315,44 @@ def test_a_disturbance_is_reported_with_its_amplitude_before_the_moving_average(
     # At 1 / (5 × 75 ms) = 2.67 Hz the average removes the ripple: no amplitude to report.
     gone = dataclasses.replace(fit, params=np.tile([0.01, 1 / 0.375, 0.5], (4, 1)))
     assert gap.judge([gone], folds, effects.REGISTRY)[0]["amplitude_before_smoothing_mN"] is None
+
+
+def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
+    folds = [_fold(k, 0.0, 0.0) for k in range(1, 5)]
+    folds += [
+        Fold(120.0, k, (), f.grid, f.target, f.target_sd, f.test) for k, f in enumerate(folds)
+    ]
+    d = np.linspace(0.0, 300.0, 30)
+    bumpy, flat = (d, 0.05 * np.sin(d / 30.0)), (d, 0.001 * np.sin(d / 30.0))
+
+    def fit(consistent):
+        # A gain at 100 µm/s only; the 120 µm/s folds neither gain nor carry its genes, and
+        # their bootstrap finds nothing.
+        return gap.EffectFit(
+            effect="offset",
+            params=np.zeros((8, 2)),
+            train_mse_before=np.full(8, 1e-3),
+            train_mse_after=np.full(8, 1e-5),
+            test_rmse_before=np.full(8, 0.1),
+            test_rmse_after=np.array([0.05] * 4 + [0.1] * 4),
+            test_transfer=np.full(8, 0.2),
+            lr=np.full(8, 50.0),
+            p_value=np.array([0.025] * 4 + [0.5] * 4),
+            residual_before=[bumpy] * 8,
+            residual_after=[flat] * 4 + [bumpy] * 4,
+            test_consistent=None if consistent is None else np.array([np.nan] * 4 + consistent),
+        )
+
+    def judged(consistent):
+        return gap.judge([fit(consistent)], folds, effects.REGISTRY)[0]
+
+    unrefitted = judged(None)  # as before: a gain at every speed is asked for
+    assert unrefitted["verdict"] == "rejected" and "below 5 %" in unrefitted["failed"]
+    takes_it = judged([0.1005] * 4)  # the 120 µm/s folds take its genes at a 0.5 % loss
+    assert takes_it["verdict"] == "accepted"
+    assert takes_it["shown_at_speeds"] == [100.0]
+    assert (takes_it["lr_wins"], takes_it["lr_folds"]) == (4, 4)
+    assert takes_it["per_speed"]["120"]["consistent_reduction_pct"] == pytest.approx(-0.5)
+    assert "consistent_reduction_pct" not in takes_it["per_speed"]["100"]
+    refutes = judged([0.103] * 4)  # a 3 % loss: the 120 µm/s data speak against it
+    assert refutes["verdict"] == "rejected" and "shown at some speeds only" in refutes["failed"]

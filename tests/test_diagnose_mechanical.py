@@ -1,13 +1,15 @@
 """Mechanical candidate effects in the diagnosis: simulated anew from a curve's baseline genes,
 exactly the baseline at the null, batched, tabulated for the bootstrap, found by a joint refit."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
 from standin import PowerLaw, best_on_grid, folds_of
 
 from torchcell import ga
-from torchcell.diagnose import effects, gap, joint
+from torchcell.diagnose import effects, gap, joint, report
 from torchcell.diagnose.synthetic import make_dataset
 from torchcell.forces import ModelConfig
 from torchcell.mesh import build_mesh
@@ -172,3 +174,51 @@ def test_a_synthetic_cohort_with_a_hidden_mechanical_effect_is_its_simulation(na
     assert not np.allclose(
         hidden["force_mN"].to_numpy()[inside], null["force_mN"].to_numpy()[inside], rtol=1e-3
     )
+
+
+def _two_speed_fit(folds, beta: float):
+    """A joint fit of the stand-in on ``folds`` whose baseline and stiffening arms both sit
+    at the best unstiffened power law, the stiffening arm's β at ``beta``."""
+    base = _absorbed_baseline(folds)
+    stiff = effects.get("stiffening")
+    values = torch.full((len(folds), 1), beta, dtype=torch.float64)
+    mse = torch.ones(len(folds), dtype=torch.float64)
+    return joint.JointFit(
+        base, {"stiffening": base}, {"stiffening": values}, {None: mse, "stiffening": mse},
+        {}, {"stiffening": stiff},
+    )  # fmt: skip
+
+
+def test_the_consistency_refit_moves_the_baseline_genes_under_the_held_effect():
+    folds = folds_of(_truth, 2) + folds_of(_truth, 2, 120.0)
+    stiff = effects.get("stiffening")
+    jf = _two_speed_fit(folds, beta=0.0)
+    speeds = [f.speed for f in folds]
+    # Held at the 100 µm/s folds' β: (60, 60, 0, 0) -> 60 everywhere.
+    values = torch.tensor([[TRUE_BETA], [TRUE_BETA], [0.0], [0.0]], dtype=torch.float64)
+    held = gap.held_genes(stiff, values, speeds, [100.0])
+    assert torch.equal(held, torch.full((4, 1), TRUE_BETA, dtype=torch.float64))
+    quiet = lambda *_: None  # noqa: E731
+    refit = joint.consistency_refit(jf, "stiffening", held, iterations=15, log=quiet)
+    # Under the true β the power law's genes go back to the truth's in every fold ...
+    assert torch.allclose(refit.params[:, 0], torch.tensor(TRUE_A).double(), rtol=0.02)
+    assert torch.allclose(refit.params[:, 1], torch.tensor(TRUE_P).double(), rtol=0.02)
+    # ... and with β held at 0 they stay an unstiffened power law: the held gene did not move.
+    plain = joint.consistency_refit(jf, "stiffening", 0 * held, iterations=15, log=quiet)
+    assert (plain.params[:, 1] - TRUE_P).abs().min() > 0.1
+    # The held-out RMSE of the refit is reported where the effect is not shown.
+    fit = gap.EffectFit(
+        "stiffening", values.numpy(), *[np.ones(4)] * 2, np.full(4, 0.1), np.array([0.05] * 2 + [0.1] * 2),
+        np.zeros(4), np.zeros(4), np.zeros(4), [], [],
+    )  # fmt: skip
+    judged = gap.with_consistency(fit, stiff, refit, held)
+    assert np.isnan(judged.test_consistent[:2]).all()
+    assert (judged.test_consistent[2:] < 0.01).all()  # it fits the 120 µm/s embryos too
+    # The report makes that refit only where some speeds show the effect and others not.
+    jf.values["stiffening"] = values
+    made = report._consistency(jf, fit, None, 15, quiet).test_consistent
+    np.testing.assert_array_equal(made, judged.test_consistent)  # (NaN where it is shown)
+    nowhere = dataclasses.replace(fit, test_rmse_after=np.full(4, 0.1))
+    everywhere = dataclasses.replace(fit, test_rmse_after=np.full(4, 0.05))
+    for shown in (nowhere, everywhere):
+        assert report._consistency(jf, shown, None, 15, quiet) is shown

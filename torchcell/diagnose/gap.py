@@ -25,7 +25,16 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     s of lag, Hz and phase at contact), and each fold fits a mean over nine embryos, so a
     real instrument or contact effect carries over; genes that only patch one speed's
     baseline misfit do not (on a null cohort, a joint refit's offset gained 25 % held out
-    at one speed and lost 25 % when transferred to it);
+    at one speed and lost 25 % when transferred to it).
+    Where some speeds show the effect (that gain) and others do not, the others cannot fix
+    its genes, and at some strengths they cannot show it at all (a strain-stiffening of
+    links the fit there makes soft). Then a *consistency refit* asks whether they can take
+    it: their folds' baseline genes are refitted with the effect genes held at the median
+    of the showing speeds' folds (:func:`torchcell.diagnose.joint.consistency_refit`), and
+    their held-out RMSE may rise by at most ``max_consistency_loss_pct``; (b) and (c) are
+    then asked of the showing speeds' folds. (Added after the validation's clear
+    stiffening cohorts, found at 100 µm/s and rejected for no gain at 120 µm/s, where
+    the generating genes leave little to stiffen: post hoc, see the README's validation);
 (b) a comparison that pays for the extra genes: a parametric bootstrap of the likelihood
     ratio. The statistic is ``LR = n ln(MSE_before / MSE_after)`` on the fold's training
     target. Its null distribution comes from replicates of that target made of the
@@ -76,6 +85,7 @@ from torchcell.polish import forward_jacobian
 THRESHOLDS = {
     "min_reduction_pct": 5.0,
     "min_transfer_pct": 0.0,
+    "max_consistency_loss_pct": 1.0,
     "alpha": 0.05,
     "min_signature_drop_pct": 20.0,
     "ambiguity_ratio": 0.25,
@@ -198,6 +208,10 @@ class EffectFit:
     p_value: np.ndarray  # [F] its parametric-bootstrap p-value
     residual_before: list
     residual_after: list
+    # [F] held-out RMSE where the speeds that show the effect fix its genes and the others'
+    # baseline genes are refitted under them (:func:`with_consistency`); NaN on the folds
+    # of the speeds that show it, None where no such refit was made.
+    test_consistent: np.ndarray | None = None
 
 
 def _profile_fit(
@@ -411,15 +425,14 @@ def assess(
     transferred = _other_speed_genes(effect, values, [f.speed for f in folds])
     if given is not None:  # only the candidate's genes move; the given effect's stay the fold's
         transferred[:, : len(given.genes)] = values[:, : len(given.genes)]
+    pairs = [(before, null), (after, values), (after, transferred)]
     test_before, test_after, test_transfer, res_b, res_a = [], [], [], [], []
-    predicted = _heldout_predictions(effect, before, after, null, values, transferred)
-    for k, f in enumerate(folds):
+    for f, (pb, pa, pt) in zip(folds, _heldout_predictions(effect, pairs), strict=True):
         d, measured = f.test.deformation_um, f.test.force_mN
         inside = (d >= f.grid[0]) & (d <= f.grid[-1])
-        pb, pa, pt = predicted[k]
-        test_before.append(float(np.sqrt(np.mean((pb - measured)[inside] ** 2))))
-        test_after.append(float(np.sqrt(np.mean((pa - measured)[inside] ** 2))))
-        test_transfer.append(float(np.sqrt(np.mean((pt - measured)[inside] ** 2))))
+        test_before.append(_heldout_rmse(f, pb))
+        test_after.append(_heldout_rmse(f, pa))
+        test_transfer.append(_heldout_rmse(f, pt))
         res_b.append((d[inside], (measured - pb)[inside]))
         res_a.append((d[inside], (measured - pa)[inside]))
     return EffectFit(
@@ -437,34 +450,79 @@ def assess(
     )
 
 
-def _heldout_predictions(effect, before, after, null, values, transferred) -> list:
-    """Per fold, the force (mN) at its left-out embryo's deformations of ``before`` with
-    ``effect`` at ``null``, and of ``after`` with the fold's ``values`` and with the other
-    speed's ``transferred`` genes. A mechanical effect's 3 F curves are simulated in one
-    batch on the fine time grid (then read at each embryo's samples: linear between steps,
-    as the simulator reads them)."""
-    folds = before.problem.folds
+def _heldout_predictions(effect, pairs) -> list:
+    """Per fold, the force (mN) at its left-out embryo's deformations of each of ``pairs``
+    (a :class:`Baseline` and the effect genes ``[F, g]`` that go with it), as a tuple in
+    their order. A mechanical effect's curves are simulated in one batch on the fine time
+    grid (then read at each embryo's samples: linear between steps, as the simulator
+    reads them)."""
+    folds = pairs[0][0].problem.folds
     if effect.kind != "mechanical":
-        out = []
-        for k, f in enumerate(folds):
-            d = f.test.deformation_um
-            (pb,) = effect.apply(before.curve(k, d), null[k : k + 1]).numpy()
-            both = torch.stack([values[k], transferred[k]])
-            pa, pt = effect.apply(after.curve(k, d), both).numpy()
-            out.append((pb, pa, pt))
-        return out
-    fine = [
-        b.curve(k, b.t_s * f.speed) for k, f in enumerate(folds) for b in (before, after, after)
-    ]
-    rows = torch.stack([v for k in range(len(folds)) for v in (null[k], values[k], transferred[k])])
+        return [
+            tuple(
+                effect.apply(base.curve(k, f.test.deformation_um), genes[k : k + 1]).numpy()[0]
+                for base, genes in pairs
+            )
+            for k, f in enumerate(folds)
+        ]
+    fine = [b.curve(k, b.t_s * f.speed) for k, f in enumerate(folds) for b, _ in pairs]
+    rows = torch.stack([genes[k] for k in range(len(folds)) for _, genes in pairs])
     force = evaluate(effect, fine, rows.to(torch.float64)).numpy()
+    n = len(pairs)
     return [
         tuple(
-            np.interp(f.test.deformation_um, fine[3 * k + j].query_d.numpy(), force[3 * k + j])
-            for j in range(3)
+            np.interp(f.test.deformation_um, fine[n * k + j].query_d.numpy(), force[n * k + j])
+            for j in range(n)
         )
         for k, f in enumerate(folds)
     ]
+
+
+def _heldout_rmse(fold, predicted: np.ndarray) -> float:
+    """RMSE (mN) of ``predicted`` at the left-out embryo of ``fold``, inside its grid."""
+    d, measured = fold.test.deformation_um, fold.test.force_mN
+    inside = (d >= fold.grid[0]) & (d <= fold.grid[-1])
+    return float(np.sqrt(np.mean((predicted - measured)[inside] ** 2)))
+
+
+def shown_at(fit: EffectFit, folds, thresholds=THRESHOLDS) -> list[float]:
+    """The speeds whose left-out embryos ``fit``'s effect improves by criterion (a)'s
+    ``min_reduction_pct`` (mean held-out RMSE over their folds, before and after)."""
+    out = []
+    for s in sorted({f.speed for f in folds}):
+        idx = [k for k, f in enumerate(folds) if f.speed == s]
+        b, a = fit.test_rmse_before[idx].mean(), fit.test_rmse_after[idx].mean()
+        if 100 * (b - a) / b >= thresholds["min_reduction_pct"]:
+            out.append(s)
+    return out
+
+
+def held_genes(
+    effect: Effect, values: torch.Tensor, speeds: list[float], shown: list[float], given=None
+) -> torch.Tensor:
+    """Per fold, ``values [F, g]`` with the candidate's genes replaced by their median over
+    the folds of the speeds ``shown`` (the genes the consistency refit holds; a given
+    effect's genes, the first ``len(given.genes)``, stay the fold's)."""
+    speeds_t = torch.tensor(speeds)
+    showing = torch.isin(speeds_t, torch.tensor(shown, dtype=speeds_t.dtype))
+    out = effect.median(values[showing]).to(values).expand_as(values).clone()
+    if given is not None:
+        out[:, : len(given.genes)] = values[:, : len(given.genes)]
+    return out
+
+
+def with_consistency(fit: EffectFit, effect: Effect, refit: Baseline, held: torch.Tensor):
+    """``fit`` with its consistency refit's held-out RMSE (``test_consistent``): ``refit``
+    the baseline genes refitted with ``effect``'s genes held at ``held [F, g]``
+    (:func:`held_genes`; :func:`torchcell.diagnose.joint.consistency_refit`), reported on
+    the folds of the speeds that do not show the effect."""
+    shown = shown_at(fit, refit.problem.folds)
+    predicted = _heldout_predictions(effect, [(refit, held)])
+    rmse = [
+        math.nan if f.speed in shown else _heldout_rmse(f, p)
+        for f, (p,) in zip(refit.problem.folds, predicted, strict=True)
+    ]
+    return replace(fit, test_consistent=np.array(rmse))
 
 
 def signature(residuals, bin_um: float = 50.0) -> float:
@@ -514,11 +572,49 @@ def _unsmoothed_amplitude(fit: EffectFit, genes, folds) -> float | None:
     return float(np.median(amp[keep] / gains[keep])) if keep.any() else None
 
 
+def _criterion_a(per_speed: dict, fit: EffectFit, thresholds) -> list[tuple[bool, str]]:
+    """Criterion (a)'s checks ``(passed, why not)``. Every speed shows the effect (a gain of
+    ``min_reduction_pct``): each speed's folds keep their held-out gain, within
+    ``min_transfer_pct``, with the other speeds' median effect genes. Some speeds show it:
+    at each other speed the consistency refit (its baseline genes refitted under the
+    effect genes of the speeds that show it, :func:`with_consistency`) may lose at most
+    ``max_consistency_loss_pct`` of its held-out RMSE; the speeds that do not show it
+    cannot fix the genes, so nothing is carried from them."""
+    need = thresholds["min_reduction_pct"]
+    shows = [v["shows_effect"] for v in per_speed.values()]
+    if not any(shows) or (not all(shows) and fit.test_consistent is None):
+        return [(False, f"(a) held-out gain below {need:g} % at some speed")]
+    if all(shows):
+        ok = all(
+            v["transfer_reduction_pct"] >= thresholds["min_transfer_pct"]
+            for v in per_speed.values()
+        )
+        return [
+            (
+                ok,
+                "(a) with the other speed's effect genes the held-out gain falls below "
+                f"{thresholds['min_transfer_pct']:g} % at some speed",
+            )
+        ]
+    loss = thresholds["max_consistency_loss_pct"]
+    ok = all(
+        v["consistent_reduction_pct"] >= -loss for v in per_speed.values() if not v["shows_effect"]
+    )
+    return [
+        (
+            ok,
+            f"(a) shown at some speeds only, and at another the held-out RMSE rises by more "
+            f"than {loss:g} % with their effect genes, its baseline genes refitted",
+        )
+    ]
+
+
 def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[dict]:
     """Criteria and verdicts of each effect, ranked by held-out gain (module docstring)."""
     speeds = sorted({f.speed for f in folds})
     rows = []
     for fit in fits:
+        shown = shown_at(fit, folds, thresholds)
         per_speed = {}
         for s in speeds:
             idx = [k for k, f in enumerate(folds) if f.speed == s]
@@ -528,41 +624,37 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "heldout_rmse_before_mN": float(b),
                 "heldout_rmse_after_mN": float(a),
                 "reduction_pct": float(100 * (b - a) / b),
+                "shows_effect": s in shown,
                 "transfer_rmse_after_mN": float(fit.test_transfer[idx].mean()),
                 "transfer_reduction_pct": float(100 * (b - fit.test_transfer[idx].mean()) / b),
                 "signature_before_mN": sig_b,
                 "signature_after_mN": sig_a,
                 "signature_drop_pct": float(100 * (sig_b - sig_a) / sig_b) if sig_b > 0 else 0.0,
             }
+            if fit.test_consistent is not None and s not in shown:
+                c = fit.test_consistent[idx].mean()
+                per_speed[f"{s:g}"]["consistent_rmse_after_mN"] = float(c)
+                per_speed[f"{s:g}"]["consistent_reduction_pct"] = float(100 * (b - c) / b)
         before, after = fit.test_rmse_before.mean(), fit.test_rmse_after.mean()
         genes = effects[fit.effect].genes
-        summaries = [g.summary(torch.from_numpy(fit.params[:, i])) for i, g in enumerate(genes)]
-        lr_wins = int((fit.p_value <= thresholds["alpha"]).sum())
-        checks = [
+        showing = [v for v in per_speed.values() if v["shows_effect"]]
+        # (b) and the fitted genes on the folds of the speeds that show the effect (all
+        # folds if none does): the others cannot fix its genes
+        at = [k for k, f in enumerate(folds) if f.speed in shown] or list(range(len(folds)))
+        summaries = [g.summary(torch.from_numpy(fit.params[at, i])) for i, g in enumerate(genes)]
+        lr_wins = int((fit.p_value[at] <= thresholds["alpha"]).sum())
+        checks = [*_criterion_a(per_speed, fit, thresholds)]
+        checks += [
             (
-                all(
-                    v["reduction_pct"] >= thresholds["min_reduction_pct"]
-                    for v in per_speed.values()
-                ),
-                f"(a) held-out gain below {thresholds['min_reduction_pct']:g} % at some speed",
-            ),
-            (
-                all(
-                    v["transfer_reduction_pct"] >= thresholds["min_transfer_pct"]
-                    for v in per_speed.values()
-                ),
-                "(a) with the other speed's effect genes the held-out gain falls below "
-                f"{thresholds['min_transfer_pct']:g} % at some speed",
-            ),
-            (
-                lr_wins > len(folds) / 2,
+                lr_wins > len(at) / 2,
                 f"(b) bootstrap p ≤ {thresholds['alpha']:g} in only {lr_wins} of "
-                f"{len(folds)} folds",
+                f"{len(at)} folds"
+                + ("" if len(at) == len(folds) else " of the speeds that show it"),
             ),
             (
                 all(
                     v["signature_drop_pct"] >= thresholds["min_signature_drop_pct"]
-                    for v in per_speed.values()
+                    for v in showing or per_speed.values()
                 ),
                 f"(c) residual signature fell by less than {thresholds['min_signature_drop_pct']:g} %",
             ),
@@ -577,7 +669,9 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "heldout_rmse_after_mN": float(after),
                 "reduction_pct": float(100 * (before - after) / before),
                 "per_speed": per_speed,
+                "shown_at_speeds": shown,
                 "lr_wins": lr_wins,
+                "lr_folds": len(at),
                 "p_value_median": float(np.median(fit.p_value)),
                 "params": {g.name: s[0] for g, s in zip(genes, summaries, strict=True)},
                 "params_interval": {

@@ -366,11 +366,23 @@ def other_speed_starts(base: Baseline) -> list[torch.Tensor]:
     return out
 
 
-def polish_from_starts(problem, arms, starts, u_eff, t, targets, iterations: int, log=print):
+def polish_from_starts(
+    problem,
+    arms,
+    starts,
+    u_eff,
+    t,
+    targets,
+    iterations: int,
+    log=print,
+    hold_effect=False,
+    later="another speed's fits",
+):
     """:func:`polish_arms` of every arm from each of ``starts`` (per start, per arm its
     baseline unit genes ``[F, 7]``, or one ``[F, 7]`` for every arm; the effect genes start
-    at ``u_eff``), all in one batched polish; per arm and fold the start that ends with
-    the lower training MSE is kept (``"start"``: its index, 0 the first)."""
+    at ``u_eff``, and stay there with ``hold_effect``), all in one batched polish; per arm
+    and fold the start that ends with the lower training MSE is kept (``"start"``: its
+    index, 0 the first; the log names the arms and folds where a ``later`` start won)."""
     n_arms = len(arms)
     per_start = [s if isinstance(s, list) else [s] * n_arms for s in starts]
     flat = polish_arms(
@@ -382,6 +394,7 @@ def polish_from_starts(problem, arms, starts, u_eff, t, targets, iterations: int
         targets,
         iterations,
         log,
+        hold_effect,
     )
 
     def of_arm(key: str, a: int):  # arm a's result from every start, [S, F, ...]
@@ -402,13 +415,16 @@ def polish_from_starts(problem, arms, starts, u_eff, t, targets, iterations: int
     moved = [(a, p.nonzero()[:, 0].tolist()) for a, p in enumerate(out["start"]) if p.any()]
     for a, folds in moved:
         name = arms[a].name if arms[a] is not None else "the baseline"
-        log(f"joint refit: {name} arm polished best from another speed's fits on folds {folds}")
+        log(f"joint refit: {name} arm polished best from {later} on folds {folds}")
     return out
 
 
-def polish_arms(problem, arms, u_base, u_eff, t, targets, iterations: int, log=print) -> dict:
-    """Levenberg–Marquardt over each arm's baseline and effect genes together, every arm
-    and fold one problem of one batched polish (:func:`torchcell.polish.levenberg_marquardt`).
+def polish_arms(
+    problem, arms, u_base, u_eff, t, targets, iterations: int, log=print, hold_effect=False
+) -> dict:
+    """Levenberg–Marquardt over each arm's baseline and effect genes together (over the
+    baseline genes alone, the effect genes held, with ``hold_effect``), every arm and fold
+    one problem of one batched polish (:func:`torchcell.polish.levenberg_marquardt`).
 
     ``u_base``: per arm the baseline unit genes ``[F, 7]``; ``u_eff``: per arm the effect's
     unit genes ``[F, g]`` (``None`` for the baseline arm); the curves are simulated at
@@ -461,8 +477,16 @@ def polish_arms(problem, arms, u_base, u_eff, t, targets, iterations: int, log=p
             out[i] = (arm.apply(curve, values)[0] if arm else grid_curve(curve)) - targets[k]
         return out
 
-    result = levenberg_marquardt(residual, x0, iterations=iterations, log=log)
-    u = result.u.reshape(n_arms, n_folds, -1)
+    if hold_effect:
+
+        def held(x, row):  # the baseline genes x [n, 7]; the effect's as they started
+            return residual(torch.cat([x, x0[row, n_base:]], 1), row)
+
+        result = levenberg_marquardt(held, x0[:, :n_base], iterations=iterations, log=log)
+        u = torch.cat([result.u, x0[:, n_base:]], 1).reshape(n_arms, n_folds, -1)
+    else:
+        result = levenberg_marquardt(residual, x0, iterations=iterations, log=log)
+        u = result.u.reshape(n_arms, n_folds, -1)
     return {
         "u": [u[a, :, :n_base] for a in range(n_arms)],
         "u_eff": [
@@ -471,6 +495,31 @@ def polish_arms(problem, arms, u_base, u_eff, t, targets, iterations: int, log=p
         ],
         "mse": list(result.cost.reshape(n_arms, n_folds)),
     }
+
+
+def consistency_refit(
+    jf: JointFit, name: str, held: torch.Tensor, iterations: int, log=print
+) -> Baseline:
+    """Every fold's baseline genes refitted with effect ``name``'s genes held at ``held
+    [F, g]`` (:func:`torchcell.diagnose.gap.held_genes`: those of the speeds that show the
+    effect): Levenberg–Marquardt, ``iterations`` of it, from the fold's before arm and from
+    its ``name`` arm, the better end kept. Asks whether a speed that does not show the
+    effect can take it at the strength the others found (:func:`gap.with_consistency`)."""
+    before, arm = jf.before, jf.effects[name]
+    problem = before.problem
+    unit = [
+        ga.encode(b.params, problem.lower, problem.upper).clamp(0.0, 1.0)
+        for b in (before, jf.after[name])
+    ]
+    t = fit_times(before, [arm])
+    targets = fold_targets(problem.folds)
+    polished = polish_from_starts(
+        problem, [arm], [[u] for u in unit], [arm.encode(held).clamp(0.0, 1.0)], t, targets,
+        iterations, log, hold_effect=True, later="its arm's baseline genes",
+    )  # fmt: skip
+    params = problem.params(polished["u"][0])
+    force = simulate_folds(problem, params, torch.arange(len(problem.folds)), before.t_s)
+    return Baseline(problem, params, before.t_s, force)
 
 
 def _key(u: torch.Tensor) -> bytes:

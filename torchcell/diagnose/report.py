@@ -221,6 +221,7 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
                     values_before=values_before,
                 )  # fmt: skip
             )
+        fits = [_consistency(jf, fit, given, polish, log) for fit in fits]
         ranking = gap.judge(fits, base.problem.folds, {**effects.REGISTRY, **arms})
         rounds.append({"given": given.name if given else None, "fit": jf, "ranking": ranking})
         top = next((x for x in ranking if x["verdict"] == "accepted"), None)
@@ -235,6 +236,22 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
                 log(f"round {r + 1}: {', '.join(skipped)} not refitted on top of {given.name}")
             remaining = [e for e in remaining if e.kind != "mechanical"]
     return rounds
+
+
+def _consistency(jf, fit, given, iterations: int, log):
+    """``fit`` with its consistency refit (:func:`torchcell.diagnose.gap.with_consistency`)
+    where some speeds show the effect and others do not; as it is otherwise."""
+    folds = jf.before.problem.folds
+    speeds = [f.speed for f in folds]
+    shown = gap.shown_at(fit, folds)
+    if not 0 < len(shown) < len(set(speeds)):
+        return fit
+    arm = jf.effects[fit.effect]
+    log(f"{fit.effect}: shown at {', '.join(f'{s:g}' for s in shown)} µm/s only; refitting "
+        "the other speeds' baseline genes under its genes there ...")  # fmt: skip
+    held = gap.held_genes(arm, jf.values[fit.effect], speeds, shown, given)
+    refit = joint.consistency_refit(jf, fit.effect, held, iterations, log)
+    return gap.with_consistency(fit, arm, refit, held)
 
 
 def _refit_lines(refit: dict) -> list[str]:
@@ -257,15 +274,11 @@ def _refit_lines(refit: dict) -> list[str]:
 
 def _ranking_table(ranking) -> list[str]:
     lines = [
-        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, with the other speed's genes, signature drop) | bootstrap p ≤ 0.05 in | fitted (median over folds) |",
+        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, with genes carried from the other speeds, signature drop) | bootstrap p ≤ 0.05 in | fitted (median over the folds of the speeds that show it, or all) |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in ranking:
-        per = "; ".join(
-            f"{s}: {v['reduction_pct']:.1f} % ({v['transfer_reduction_pct']:.1f} % with the "
-            f"other speed's genes), {v['signature_drop_pct']:.0f} %"
-            for s, v in r["per_speed"].items()
-        )
+        per = "; ".join(_speed_cell(s, v) for s, v in r["per_speed"].items())
         params = ", ".join(
             f"{k} {v:.3g} [{r['params_interval'][k][0]:.3g}, {r['params_interval'][k][1]:.3g}]"
             for k, v in r["params"].items()
@@ -277,9 +290,21 @@ def _ranking_table(ranking) -> list[str]:
             verdict += f" — cannot be told from {r['confused_with']}; {r['separating_experiment']}"
         lines.append(
             f"| {r['effect']} | {verdict} | {r['heldout_rmse_before_mN']:.4f} → {r['heldout_rmse_after_mN']:.4f} | "
-            f"{r['reduction_pct']:.1f} % | {per} | {r['lr_wins']} folds | {params} |"
+            f"{r['reduction_pct']:.1f} % | {per} | {r['lr_wins']} of {r['lr_folds']} folds | {params} |"
         )
     return lines
+
+
+def _speed_cell(speed: str, v: dict) -> str:
+    """One speed's part of the ranking table's per-speed column."""
+    if "consistent_reduction_pct" in v:  # a speed that does not show the effect
+        carried = (
+            f"{v['consistent_reduction_pct']:.1f} % with the genes of the speeds that show "
+            "it, baseline genes refitted"
+        )
+    else:
+        carried = f"{v['transfer_reduction_pct']:.1f} % with the other speed's genes"
+    return f"{speed}: {v['reduction_pct']:.1f} % ({carried}), {v['signature_drop_pct']:.0f} %"
 
 
 def _detectability_lines(rows) -> list[str]:
