@@ -47,6 +47,8 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
     for v in probe["per_speed"].values():
         assert 0.0 <= v["left_mN"] <= v["change_mN"] + 1e-9 and v["needed_mN"] > 0
         assert v["visible"] == (v["left_mN"] >= v["needed_mN"])
+    visible_at = [float(s) for s, v in probe["per_speed"].items() if v["visible"]]
+    assert probe["visible_at"] == visible_at and probe["visible"] == bool(visible_at)
     assert "What these data can show" in (out / "report.md").read_text()
     lines = []
     again = diagnose(

@@ -204,7 +204,8 @@ def detectability(
     ``folds``, and the baseline refitted to them (:func:`absorption`). It is *visible* at a
     speed where what the baseline leaves of it, removed, would gain criterion (a)'s 5 % of
     that speed's held-out RMSE ``heldout_mN`` (a bias ``≥ VISIBLE_RATIO ×`` the held-out
-    RMSE, the two added in quadrature: an estimate)."""
+    RMSE, the two added in quadrature: an estimate); the effect is ``visible`` if it is
+    at some speed (``visible_at``)."""
     cases = [(n, LADDER[n][-1]) for n in names if n in LADDER]
     depth = {}
     for speed in base_genes:
@@ -229,7 +230,10 @@ def detectability(
                 "effect": name,
                 "probe": values,
                 "per_speed": speeds,
-                "visible": all(v["visible"] for v in speeds.values()),
+                # criterion (a) asks for the gain at one speed at least (the others
+                # need only take the effect's genes)
+                "visible": any(v["visible"] for v in speeds.values()),
+                "visible_at": [float(s) for s, v in speeds.items() if v["visible"]],
             }
         )
     return rows

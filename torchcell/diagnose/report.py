@@ -314,10 +314,10 @@ def _detectability_lines(rows) -> list[str]:
         "Each candidate at a strong probe strength (at or near the edge of its bounds), on clean",
         "curves made from this fit's genes with these data's penetration depths, and the",
         "baseline refitted to them alone, as it was fitted here. What the refit leaves is all",
-        "that any fit can see of the effect. It is *visible* where that, removed, would gain 5 %",
-        "of the held-out RMSE (criterion (a)); a candidate that is not visible even at its probe",
-        "cannot be accepted on data like these, whatever its true size: the baseline genes",
-        "mimic it.",
+        "that any fit can see of the effect. It is *visible* at a speed where that, removed,",
+        "would gain 5 % of the held-out RMSE (criterion (a) asks that of one speed at least); a",
+        "candidate visible at no speed even at its probe cannot be accepted on data like these,",
+        "whatever its true size: the baseline genes mimic it.",
         "",
         "| effect | probe | per speed: change → left by the refit (needed) (mN RMS) | visible |",
         "|---|---|---|---|",
@@ -327,10 +327,16 @@ def _detectability_lines(rows) -> list[str]:
             f"{s}: {v['change_mN']:.4f} → {v['left_mN']:.4f} ({v['needed_mN']:.4f})"
             for s, v in r["per_speed"].items()
         )
-        lines.append(
-            f"| {r['effect']} | {r['probe']} | {per} | {'yes' if r['visible'] else 'no'} |"
-        )
+        lines.append(f"| {r['effect']} | {r['probe']} | {per} | {_visible_cell(r)} |")
     return lines + [""]
+
+
+def _visible_cell(row: dict) -> str:
+    """Where the detectability table's candidate is visible: "no", or the speeds."""
+    if not row["visible"]:
+        return "no"
+    at = row.get("visible_at")  # (older reports: visible at every speed)
+    return "at " + ", ".join(f"{s:g}" for s in at) + " µm/s" if at else "yes"
 
 
 def _markdown(payload, report) -> str:
