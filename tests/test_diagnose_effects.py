@@ -193,32 +193,37 @@ def test_the_filter_is_causal_a_failed_simulation_spoils_only_what_follows():
     assert math.isnan(spoiled[0, 2])
 
 
-def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected():
+def _two_speed_offset_fit(**changes):
+    """Four folds at 100 µm/s and four at 120 µm/s, and an offset's fit on them that halves
+    every held-out RMSE, carries over, passes the bootstrap and flattens the residuals,
+    with ``changes`` made to it."""
     folds = [_fold(k, 0.0, 0.0) for k in range(1, 5)]
     folds += [
         Fold(120.0, k, (), f.grid, f.target, f.target_sd, f.test) for k, f in enumerate(folds)
     ]
     d = np.linspace(0.0, 300.0, 30)
     bumpy, flat = (d, 0.05 * np.sin(d / 30.0)), (d, 0.001 * np.sin(d / 30.0))
+    fit = gap.EffectFit(
+        effect="offset",
+        params=np.zeros((8, 2)),
+        train_mse_before=np.full(8, 1e-3),
+        train_mse_after=np.full(8, 1e-5),
+        test_rmse_before=np.full(8, 0.1),
+        test_rmse_after=np.full(8, 0.05),
+        test_transfer=np.full(8, 0.06),
+        lr=np.full(8, 50.0),
+        p_value=np.full(8, 0.025),
+        residual_before=[bumpy] * 8,
+        residual_after=[flat] * 8,
+    )
+    return folds, dataclasses.replace(fit, **changes)
 
-    def fit(transfer):
-        return gap.EffectFit(
-            effect="offset",
-            params=np.zeros((8, 2)),
-            train_mse_before=np.full(8, 1e-3),
-            train_mse_after=np.full(8, 1e-5),
-            test_rmse_before=np.full(8, 0.1),
-            test_rmse_after=np.full(8, 0.05),
-            test_transfer=np.array(transfer),
-            lr=np.full(8, 50.0),
-            p_value=np.full(8, 0.025),
-            residual_before=[bumpy] * 8,
-            residual_after=[flat] * 8,
-        )
 
-    carries = gap.judge([fit([0.06] * 8)], folds, effects.REGISTRY)[0]
-    assert carries["verdict"] == "accepted"
-    patch = gap.judge([fit([0.06] * 4 + [0.12] * 4)], folds, effects.REGISTRY)[0]
+def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected():
+    folds, carries = _two_speed_offset_fit()
+    assert gap.judge([carries], folds, effects.REGISTRY)[0]["verdict"] == "accepted"
+    _, patch = _two_speed_offset_fit(test_transfer=np.array([0.06] * 4 + [0.12] * 4))
+    patch = gap.judge([patch], folds, effects.REGISTRY)[0]
     assert patch["verdict"] == "rejected" and "other speed" in patch["failed"]
     assert patch["per_speed"]["120"]["transfer_reduction_pct"] == pytest.approx(-20.0)
 
@@ -318,33 +323,20 @@ def test_a_disturbance_is_reported_with_its_amplitude_before_the_moving_average(
 
 
 def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
-    folds = [_fold(k, 0.0, 0.0) for k in range(1, 5)]
-    folds += [
-        Fold(120.0, k, (), f.grid, f.target, f.target_sd, f.test) for k, f in enumerate(folds)
-    ]
-    d = np.linspace(0.0, 300.0, 30)
-    bumpy, flat = (d, 0.05 * np.sin(d / 30.0)), (d, 0.001 * np.sin(d / 30.0))
-
-    def fit(consistent):
-        # A gain at 100 µm/s only; the 120 µm/s folds neither gain nor carry its genes, and
-        # their bootstrap finds nothing.
-        return gap.EffectFit(
-            effect="offset",
-            params=np.zeros((8, 2)),
-            train_mse_before=np.full(8, 1e-3),
-            train_mse_after=np.full(8, 1e-5),
-            test_rmse_before=np.full(8, 0.1),
-            test_rmse_after=np.array([0.05] * 4 + [0.1] * 4),
-            test_transfer=np.full(8, 0.2),
-            lr=np.full(8, 50.0),
-            p_value=np.array([0.025] * 4 + [0.5] * 4),
-            residual_before=[bumpy] * 8,
-            residual_after=[flat] * 4 + [bumpy] * 4,
-            test_consistent=None if consistent is None else np.array([np.nan] * 4 + consistent),
-        )
+    # A gain at 100 µm/s only; the 120 µm/s folds neither gain (their residuals stay) nor
+    # carry its genes, and their bootstrap finds nothing.
+    folds, shown_at_100 = _two_speed_offset_fit(
+        test_rmse_after=np.array([0.05] * 4 + [0.1] * 4),
+        test_transfer=np.full(8, 0.2),
+        p_value=np.array([0.025] * 4 + [0.5] * 4),
+    )
+    residuals = shown_at_100.residual_after[:4] + shown_at_100.residual_before[4:]
+    shown_at_100 = dataclasses.replace(shown_at_100, residual_after=residuals)
 
     def judged(consistent):
-        return gap.judge([fit(consistent)], folds, effects.REGISTRY)[0]
+        held = None if consistent is None else np.array([np.nan] * 4 + consistent)
+        fit = dataclasses.replace(shown_at_100, test_consistent=held)
+        return gap.judge([fit], folds, effects.REGISTRY)[0]
 
     unrefitted = judged(None)  # as before: a gain at every speed is asked for
     assert unrefitted["verdict"] == "rejected" and "below 5 %" in unrefitted["failed"]
