@@ -222,3 +222,34 @@ def test_the_consistency_refit_moves_the_baseline_genes_under_the_held_effect():
     everywhere = dataclasses.replace(fit, test_rmse_after=np.full(4, 0.05))
     for shown in (nowhere, everywhere):
         assert report._consistency(jf, shown, None, 15, quiet) is shown
+
+
+def test_after_a_mechanical_effect_is_accepted_an_output_effect_is_refitted_on_top():
+    # Round 2 of a diagnosis that accepted stiffening: every arm is then mechanical (the
+    # composed stiffening+offset simulates, then shifts), and the bootstrap refits the
+    # given stiffening too.
+    folds = _folds(2)
+    base = _absorbed_baseline(folds)
+    stiff, offset = effects.get("stiffening"), effects.get("offset")
+    outer = ga.GAConfig(population=4, max_generations=2, tolerance=0.0)
+    inner = ga.GAConfig(population=6, max_generations=2, tolerance=0.0)
+    given = torch.full((2, 1), TRUE_BETA, dtype=torch.float64)
+    jf = joint.joint_refit(
+        base, [offset], outer, inner, seed=0, polish=3, given=stiff, given_values=given,
+        log=lambda *_: None,
+    )  # fmt: skip
+    both = jf.effects["stiffening+offset"]
+    assert both.kind == "mechanical"
+    # The given stiffening is kept (the before arm fits at least as well as the power law
+    # alone), and the composed arm contains it.
+    assert (jf.mse["stiffening+offset"] <= jf.mse[None]).all()
+    jacobian = gap.baseline_jacobian(jf.before, effect=stiff, values=jf.values[None])
+    cfg = ga.GAConfig(population=6, max_generations=2, tolerance=0.0)
+    judged = gap.assess(
+        jf.before, jf.after["stiffening+offset"], both, jf.values["stiffening+offset"],
+        jf.mse[None], jf.mse["stiffening+offset"], cfg, seed=0, n_rep=3, jacobian=jacobian,
+        given=stiff, values_before=effects.with_null_rest(both, jf.values[None]),
+    )  # fmt: skip
+    assert np.isfinite(judged.test_rmse_after).all() and np.isfinite(judged.p_value).all()
+    # Noise-free stiffened data: the before arm (the given stiffening) already fits it.
+    assert (judged.test_rmse_before < 0.01).all()

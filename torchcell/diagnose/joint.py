@@ -200,9 +200,11 @@ def joint_refit(
         rows = [s.u[fo, me] for s, (fo, me) in zip(searches, pending, strict=True)]
         # The output arms' individuals in one batch (a mechanical arm simulates its own).
         plain = [a for a, arm in enumerate(arms) if not _searches_effect(arm)]
-        fold_all = torch.cat([pending[a][0] for a in plain])
-        u_all = torch.cat([rows[a] for a in plain])
-        force = simulate_folds(problem, problem.params(u_all), fold_all, t) if len(u_all) else None
+        force = None  # (none after a mechanical effect is given: every arm is mechanical)
+        if plain and sum(len(rows[a]) for a in plain):
+            fold_all = torch.cat([pending[a][0] for a in plain])
+            u_all = torch.cat([rows[a] for a in plain])
+            force = simulate_folds(problem, problem.params(u_all), fold_all, t)
         start_row = 0
         for a, (arm, (fo, _), u) in enumerate(zip(arms, pending, rows, strict=True)):
             if _searches_effect(arm):
@@ -210,7 +212,7 @@ def joint_refit(
                     f = _evaluate_mechanical(base, arm, u, fo, targets[fo], t, found[a])
                     searches[a].generation(lambda u, fold, f=f: f)
                 continue
-            f_arm = force[start_row : start_row + len(u)]
+            f_arm = None if force is None else force[start_row : start_row + len(u)]
             start_row += len(u)
             if searches[a].done:
                 continue
