@@ -10,7 +10,7 @@ import torch
 
 from torchcell import ga
 from torchcell.data import IndentationSeries
-from torchcell.diagnose import effects, gap
+from torchcell.diagnose import effects, gap, report
 from torchcell.loocv import Fold
 
 T = torch.arange(0, 401, dtype=torch.float64) * 0.01  # 4 s at 10 ms
@@ -346,5 +346,7 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     assert (takes_it["lr_wins"], takes_it["lr_folds"]) == (4, 4)
     assert takes_it["per_speed"]["120"]["consistent_reduction_pct"] == pytest.approx(-0.5)
     assert "consistent_reduction_pct" not in takes_it["per_speed"]["100"]
+    (line,) = report._ranking_table([takes_it])[2:]
+    assert "accepted (shown at 100 µm/s only)" in line and "not asked" in line
     refutes = judged([0.103] * 4)  # a 3 % loss: the 120 µm/s data speak against it
     assert refutes["verdict"] == "rejected" and "shown at some speeds only" in refutes["failed"]

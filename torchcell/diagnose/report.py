@@ -278,7 +278,8 @@ def _ranking_table(ranking) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
     for r in ranking:
-        per = "; ".join(_speed_cell(s, v) for s, v in r["per_speed"].items())
+        partial = any("consistent_reduction_pct" in v for v in r["per_speed"].values())
+        per = "; ".join(_speed_cell(s, v, partial) for s, v in r["per_speed"].items())
         params = ", ".join(
             f"{k} {v:.3g} [{r['params_interval'][k][0]:.3g}, {r['params_interval'][k][1]:.3g}]"
             for k, v in r["params"].items()
@@ -286,6 +287,8 @@ def _ranking_table(ranking) -> list[str]:
         if r.get("amplitude_before_smoothing_mN") is not None:
             params += f"; A before the moving average {r['amplitude_before_smoothing_mN']:.3g} mN"
         verdict = r["verdict"] + (f" — {r['failed']}" if r.get("failed") else "")
+        if partial:
+            verdict += f" (shown at {', '.join(f'{s:g}' for s in r['shown_at_speeds'])} µm/s only)"
         if r["verdict"] == "ambiguous":
             verdict += f" — cannot be told from {r['confused_with']}; {r['separating_experiment']}"
         lines.append(
@@ -295,8 +298,9 @@ def _ranking_table(ranking) -> list[str]:
     return lines
 
 
-def _speed_cell(speed: str, v: dict) -> str:
-    """One speed's part of the ranking table's per-speed column."""
+def _speed_cell(speed: str, v: dict, partial: bool) -> str:
+    """One speed's part of the ranking table's per-speed column; ``partial``: some speeds
+    show the effect and others not (what is carried between them then differs)."""
     if "consistent_reduction_pct" in v:  # a speed that does not show the effect
         carried = (
             f"{v['consistent_reduction_pct']:.1f} % with the genes of the speeds that show "
@@ -304,6 +308,8 @@ def _speed_cell(speed: str, v: dict) -> str:
         )
     else:
         carried = f"{v['transfer_reduction_pct']:.1f} % with the other speed's genes"
+        if partial:  # from a speed that cannot fix the genes: not asked (criterion (a))
+            carried += ", not asked"
     return f"{speed}: {v['reduction_pct']:.1f} % ({carried}), {v['signature_drop_pct']:.0f} %"
 
 
