@@ -201,6 +201,24 @@ def test_a_nonfinite_individual_gives_nonfinite_output_and_leaves_its_batch_mate
     assert torch.equal(new.x[keep], good.x[keep]) and torch.equal(new.v[keep], good.v[keep])
 
 
+def test_a_division_by_zero_spoils_only_its_individual():
+    # kappa = 0 divides by zero in the pressure (a bad row, found in a bootstrap's table):
+    # that row's step is non-finite, for the guard to mark, and the batch goes on.
+    mesh = build_mesh(6, 12, dtype=torch.float64)
+    config = ModelConfig()
+    geo = axisym.axisym_geometry(mesh, config)
+    p = _cohort(batch=2, seed=3)
+    speed = torch.full((p.shape[0],), 100.0, dtype=torch.float64)
+    state = axisym.initial_state(geo, speed)
+    good, _ = axisym.semi_implicit_step(state, p, speed, geo, config, 1e-2, backend="kernel")
+    bad = p.clone()
+    bad[1, KAPPA] = 0.0
+    new, _ = axisym.semi_implicit_step(state, bad, speed, geo, config, 1e-2, backend="kernel")
+    assert not torch.isfinite(new.v[1]).all()
+    keep = torch.arange(p.shape[0]) != 1
+    assert torch.equal(new.x[keep], good.x[keep]) and torch.equal(new.v[keep], good.v[keep])
+
+
 def test_backend_errors_name_the_flag_and_what_was_expected():
     mesh = build_mesh(4, 8, dtype=torch.float64)
     config = ModelConfig()

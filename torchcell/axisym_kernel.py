@@ -48,8 +48,13 @@ def usable(*tensors: torch.Tensor) -> bool:
     return available() and all(t.device.type == "cpu" and not t.requires_grad for t in tensors)
 
 
+# error_model="numpy": a division by zero gives inf or NaN, which the guard marks in that
+# individual, where Python's model raises ZeroDivisionError for the whole batch.
+JIT_OPTIONS = {"cache": True, "error_model": "numpy"}
+
+
 def _jit(fn):
-    return numba.njit(cache=True)(fn) if numba is not None else fn
+    return numba.njit(**JIT_OPTIONS)(fn) if numba is not None else fn
 
 
 def _prange(n):  # pragma: no cover - replaced by numba.prange inside the compiled loop
@@ -691,8 +696,8 @@ def _top_force_batch(q, qd, params, speed, t, internal, model, out):
 
 if numba is not None:
     _prange = numba.prange  # noqa: F811 - the compiled loop runs its individuals in parallel
-    _step_batch = numba.njit(cache=True, parallel=True)(_step_batch)
-    _top_force_batch = numba.njit(cache=True, parallel=True)(_top_force_batch)
+    _step_batch = numba.njit(parallel=True, **JIT_OPTIONS)(_step_batch)
+    _top_force_batch = numba.njit(parallel=True, **JIT_OPTIONS)(_top_force_batch)
 
 
 def _numpy(t: torch.Tensor) -> np.ndarray:
