@@ -340,6 +340,7 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
 
     unrefitted = judged(None)  # as before: a gain at every speed is asked for
     assert unrefitted["verdict"] == "rejected" and "below 5 %" in unrefitted["failed"]
+    assert unrefitted["lr_folds"] == 8  # ... and (b) is counted over every fold
     takes_it = judged([0.1005] * 4)  # the 120 µm/s folds take its genes at a 0.5 % loss
     assert takes_it["verdict"] == "accepted"
     assert takes_it["shown_at_speeds"] == [100.0]
@@ -350,3 +351,12 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     assert "accepted (shown at 100 µm/s only)" in line and "not asked" in line
     refutes = judged([0.103] * 4)  # a 3 % loss: the 120 µm/s data speak against it
     assert refutes["verdict"] == "rejected" and "shown at some speeds only" in refutes["failed"]
+    # A held-out prediction that failed at 120 µm/s does not make it a speed that "does not
+    # show" the effect: it is rejected.
+    after = shown_at_100.test_rmse_after.copy()
+    after[5] = np.nan
+    failed = dataclasses.replace(
+        shown_at_100, test_rmse_after=after, test_consistent=np.full(8, 0.1)
+    )
+    failed = gap.judge([failed], folds, effects.REGISTRY)[0]
+    assert failed["verdict"] == "rejected" and "prediction failed" in failed["failed"]

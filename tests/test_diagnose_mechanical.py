@@ -206,18 +206,17 @@ def test_the_consistency_refit_moves_the_baseline_genes_under_the_held_effect():
     # ... and with β held at 0 they stay an unstiffened power law: the held gene did not move.
     plain = joint.consistency_refit(jf, "stiffening", 0 * held, iterations=15, log=quiet)
     assert (plain.params[:, 1] - TRUE_P).abs().min() > 0.1
-    # The held-out RMSE of the refit is reported where the effect is not shown.
+    # The held-out RMSE of the refit, for the judge to read where the effect is not shown.
     fit = gap.EffectFit(
         "stiffening", values.numpy(), *[np.ones(4)] * 2, np.full(4, 0.1), np.array([0.05] * 2 + [0.1] * 2),
         np.zeros(4), np.zeros(4), np.zeros(4), [], [],
     )  # fmt: skip
     judged = gap.with_consistency(fit, stiff, refit, held)
-    assert np.isnan(judged.test_consistent[:2]).all()
-    assert (judged.test_consistent[2:] < 0.01).all()  # it fits the 120 µm/s embryos too
+    assert (judged.test_consistent < 0.01).all()  # it fits the 120 µm/s embryos too
     # The report makes that refit only where some speeds show the effect and others not.
     jf.values["stiffening"] = values
     made = report._consistency(jf, fit, None, 15, quiet).test_consistent
-    np.testing.assert_array_equal(made, judged.test_consistent)  # (NaN where it is shown)
+    np.testing.assert_array_equal(made, judged.test_consistent)
     nowhere = dataclasses.replace(fit, test_rmse_after=np.full(4, 0.1))
     everywhere = dataclasses.replace(fit, test_rmse_after=np.full(4, 0.05))
     for shown in (nowhere, everywhere):

@@ -32,7 +32,8 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     it: their folds' baseline genes are refitted with the effect genes held at the median
     of the showing speeds' folds (:func:`torchcell.diagnose.joint.consistency_refit`), and
     their held-out RMSE may rise by at most ``max_consistency_loss_pct``; (b) and (c) are
-    then asked of the showing speeds' folds. (Added after the validation's clear
+    then asked of the showing speeds' folds. Joint refits only (the report makes the
+    refit); after a profile fit every speed must show the gain. (Added after the validation's clear
     stiffening cohorts, found at 100 µm/s and rejected for no gain at 120 µm/s, where
     the generating genes leave little to stiffen: post hoc, see the README's validation);
 (b) a comparison that pays for the extra genes: a parametric bootstrap of the likelihood
@@ -208,9 +209,9 @@ class EffectFit:
     p_value: np.ndarray  # [F] its parametric-bootstrap p-value
     residual_before: list
     residual_after: list
-    # [F] held-out RMSE where the speeds that show the effect fix its genes and the others'
-    # baseline genes are refitted under them (:func:`with_consistency`); NaN on the folds
-    # of the speeds that show it, None where no such refit was made.
+    # [F] held-out RMSE with the effect genes held at the median of the speeds that show it
+    # and the baseline genes refitted under them (:func:`with_consistency`); None where no
+    # such refit was made.
     test_consistent: np.ndarray | None = None
 
 
@@ -512,16 +513,13 @@ def held_genes(
 
 
 def with_consistency(fit: EffectFit, effect: Effect, refit: Baseline, held: torch.Tensor):
-    """``fit`` with its consistency refit's held-out RMSE (``test_consistent``): ``refit``
-    the baseline genes refitted with ``effect``'s genes held at ``held [F, g]``
-    (:func:`held_genes`; :func:`torchcell.diagnose.joint.consistency_refit`), reported on
-    the folds of the speeds that do not show the effect."""
-    shown = shown_at(fit, refit.problem.folds)
+    """``fit`` with its consistency refit's held-out RMSE on every fold
+    (``test_consistent``): ``refit`` the baseline genes refitted with ``effect``'s genes
+    held at ``held [F, g]`` (:func:`held_genes`;
+    :func:`torchcell.diagnose.joint.consistency_refit`). :func:`judge` reads it at the
+    speeds that do not show the effect."""
     predicted = _heldout_predictions(effect, [(refit, held)])
-    rmse = [
-        math.nan if f.speed in shown else _heldout_rmse(f, p)
-        for f, (p,) in zip(refit.problem.folds, predicted, strict=True)
-    ]
+    rmse = [_heldout_rmse(f, p) for f, (p,) in zip(refit.problem.folds, predicted, strict=True)]
     return replace(fit, test_consistent=np.array(rmse))
 
 
@@ -572,7 +570,7 @@ def _unsmoothed_amplitude(fit: EffectFit, genes, folds) -> float | None:
     return float(np.median(amp[keep] / gains[keep])) if keep.any() else None
 
 
-def _criterion_a(per_speed: dict, fit: EffectFit, thresholds) -> list[tuple[bool, str]]:
+def _criterion_a(per_speed: dict, thresholds) -> list[tuple[bool, str]]:
     """Criterion (a)'s checks ``(passed, why not)``. Every speed shows the effect (a gain of
     ``min_reduction_pct``): each speed's folds keep their held-out gain, within
     ``min_transfer_pct``, with the other speeds' median effect genes. Some speeds show it:
@@ -581,8 +579,11 @@ def _criterion_a(per_speed: dict, fit: EffectFit, thresholds) -> list[tuple[bool
     ``max_consistency_loss_pct`` of its held-out RMSE; the speeds that do not show it
     cannot fix the genes, so nothing is carried from them."""
     need = thresholds["min_reduction_pct"]
+    if not all(math.isfinite(v["reduction_pct"]) for v in per_speed.values()):
+        return [(False, "(a) the held-out prediction failed at some speed")]
     shows = [v["shows_effect"] for v in per_speed.values()]
-    if not any(shows) or (not all(shows) and fit.test_consistent is None):
+    partial = any("consistent_reduction_pct" in v for v in per_speed.values())
+    if not any(shows) or (not all(shows) and not partial):
         return [(False, f"(a) held-out gain below {need:g} % at some speed")]
     if all(shows):
         ok = all(
@@ -615,6 +616,9 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
     rows = []
     for fit in fits:
         shown = shown_at(fit, folds, thresholds)
+        # Shown at some speeds only, and refitted at the others: (b), (c) and the fitted
+        # genes on the showing speeds' folds (the others cannot fix its genes); else all.
+        partial = 0 < len(shown) < len(speeds) and fit.test_consistent is not None
         per_speed = {}
         for s in speeds:
             idx = [k for k, f in enumerate(folds) if f.speed == s]
@@ -631,19 +635,17 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "signature_after_mN": sig_a,
                 "signature_drop_pct": float(100 * (sig_b - sig_a) / sig_b) if sig_b > 0 else 0.0,
             }
-            if fit.test_consistent is not None and s not in shown:
+            if partial and s not in shown:
                 c = fit.test_consistent[idx].mean()
                 per_speed[f"{s:g}"]["consistent_rmse_after_mN"] = float(c)
                 per_speed[f"{s:g}"]["consistent_reduction_pct"] = float(100 * (b - c) / b)
         before, after = fit.test_rmse_before.mean(), fit.test_rmse_after.mean()
         genes = effects[fit.effect].genes
-        showing = [v for v in per_speed.values() if v["shows_effect"]]
-        # (b) and the fitted genes on the folds of the speeds that show the effect (all
-        # folds if none does): the others cannot fix its genes
-        at = [k for k, f in enumerate(folds) if f.speed in shown] or list(range(len(folds)))
+        showing = [v for v in per_speed.values() if v["shows_effect"] or not partial]
+        at = [k for k, f in enumerate(folds) if f.speed in shown or not partial]
         summaries = [g.summary(torch.from_numpy(fit.params[at, i])) for i, g in enumerate(genes)]
         lr_wins = int((fit.p_value[at] <= thresholds["alpha"]).sum())
-        checks = [*_criterion_a(per_speed, fit, thresholds)]
+        checks = [*_criterion_a(per_speed, thresholds)]
         checks += [
             (
                 lr_wins > len(at) / 2,
@@ -653,8 +655,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
             ),
             (
                 all(
-                    v["signature_drop_pct"] >= thresholds["min_signature_drop_pct"]
-                    for v in showing or per_speed.values()
+                    v["signature_drop_pct"] >= thresholds["min_signature_drop_pct"] for v in showing
                 ),
                 f"(c) residual signature fell by less than {thresholds['min_signature_drop_pct']:g} %",
             ),

@@ -240,7 +240,10 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
 
 def _consistency(jf, fit, given, iterations: int, log):
     """``fit`` with its consistency refit (:func:`torchcell.diagnose.gap.with_consistency`)
-    where some speeds show the effect and others do not; as it is otherwise."""
+    where some speeds show the effect and others do not; as it is otherwise. The refit
+    runs ``iterations`` of Levenberg–Marquardt (the polish's; with 0 it only picks the
+    better of its two starts). A later round starts from each fold's own joint-refit genes,
+    not from this refit's (its GA and polish refit them anyway)."""
     folds = jf.before.problem.folds
     speeds = [f.speed for f in folds]
     shown = gap.shown_at(fit, folds)
