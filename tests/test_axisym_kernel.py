@@ -184,7 +184,11 @@ def test_a_float32_state_is_stepped_in_float64_and_stored_back_in_float32():
     assert torch.equal(f_low, f_high.float())
 
 
-def test_a_nonfinite_individual_gives_nonfinite_output_and_leaves_its_batch_mates_alone():
+@pytest.mark.parametrize("fault", ["nan_coordinate", "zero_kappa"])
+def test_a_broken_individual_gives_nonfinite_output_and_leaves_its_batch_mates_alone(fault):
+    # A NaN coordinate, or kappa = 0, which divides by zero in the pressure (a bad row, found
+    # in a bootstrap's table; numba's numpy error model gives inf there, where Python's
+    # raises for the whole batch): that row's step is non-finite, for the guard to mark.
     mesh = build_mesh(6, 12, dtype=torch.float64)
     config = ModelConfig()
     geo = axisym.axisym_geometry(mesh, config)
@@ -192,28 +196,13 @@ def test_a_nonfinite_individual_gives_nonfinite_output_and_leaves_its_batch_mate
     speed = torch.full((p.shape[0],), 100.0, dtype=torch.float64)
     state = axisym.initial_state(geo, speed)
     good, _ = axisym.semi_implicit_step(state, p, speed, geo, config, 1e-2, backend="kernel")
-    x = state.x.clone()
-    x[1, 0] = float("nan")
+    bad_p, x = p.clone(), state.x.clone()
+    if fault == "nan_coordinate":
+        x[1, 0] = float("nan")
+    else:
+        bad_p[1, KAPPA] = 0.0
     broken = State(x=x, v=state.v, t=state.t, status=state.status)
-    new, _ = axisym.semi_implicit_step(broken, p, speed, geo, config, 1e-2, backend="kernel")
-    assert not torch.isfinite(new.v[1]).all()
-    keep = torch.arange(p.shape[0]) != 1
-    assert torch.equal(new.x[keep], good.x[keep]) and torch.equal(new.v[keep], good.v[keep])
-
-
-def test_a_division_by_zero_spoils_only_its_individual():
-    # kappa = 0 divides by zero in the pressure (a bad row, found in a bootstrap's table):
-    # that row's step is non-finite, for the guard to mark, and the batch goes on.
-    mesh = build_mesh(6, 12, dtype=torch.float64)
-    config = ModelConfig()
-    geo = axisym.axisym_geometry(mesh, config)
-    p = _cohort(batch=2, seed=3)
-    speed = torch.full((p.shape[0],), 100.0, dtype=torch.float64)
-    state = axisym.initial_state(geo, speed)
-    good, _ = axisym.semi_implicit_step(state, p, speed, geo, config, 1e-2, backend="kernel")
-    bad = p.clone()
-    bad[1, KAPPA] = 0.0
-    new, _ = axisym.semi_implicit_step(state, bad, speed, geo, config, 1e-2, backend="kernel")
+    new, _ = axisym.semi_implicit_step(broken, bad_p, speed, geo, config, 1e-2, backend="kernel")
     assert not torch.isfinite(new.v[1]).all()
     keep = torch.arange(p.shape[0]) != 1
     assert torch.equal(new.x[keep], good.x[keep]) and torch.equal(new.v[keep], good.v[keep])
