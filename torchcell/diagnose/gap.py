@@ -498,6 +498,13 @@ def shown_at(fit: EffectFit, folds, thresholds=THRESHOLDS) -> list[float]:
     return out
 
 
+def shown_at_some_only(fit: EffectFit, folds, thresholds=THRESHOLDS) -> list[float]:
+    """:func:`shown_at`'s speeds where some speeds show the effect and others not (where a
+    consistency refit is asked for); ``[]`` where every speed or none shows it."""
+    shown = shown_at(fit, folds, thresholds)
+    return shown if len(shown) < len({f.speed for f in folds}) else []
+
+
 def held_genes(
     effect: Effect, values: torch.Tensor, speeds: list[float], shown: list[float], given=None
 ) -> torch.Tensor:
@@ -570,8 +577,9 @@ def _unsmoothed_amplitude(fit: EffectFit, genes, folds) -> float | None:
     return float(np.median(amp[keep] / gains[keep])) if keep.any() else None
 
 
-def _criterion_a(per_speed: dict, thresholds) -> list[tuple[bool, str]]:
-    """Criterion (a)'s checks ``(passed, why not)``. Every speed shows the effect (a gain of
+def _criterion_a(per_speed: dict, partial: bool, thresholds) -> tuple[bool, str]:
+    """Criterion (a)'s check ``(passed, why not)``; ``partial``: some speeds show the effect,
+    the others were refitted under its genes. Every speed shows the effect (a gain of
     ``min_reduction_pct``): each speed's folds keep their held-out gain, within
     ``min_transfer_pct``, with the other speeds' median effect genes. Some speeds show it:
     at each other speed the consistency refit (its baseline genes refitted under the
@@ -580,34 +588,27 @@ def _criterion_a(per_speed: dict, thresholds) -> list[tuple[bool, str]]:
     cannot fix the genes, so nothing is carried from them."""
     need = thresholds["min_reduction_pct"]
     if not all(math.isfinite(v["reduction_pct"]) for v in per_speed.values()):
-        return [(False, "(a) the held-out prediction failed at some speed")]
+        return False, "(a) the held-out prediction failed at some speed"
     shows = [v["shows_effect"] for v in per_speed.values()]
-    partial = any("consistent_reduction_pct" in v for v in per_speed.values())
     if not any(shows) or (not all(shows) and not partial):
-        return [(False, f"(a) held-out gain below {need:g} % at some speed")]
+        return False, f"(a) held-out gain below {need:g} % at some speed"
     if all(shows):
         ok = all(
             v["transfer_reduction_pct"] >= thresholds["min_transfer_pct"]
             for v in per_speed.values()
         )
-        return [
-            (
-                ok,
-                "(a) with the other speed's effect genes the held-out gain falls below "
-                f"{thresholds['min_transfer_pct']:g} % at some speed",
-            )
-        ]
+        return ok, (
+            "(a) with the other speed's effect genes the held-out gain falls below "
+            f"{thresholds['min_transfer_pct']:g} % at some speed"
+        )
     loss = thresholds["max_consistency_loss_pct"]
     ok = all(
         v["consistent_reduction_pct"] >= -loss for v in per_speed.values() if not v["shows_effect"]
     )
-    return [
-        (
-            ok,
-            f"(a) shown at some speeds only, and at another the held-out RMSE rises by more "
-            f"than {loss:g} % with their effect genes, its baseline genes refitted",
-        )
-    ]
+    return ok, (
+        f"(a) shown at some speeds only, and at another the held-out RMSE rises by more "
+        f"than {loss:g} % with their effect genes, its baseline genes refitted"
+    )
 
 
 def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[dict]:
@@ -618,7 +619,9 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
         shown = shown_at(fit, folds, thresholds)
         # Shown at some speeds only, and refitted at the others: (b), (c) and the fitted
         # genes on the showing speeds' folds (the others cannot fix its genes); else all.
-        partial = 0 < len(shown) < len(speeds) and fit.test_consistent is not None
+        partial = (
+            bool(shown_at_some_only(fit, folds, thresholds)) and fit.test_consistent is not None
+        )
         per_speed = {}
         for s in speeds:
             idx = [k for k, f in enumerate(folds) if f.speed == s]
@@ -645,8 +648,8 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
         at = [k for k, f in enumerate(folds) if f.speed in shown or not partial]
         summaries = [g.summary(torch.from_numpy(fit.params[at, i])) for i, g in enumerate(genes)]
         lr_wins = int((fit.p_value[at] <= thresholds["alpha"]).sum())
-        checks = [*_criterion_a(per_speed, thresholds)]
-        checks += [
+        checks = [
+            _criterion_a(per_speed, partial, thresholds),
             (
                 lr_wins > len(at) / 2,
                 f"(b) bootstrap p ≤ {thresholds['alpha']:g} in only {lr_wins} of "

@@ -245,14 +245,13 @@ def _consistency(jf, fit, given, iterations: int, log):
     better of its two starts). A later round starts from each fold's own joint-refit genes,
     not from this refit's (its GA and polish refit them anyway)."""
     folds = jf.before.problem.folds
-    speeds = [f.speed for f in folds]
-    shown = gap.shown_at(fit, folds)
-    if not 0 < len(shown) < len(set(speeds)):
+    shown = gap.shown_at_some_only(fit, folds)
+    if not shown:
         return fit
     arm = jf.effects[fit.effect]
     log(f"{fit.effect}: shown at {', '.join(f'{s:g}' for s in shown)} µm/s only; refitting "
         "the other speeds' baseline genes under its genes there ...")  # fmt: skip
-    held = gap.held_genes(arm, jf.values[fit.effect], speeds, shown, given)
+    held = gap.held_genes(arm, jf.values[fit.effect], [f.speed for f in folds], shown, given)
     refit = joint.consistency_refit(jf, fit.effect, held, iterations, log)
     return gap.with_consistency(fit, arm, refit, held)
 
