@@ -6,7 +6,14 @@ import pytest
 import torch
 
 from torchcell import ga
-from torchcell.diagnose.absorption import VISIBLE_RATIO, Absorption, absorption, clean_targets
+from torchcell.diagnose import gap
+from torchcell.diagnose.absorption import (
+    VISIBLE_RATIO,
+    Absorption,
+    absorption,
+    clean_targets,
+    visible_ratio,
+)
 from torchcell.loocv import Problem
 from torchcell.mesh import build_mesh
 from torchcell.params import make_params
@@ -74,7 +81,9 @@ def test_absorbed_share_and_errors(mesh):
         absorption([(None, None)], GENES, mesh, TINY, restarts=0)
 
 
-def test_visible_means_removing_the_bias_would_gain_criterion_a_five_percent():
+def test_visible_means_removing_the_bias_would_gain_criterion_a_floor():
     s = 0.06
     b = VISIBLE_RATIO * s
-    assert 1.0 - s / math.hypot(s, b) == pytest.approx(0.05, abs=1e-12)
+    floor = gap.THRESHOLDS["min_reduction_pct"] / 100
+    assert 1.0 - s / math.hypot(s, b) == pytest.approx(floor, abs=1e-12)
+    assert visible_ratio(5.0) == pytest.approx(0.3287, abs=1e-4)  # the old fixed 5 %

@@ -1,6 +1,7 @@
 """Candidate effects: exact null, the right shape, and a planted effect found by the refit."""
 
 import dataclasses
+import itertools
 import math
 from types import SimpleNamespace
 
@@ -101,8 +102,8 @@ def _fold(k, d0, f0):
 
 
 def test_a_planted_touch_point_offset_is_recovered_accepted_and_a_wrong_effect_rejected():
-    folds = [_fold(k, d0=12.0, f0=0.02) for k in range(1, 5)]
-    base = gap.Baseline(SimpleNamespace(folds=folds), None, T, _quadratic(SPEED * T).expand(4, -1))
+    folds = [_fold(k, d0=12.0, f0=0.02) for k in range(1, 7)]  # 6: the paired test's p ≥ 2⁻ⁿ
+    base = gap.Baseline(SimpleNamespace(folds=folds), None, T, _quadratic(SPEED * T).expand(6, -1))
     cfg = ga.GAConfig(population=30, max_generations=40, tolerance=0.0)
     fits = [gap.fit_effect(base, effects.get(n), cfg, seed=1) for n in ("offset", "sensor_filter")]
     offset = fits[0]
@@ -153,22 +154,22 @@ def test_the_bootstrap_finds_no_offset_in_correlated_noise_but_a_planted_one():
 
 
 def test_two_effects_with_close_gains_are_ambiguous_and_name_each_other():
-    folds = [_fold(k, d0=0.0, f0=0.0) for k in range(1, 5)]
+    folds = [_fold(k, d0=0.0, f0=0.0) for k in range(1, 7)]
     d = np.linspace(0.0, 300.0, 30)
-    bumpy = [(d, 0.05 * np.sin(d / 30.0))] * 4
-    flat = [(d, 0.001 * np.sin(d / 30.0))] * 4
+    bumpy = [(d, 0.05 * np.sin(d / 30.0))] * 6
+    flat = [(d, 0.001 * np.sin(d / 30.0))] * 6
 
     def fit(name, after):
         return gap.EffectFit(
             effect=name,
-            params=np.zeros((4, len(effects.REGISTRY[name].genes))),
-            train_mse_before=np.full(4, 1e-3),
-            train_mse_after=np.full(4, 1e-5),
-            test_rmse_before=np.full(4, 0.1),
-            test_rmse_after=np.full(4, after),
-            test_transfer=np.full(4, after),
-            lr=np.full(4, 50.0),
-            p_value=np.full(4, 0.025),
+            params=np.zeros((6, len(effects.REGISTRY[name].genes))),
+            train_mse_before=np.full(6, 1e-3),
+            train_mse_after=np.full(6, 1e-5),
+            test_rmse_before=np.full(6, 0.1),
+            test_rmse_after=np.full(6, after),
+            test_transfer=np.full(6, after),
+            lr=np.full(6, 50.0),
+            p_value=np.full(6, 0.025),
             residual_before=bumpy,
             residual_after=flat,
         )
@@ -194,10 +195,10 @@ def test_the_filter_is_causal_a_failed_simulation_spoils_only_what_follows():
 
 
 def _two_speed_offset_fit(**changes):
-    """Four folds at 100 µm/s and four at 120 µm/s, and an offset's fit on them that halves
+    """Six folds at 100 µm/s and six at 120 µm/s, and an offset's fit on them that halves
     every held-out RMSE, carries over, passes the bootstrap and flattens the residuals,
     with ``changes`` made to it."""
-    folds = [_fold(k, 0.0, 0.0) for k in range(1, 5)]
+    folds = [_fold(k, 0.0, 0.0) for k in range(1, 7)]
     folds += [
         Fold(120.0, k, (), f.grid, f.target, f.target_sd, f.test) for k, f in enumerate(folds)
     ]
@@ -205,16 +206,16 @@ def _two_speed_offset_fit(**changes):
     bumpy, flat = (d, 0.05 * np.sin(d / 30.0)), (d, 0.001 * np.sin(d / 30.0))
     fit = gap.EffectFit(
         effect="offset",
-        params=np.zeros((8, 2)),
-        train_mse_before=np.full(8, 1e-3),
-        train_mse_after=np.full(8, 1e-5),
-        test_rmse_before=np.full(8, 0.1),
-        test_rmse_after=np.full(8, 0.05),
-        test_transfer=np.full(8, 0.06),
-        lr=np.full(8, 50.0),
-        p_value=np.full(8, 0.025),
-        residual_before=[bumpy] * 8,
-        residual_after=[flat] * 8,
+        params=np.zeros((12, 2)),
+        train_mse_before=np.full(12, 1e-3),
+        train_mse_after=np.full(12, 1e-5),
+        test_rmse_before=np.full(12, 0.1),
+        test_rmse_after=np.full(12, 0.05),
+        test_transfer=np.full(12, 0.06),
+        lr=np.full(12, 50.0),
+        p_value=np.full(12, 0.025),
+        residual_before=[bumpy] * 12,
+        residual_after=[flat] * 12,
     )
     return folds, dataclasses.replace(fit, **changes)
 
@@ -222,7 +223,7 @@ def _two_speed_offset_fit(**changes):
 def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected():
     folds, carries = _two_speed_offset_fit()
     assert gap.judge([carries], folds, effects.REGISTRY)[0]["verdict"] == "accepted"
-    _, patch = _two_speed_offset_fit(test_transfer=np.array([0.06] * 4 + [0.12] * 4))
+    _, patch = _two_speed_offset_fit(test_transfer=np.array([0.06] * 6 + [0.12] * 6))
     patch = gap.judge([patch], folds, effects.REGISTRY)[0]
     assert patch["verdict"] == "rejected" and "other speed" in patch["failed"]
     assert patch["per_speed"]["120"]["transfer_reduction_pct"] == pytest.approx(-20.0)
@@ -326,37 +327,80 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     # A gain at 100 µm/s only; the 120 µm/s folds neither gain (their residuals stay) nor
     # carry its genes, and their bootstrap finds nothing.
     folds, shown_at_100 = _two_speed_offset_fit(
-        test_rmse_after=np.array([0.05] * 4 + [0.1] * 4),
-        test_transfer=np.full(8, 0.2),
-        p_value=np.array([0.025] * 4 + [0.5] * 4),
+        test_rmse_after=np.array([0.05] * 6 + [0.1] * 6),
+        test_transfer=np.full(12, 0.2),
+        p_value=np.array([0.025] * 6 + [0.5] * 6),
     )
-    residuals = shown_at_100.residual_after[:4] + shown_at_100.residual_before[4:]
+    residuals = shown_at_100.residual_after[:6] + shown_at_100.residual_before[6:]
     shown_at_100 = dataclasses.replace(shown_at_100, residual_after=residuals)
 
     def judged(consistent):
-        held = None if consistent is None else np.array([np.nan] * 4 + consistent)
+        held = None if consistent is None else np.array([np.nan] * 6 + consistent)
         fit = dataclasses.replace(shown_at_100, test_consistent=held)
         return gap.judge([fit], folds, effects.REGISTRY)[0]
 
     unrefitted = judged(None)  # as before: a gain at every speed is asked for
-    assert unrefitted["verdict"] == "rejected" and "below 5 %" in unrefitted["failed"]
-    assert unrefitted["lr_folds"] == 8  # ... and (b) is counted over every fold
-    takes_it = judged([0.1005] * 4)  # the 120 µm/s folds take its genes at a 0.5 % loss
+    assert unrefitted["verdict"] == "rejected" and "no held-out gain" in unrefitted["failed"]
+    assert unrefitted["lr_folds"] == 12  # ... and (b) is counted over every fold
+    takes_it = judged([0.1005] * 6)  # the 120 µm/s folds take its genes at a 0.5 % loss
     assert takes_it["verdict"] == "accepted"
     assert takes_it["shown_at_speeds"] == [100.0]
-    assert (takes_it["lr_wins"], takes_it["lr_folds"]) == (4, 4)
+    assert (takes_it["lr_wins"], takes_it["lr_folds"]) == (6, 6)
     assert takes_it["per_speed"]["120"]["consistent_reduction_pct"] == pytest.approx(-0.5)
     assert "consistent_reduction_pct" not in takes_it["per_speed"]["100"]
     (line,) = report._ranking_table([takes_it])[2:]
     assert "accepted (shown at 100 µm/s only)" in line and "not asked" in line
-    refutes = judged([0.103] * 4)  # a 3 % loss: the 120 µm/s data speak against it
+    refutes = judged([0.103] * 6)  # a 3 % loss: the 120 µm/s data speak against it
     assert refutes["verdict"] == "rejected" and "shown at some speeds only" in refutes["failed"]
     # A held-out prediction that failed at 120 µm/s does not make it a speed that "does not
     # show" the effect: it is rejected.
     after = shown_at_100.test_rmse_after.copy()
-    after[5] = np.nan
+    after[7] = np.nan
     failed = dataclasses.replace(
-        shown_at_100, test_rmse_after=after, test_consistent=np.full(8, 0.1)
+        shown_at_100, test_rmse_after=after, test_consistent=np.full(12, 0.1)
     )
     failed = gap.judge([failed], folds, effects.REGISTRY)[0]
     assert failed["verdict"] == "rejected" and "prediction failed" in failed["failed"]
+
+
+def test_the_paired_sign_flip_test_has_its_exact_null_distribution():
+    # Every embryo improves: only the identity flip reaches the mean seen, p = 2⁻ⁿ.
+    assert gap.paired_gain_p(np.full(10, 0.1), np.full(10, 0.09)) == pytest.approx(2.0**-10)
+    # No change at all is no evidence: every flip ties.
+    assert gap.paired_gain_p(np.full(6, 0.1), np.full(6, 0.1)) == 1.0
+    # Four better by 1, one worse by 1: the flips with at least four of five positive.
+    assert gap.paired_gain_p([1, 1, 1, 1, 1], [0, 0, 0, 0, 2]) == pytest.approx(6 / 32)
+    # A brute count over the flips of a random case, and the seeded draws beyond 16 embryos.
+    gen = np.random.default_rng(5)
+    fall = gen.normal(0.01, 0.02, 12)
+    flips = [np.mean(np.array(s) * fall) for s in itertools.product([-1, 1], repeat=12)]
+    brute = np.mean(np.array(flips) >= fall.mean() - 1e-15)
+    assert gap.paired_gain_p(fall, np.zeros(12)) == pytest.approx(brute, abs=1e-12)
+    many = gen.normal(0.005, 0.02, 18)
+    exact = gap.paired_gain_p(many, np.zeros(18), exact_up_to=18)
+    drawn = gap.paired_gain_p(many, np.zeros(18))
+    assert drawn == pytest.approx(exact, abs=0.01)
+    assert drawn == gap.paired_gain_p(many, np.zeros(18))  # seeded
+    assert math.isnan(gap.paired_gain_p([0.1, np.nan], [0.1, 0.1]))
+    with pytest.raises(ValueError, match=r"expected \[n\] RMSEs"):
+        gap.paired_gain_p(np.zeros((2, 3)), np.zeros((2, 3)))
+
+
+def test_a_speed_shows_an_effect_only_where_its_left_out_embryos_bear_the_gain_out():
+    def shown(after_100):
+        after = np.array(list(after_100) + [0.05] * 6)  # 120 µm/s: halved on every embryo
+        folds, fit = _two_speed_offset_fit(test_rmse_after=after)
+        return gap.shown_at(fit, folds), gap.judge([fit], folds, effects.REGISTRY)[0]
+
+    # 2 % on every embryo at 100 µm/s: under the old fixed 5 %, but borne out (p = 1/64).
+    speeds, row = shown([0.098] * 6)
+    assert speeds == [100.0, 120.0] and row["verdict"] == "accepted"
+    assert row["per_speed"]["100"]["heldout_p_value"] == pytest.approx(1 / 64)
+    assert row["per_speed"]["100"]["heldout_rmse_after_per_embryo_mN"] == [0.098] * 6
+    # A 10 % gain of the mean, all of it one embryo's: five of six get worse.
+    speeds, row = shown([0.0] + [0.108] * 5)
+    assert speeds == [120.0]
+    assert row["per_speed"]["100"]["heldout_p_value"] > 0.05
+    assert row["verdict"] == "rejected" and "bear out" in row["failed"]
+    # Borne out but negligible: 0.5 % on every embryo is below the floor.
+    assert shown([0.0995] * 6)[0] == [120.0]

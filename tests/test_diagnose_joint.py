@@ -199,7 +199,7 @@ def _rippled_folds(n=4):
 def test_after_an_accepted_effect_the_next_round_finds_the_second_one(tmp_path):
     from torchcell.diagnose import report
 
-    folds = _rippled_folds()
+    folds = _rippled_folds(6)  # six left-out embryos: the paired test can reach p = 1/64
     base = _absorbed_baseline(folds)
     chosen = [effects.get("offset"), effects.get("periodic_disturbance")]
     outer = ga.GAConfig(population=8, max_generations=4, tolerance=0.0)

@@ -190,14 +190,14 @@ def _two_speed_fit(folds, beta: float):
 
 
 def test_the_consistency_refit_moves_the_baseline_genes_under_the_held_effect():
-    folds = folds_of(_truth, 2) + folds_of(_truth, 2, 120.0)
+    folds = folds_of(_truth, 5) + folds_of(_truth, 5, 120.0)  # p ≥ 2⁻⁵
     stiff = effects.get("stiffening")
     jf = _two_speed_fit(folds, beta=0.0)
     speeds = [f.speed for f in folds]
-    # Held at the 100 µm/s folds' β: (60, 60, 0, 0) -> 60 everywhere.
-    values = torch.tensor([[TRUE_BETA], [TRUE_BETA], [0.0], [0.0]], dtype=torch.float64)
+    # Held at the 100 µm/s folds' β: (60, …, 60, 0, …, 0) -> 60 everywhere.
+    values = torch.tensor([[TRUE_BETA]] * 5 + [[0.0]] * 5, dtype=torch.float64)
     held = gap.held_genes(stiff, values, speeds, [100.0])
-    assert torch.equal(held, torch.full((4, 1), TRUE_BETA, dtype=torch.float64))
+    assert torch.equal(held, torch.full((10, 1), TRUE_BETA, dtype=torch.float64))
     quiet = lambda *_: None  # noqa: E731
     refit = joint.consistency_refit(jf, "stiffening", held, iterations=15, log=quiet)
     # Under the true β the power law's genes go back to the truth's in every fold ...
@@ -208,8 +208,8 @@ def test_the_consistency_refit_moves_the_baseline_genes_under_the_held_effect():
     assert (plain.params[:, 1] - TRUE_P).abs().min() > 0.1
     # The held-out RMSE of the refit, for the judge to read where the effect is not shown.
     fit = gap.EffectFit(
-        "stiffening", values.numpy(), *[np.ones(4)] * 2, np.full(4, 0.1), np.array([0.05] * 2 + [0.1] * 2),
-        np.zeros(4), np.zeros(4), np.zeros(4), [], [],
+        "stiffening", values.numpy(), *[np.ones(10)] * 2, np.full(10, 0.1), np.array([0.05] * 5 + [0.1] * 5),
+        np.zeros(10), np.zeros(10), np.zeros(10), [], [],
     )  # fmt: skip
     judged = gap.with_consistency(fit, stiff, refit, held)
     assert (judged.test_consistent < 0.01).all()  # it fits the 120 µm/s embryos too
@@ -217,8 +217,8 @@ def test_the_consistency_refit_moves_the_baseline_genes_under_the_held_effect():
     jf.values["stiffening"] = values
     made = report._consistency(jf, fit, None, 15, quiet).test_consistent
     np.testing.assert_array_equal(made, judged.test_consistent)
-    nowhere = dataclasses.replace(fit, test_rmse_after=np.full(4, 0.1))
-    everywhere = dataclasses.replace(fit, test_rmse_after=np.full(4, 0.05))
+    nowhere = dataclasses.replace(fit, test_rmse_after=np.full(10, 0.1))
+    everywhere = dataclasses.replace(fit, test_rmse_after=np.full(10, 0.05))
     for shown in (nowhere, everywhere):
         assert report._consistency(jf, shown, None, 15, quiet) is shown
 

@@ -20,8 +20,9 @@ asks the question of a user's data, for the diagnosis report.
 
 Where ``left_mN`` is small against the embryo-to-embryo scatter that sets the held-out
 error, no criterion of the held-out gain can accept the effect, whatever the refit does:
-removing a bias ``b`` from a held-out error of scatter ``s`` gains ``1 − s / √(s² + b²)``,
-5 % (criterion (a)) at ``b ≈ 0.33 s``.
+removing a bias ``b`` from a held-out error of scatter ``s`` gains ``1 − s / √(s² + b²)``:
+criterion (a)'s floor of 1 % at ``b ≈ 0.14 s`` (:func:`visible_ratio`). That is necessary,
+not enough: (a) also asks that the left-out embryos bear the gain out.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import torch
 
 from torchcell import ga
 from torchcell.data import preprocess, to_series
+from torchcell.diagnose import gap
 from torchcell.diagnose.synthetic import LADDER, make_dataset
 from torchcell.loocv import Fold, Problem, make_folds
 from torchcell.mesh import Mesh
@@ -180,9 +182,14 @@ def absorption(
     return [per_target[i : i + per_case] for i in range(0, n, per_case)]
 
 
-# A bias b on top of a held-out scatter s, once removed, gains 1 − s / √(s² + b²): the 5 % of
-# criterion (a) from b = 0.329 s.
-VISIBLE_RATIO = math.sqrt(1.0 / 0.95**2 - 1.0)
+def visible_ratio(gain_pct: float) -> float:
+    """The bias ``b / s`` whose removal from a held-out error of scatter ``s`` gains
+    ``gain_pct`` %: ``1 − s / √(s² + b²)`` is that gain."""
+    return math.sqrt(1.0 / (1.0 - gain_pct / 100.0) ** 2 - 1.0)
+
+
+# criterion (a)'s floor: 1 % from b = 0.142 s
+VISIBLE_RATIO = visible_ratio(gap.THRESHOLDS["min_reduction_pct"])
 
 
 def detectability(
@@ -202,8 +209,8 @@ def detectability(
     strongest strength of :data:`~torchcell.diagnose.synthetic.LADDER` (at or near the edge
     of its bounds), on clean cohorts made from ``base_genes`` with the penetration depths of
     ``folds``, and the baseline refitted to them (:func:`absorption`). It is *visible* at a
-    speed where what the baseline leaves of it, removed, would gain criterion (a)'s 5 % of
-    that speed's held-out RMSE ``heldout_mN`` (a bias ``≥ VISIBLE_RATIO ×`` the held-out
+    speed where what the baseline leaves of it, removed, would gain criterion (a)'s floor
+    (``min_reduction_pct``) of that speed's held-out RMSE ``heldout_mN`` (a bias ``≥ VISIBLE_RATIO ×`` the held-out
     RMSE, the two added in quadrature: an estimate); the effect is ``visible`` if it is
     at some speed (``visible_at``)."""
     cases = [(n, LADDER[n][-1]) for n in names if n in LADDER]

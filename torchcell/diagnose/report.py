@@ -276,7 +276,7 @@ def _refit_lines(refit: dict) -> list[str]:
 
 def _ranking_table(ranking) -> list[str]:
     lines = [
-        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, with genes carried from the other speeds, signature drop) | bootstrap p ≤ 0.05 in | fitted (median over the folds of the speeds that show it, or all) |",
+        "| effect | verdict | held-out RMSE before → after (mN) | reduction | per speed (reduction, its paired sign-flip p over the left-out embryos, with genes carried from the other speeds, signature drop) | bootstrap p ≤ 0.05 in | fitted (median over the folds of the speeds that show it, or all) |",
         "|---|---|---|---|---|---|---|",
     ]
     for r in ranking:
@@ -312,7 +312,11 @@ def _speed_cell(speed: str, v: dict, partial: bool) -> str:
         carried = f"{v['transfer_reduction_pct']:.1f} % with the other speed's genes"
         if partial:  # from a speed that cannot fix the genes: not asked (criterion (a))
             carried += ", not asked"
-    return f"{speed}: {v['reduction_pct']:.1f} % ({carried}), {v['signature_drop_pct']:.0f} %"
+    p = v.get("heldout_p_value")  # (older reports: no paired test)
+    paired = "" if p is None else f", paired p {p:.2g}"
+    return (
+        f"{speed}: {v['reduction_pct']:.1f} %{paired} ({carried}), {v['signature_drop_pct']:.0f} %"
+    )
 
 
 def _detectability_lines(rows) -> list[str]:
@@ -323,9 +327,10 @@ def _detectability_lines(rows) -> list[str]:
         "curves made from this fit's genes with these data's penetration depths, and the",
         "baseline refitted to them alone, as it was fitted here. What the refit leaves is all",
         "that any fit can see of the effect. It is *visible* at a speed where that, removed,",
-        "would gain 5 % of the held-out RMSE (criterion (a) asks that of one speed at least); a",
-        "candidate visible at no speed even at its probe cannot be accepted on data like these,",
-        "whatever its true size: the baseline genes mimic it.",
+        f"would gain {gap.THRESHOLDS['min_reduction_pct']:g} % of the held-out RMSE (criterion "
+        "(a)'s floor, which it asks of one speed at least, with the left-out embryos bearing",
+        "it out); a candidate visible at no speed even at its probe cannot be accepted on data",
+        "like these, whatever its true size: the baseline genes mimic it.",
         "",
         "| effect | probe | per speed: change → left by the refit (needed) (mN RMS) | visible |",
         "|---|---|---|---|",
