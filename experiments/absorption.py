@@ -48,8 +48,9 @@ def parse_args(argv=None):
     p.add_argument(
         "--clear-mN",
         type=float,
-        default=0.025,
-        help="unabsorbed RMS (mN) at every speed that makes a strength clear",
+        default=0.009,
+        help="unabsorbed RMS (mN) at every speed that makes a strength clear (default: "
+        "criterion (a)'s 1 %% floor on the nulls' largest held-out RMSE, 0.142 × 0.063 mN)",
     )
     p.add_argument(
         "--shared",

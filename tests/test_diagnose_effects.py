@@ -351,7 +351,11 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     (line,) = report._ranking_table([takes_it])[2:]
     assert "accepted (shown at 100 µm/s only)" in line and "not asked" in line
     refutes = judged([0.103] * 6)  # a 3 % loss: the 120 µm/s data speak against it
-    assert refutes["verdict"] == "rejected" and "shown at some speeds only" in refutes["failed"]
+    assert refutes["verdict"] == "rejected" and "rises by more than 1 %" in refutes["failed"]
+    # A refit whose simulation failed under those genes (a prestress that folds the mesh)
+    # is rejected for that, not reported as a loss.
+    folded = judged([0.1] * 5 + [np.nan])
+    assert folded["verdict"] == "rejected" and "went non-finite" in folded["failed"]
     # A held-out prediction that failed at 120 µm/s does not make it a speed that "does not
     # show" the effect: it is rejected.
     after = shown_at_100.test_rmse_after.copy()

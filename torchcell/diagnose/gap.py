@@ -640,9 +640,15 @@ def _criterion_a(per_speed: dict, partial: bool, thresholds) -> tuple[bool, str]
             f"{thresholds['min_transfer_pct']:g} % at some speed"
         )
     loss = thresholds["max_consistency_loss_pct"]
-    ok = all(
-        v["consistent_reduction_pct"] >= -loss for v in per_speed.values() if not v["shows_effect"]
-    )
+    consistent = [
+        v["consistent_reduction_pct"] for v in per_speed.values() if not v["shows_effect"]
+    ]
+    if not all(math.isfinite(c) for c in consistent):
+        return False, (
+            "(a) shown at some speeds only, and at another the prediction with their effect "
+            "genes failed (a simulation went non-finite)"
+        )
+    ok = all(c >= -loss for c in consistent)
     return ok, (
         f"(a) shown at some speeds only, and at another the held-out RMSE rises by more "
         f"than {loss:g} % with their effect genes, its baseline genes refitted"
