@@ -32,7 +32,12 @@ import torch
 from torchcell.cli import check_mesh, check_minimums
 from torchcell.diagnose import effects, gap
 from torchcell.diagnose.report import REFITS, diagnose
-from torchcell.diagnose.synthetic import STRENGTHS, generating_genes, make_dataset
+from torchcell.diagnose.synthetic import (
+    COHORTS_ADDED_LATER,
+    STRENGTHS,
+    generating_genes,
+    make_dataset,
+)
 from torchcell.mesh import build_mesh, parse_mesh_spec
 from torchcell.runner import load_run
 
@@ -94,14 +99,15 @@ def parse_args(argv=None):
 
 def _datasets(args):
     """``(k, name, effect, strength, values)`` of each cohort. ``k`` (it seeds the cohort)
-    is the cohort's place in the list of every effect of STRENGTHS, so a cohort is the same
-    whichever subset --inject picks."""
+    is the cohort's place in the list of every effect of STRENGTHS (the cohorts added later
+    last), so a cohort is the same whichever subset --inject picks."""
     out = [(f"null{k}", None, None, None) for k in range(args.nulls)]
-    for name in STRENGTHS:
-        for strength in args.strength_list:
-            values = STRENGTHS[name].get(strength)
-            if values is not None:
-                out.append((f"{name}_{strength}", name, strength, values))
+    pairs = [(n, s) for n in STRENGTHS for s in args.strength_list]
+    later = [p for p in COHORTS_ADDED_LATER if p in pairs]
+    for name, strength in [p for p in pairs if p not in later] + later:
+        values = STRENGTHS[name].get(strength)
+        if values is not None:
+            out.append((f"{name}_{strength}", name, strength, values))
     return [(k, *d) for k, d in enumerate(out) if d[1] is None or d[1] in args.inject_list]
 
 

@@ -113,6 +113,12 @@ def test_validate_cohorts_keep_their_seeds_whichever_subset_is_injected(capsys):
         "null0", "null1", "periodic_disturbance_weak", "periodic_disturbance_strong"
     ]  # fmt: skip
     assert all(every[name] == k for k, name, *_ in some)
+    # The clear strengths added for the 1 % floor come after the cohorts made before them.
+    clear = validate._datasets(validate.parse_args(["--strengths", "clear"]))
+    assert [(k, name) for k, name, *_ in clear] == [
+        (0, "null0"), (1, "null1"), (2, "periodic_disturbance_clear"), (3, "stiffening_clear"),
+        (4, "offset_clear"), (5, "relaxation_clear"),
+    ]  # fmt: skip
     with pytest.raises(SystemExit):
         validate.parse_args(["--inject", "offset,wobble"])
     assert "--inject" in capsys.readouterr().err

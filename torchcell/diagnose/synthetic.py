@@ -61,6 +61,13 @@ STRENGTHS = {
     # curves by 0.0004-0.0008 / 0.004-0.005 mN RMS on 6 x 12 (0.003 / 0.012 on 12 x 24).
     "tip_contact": {"weak": {"r_tip": 30.0}, "strong": {"r_tip": 60.0}},
 }
+# Clear under criterion (a)'s 1 % floor (the absorption study's --clear-mN 0.009 mN,
+# logs/absorption_floor1): the baseline fit leaves 0.017 mN of a 0.1 mN force offset and
+# 0.010-0.016 mN of k_r 0.6 at both speeds. Listed last among the cohorts
+# (COHORTS_ADDED_LATER), so that the earlier cohorts keep their seeds.
+STRENGTHS["offset"]["clear"] = {"d0": 0.0, "F0": 0.1}
+STRENGTHS["relaxation"]["clear"] = {"k_r": 0.6, "tau_r": 1.0}
+COHORTS_ADDED_LATER = (("offset", "clear"), ("relaxation", "clear"))
 
 # Rising strengths of each hidden effect, inside its fitted bounds, for the absorption
 # study (experiments/absorption.py): how much of it the baseline can mimic. Prestress stops
