@@ -225,8 +225,12 @@ def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected(
     assert gap.judge([carries], folds, effects.REGISTRY)[0]["verdict"] == "accepted"
     _, patch = _two_speed_offset_fit(test_transfer=np.array([0.06] * 6 + [0.12] * 6))
     patch = gap.judge([patch], folds, effects.REGISTRY)[0]
-    assert patch["verdict"] == "rejected" and "other speed" in patch["failed"]
+    assert patch["verdict"] == "rejected" and "gain falls below 0 %" in patch["failed"]
     assert patch["per_speed"]["120"]["transfer_reduction_pct"] == pytest.approx(-20.0)
+    # A carried prediction whose simulation failed is rejected for that, not as a loss.
+    _, folded = _two_speed_offset_fit(test_transfer=np.array([0.06] * 11 + [np.nan]))
+    folded = gap.judge([folded], folds, effects.REGISTRY)[0]
+    assert folded["verdict"] == "rejected" and "went non-finite" in folded["failed"]
 
 
 def test_a_phase_gene_has_a_circular_median_and_interval():
@@ -386,6 +390,8 @@ def test_the_paired_sign_flip_test_has_its_exact_null_distribution():
     assert drawn == pytest.approx(exact, abs=0.01)
     assert drawn == gap.paired_gain_p(many, np.zeros(18))  # seeded
     assert math.isnan(gap.paired_gain_p([0.1, np.nan], [0.1, 0.1]))
+    with pytest.raises(ValueError, match="exact_up_to must be ≤ 24"):
+        gap.paired_gain_p(many, np.zeros(18), exact_up_to=30)
     with pytest.raises(ValueError, match=r"expected \[n\] RMSEs"):
         gap.paired_gain_p(np.zeros((2, 3)), np.zeros((2, 3)))
 

@@ -31,7 +31,7 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     real instrument or contact effect carries over; genes that only patch one speed's
     baseline misfit do not (on a null cohort, a joint refit's offset gained 25 % held out
     at one speed and lost 25 % when transferred to it).
-    Where some speeds show the effect (that gain) and others do not, the others cannot fix
+    Where some speeds show the effect (by the test above) and others do not, the others cannot fix
     its genes, and at some strengths they cannot show it at all (a strain-stiffening of
     links the fit there makes soft). Then a *consistency refit* asks whether they can take
     it: their folds' baseline genes are refitted with the effect genes held at the median
@@ -500,6 +500,8 @@ def paired_gain_p(before, after, exact_up_to: int = 16, draws: int = 2**16) -> f
     (exact up to ``exact_up_to`` embryos, else ``draws`` seeded random flips,
     ``(1 + hits) / (1 + draws)``). The smallest p of ``n`` embryos is ``2⁻ⁿ``: four left-out
     embryos can never reach 0.05. NaN where any RMSE is."""
+    if exact_up_to > 24:  # 2ⁿ flips × n: a memory of gigabytes beyond
+        raise ValueError(f"paired_gain_p: exact_up_to must be ≤ 24; got {exact_up_to}")
     fall = np.asarray(before, dtype=float) - np.asarray(after, dtype=float)
     if fall.ndim != 1 or len(fall) == 0:
         raise ValueError(f"paired_gain_p: expected [n] RMSEs, n ≥ 1; got shape {fall.shape}")
@@ -631,10 +633,13 @@ def _criterion_a(per_speed: dict, partial: bool, thresholds) -> tuple[bool, str]
             f"bear out (paired sign-flip p ≤ {thresholds['heldout_alpha']:g})"
         )
     if all(shows):
-        ok = all(
-            v["transfer_reduction_pct"] >= thresholds["min_transfer_pct"]
-            for v in per_speed.values()
-        )
+        carried = [v["transfer_reduction_pct"] for v in per_speed.values()]
+        if not all(math.isfinite(c) for c in carried):
+            return False, (
+                "(a) with the other speed's effect genes the prediction failed at some speed "
+                "(a simulation went non-finite)"
+            )
+        ok = all(c >= thresholds["min_transfer_pct"] for c in carried)
         return ok, (
             "(a) with the other speed's effect genes the held-out gain falls below "
             f"{thresholds['min_transfer_pct']:g} % at some speed"

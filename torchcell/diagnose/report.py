@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import time
 from pathlib import Path
 
@@ -319,6 +320,24 @@ def _speed_cell(speed: str, v: dict, partial: bool) -> str:
     )
 
 
+def _too_few_lines(ranking, thresholds) -> list[str]:
+    """A warning for each speed with too few left-out embryos for criterion (a)'s paired
+    test ever to reach its p (the smallest p of n embryos is 2⁻ⁿ)."""
+    if not ranking:
+        return []
+    out = []
+    for speed, v in ranking[0]["per_speed"].items():
+        n = len(v.get("embryos", ()))  # (older reports: not recorded)
+        if n and 2.0**-n > thresholds["heldout_alpha"]:
+            out.append(
+                f"**At {speed} µm/s only {n} left-out embryos**: the paired test of criterion "
+                f"(a) cannot reach p ≤ {thresholds['heldout_alpha']:g} with fewer than "
+                f"{math.ceil(-math.log2(thresholds['heldout_alpha']))}, so no effect can be "
+                "shown there."
+            )
+    return ["", *out] if out else []
+
+
 def _detectability_lines(rows) -> list[str]:
     lines = [
         "## What these data can show",
@@ -380,6 +399,7 @@ def _markdown(payload, report) -> str:
         *_refit_lines(payload["refit"]),
         *_ranking_table(payload["ranking"]),
     ]
+    lines += _too_few_lines(payload["ranking"], payload["thresholds"])
     top = payload["top_effect"]
     lines += [
         "",

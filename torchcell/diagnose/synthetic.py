@@ -36,9 +36,10 @@ SAMPLE_MS = 75.0
 OUT_OF_CATALOGUE = ("softening",)
 
 # The validation's hidden effects and their strengths (experiments/validate_diagnosis.py).
-# "clear": the first strength of LADDER at which the baseline fit leaves >= 0.025 mN RMS at
-# both speeds (experiments/absorption.py, logs/absorption); the other effects have none
-# inside their bounds.
+# "clear": a strength of LADDER at which the baseline fit leaves enough for criterion (a)
+# (experiments/absorption.py): first >= 0.025 mN RMS at both speeds under the fixed 5 % it
+# asked (logs/absorption; stiffening's at 100 µm/s only); the two added below at its 1 %
+# floor, 0.009 mN.
 STRENGTHS = {
     "offset": {"weak": {"d0": 8.0, "F0": 0.015}, "strong": {"d0": 20.0, "F0": 0.04}},
     "sensor_filter": {"weak": {"tau": 0.05}, "strong": {"tau": 0.2}},
