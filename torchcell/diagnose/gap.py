@@ -31,16 +31,17 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     real instrument or contact effect carries over; genes that only patch one speed's
     baseline misfit do not (on a null cohort, a joint refit's offset gained 25 % held out
     at one speed and lost 25 % when transferred to it).
-    Where some speeds show the effect (by the test above) and others do not, the others cannot fix
-    its genes, and at some strengths they cannot show it at all (a strain-stiffening of
-    links the fit there makes soft). Then a *consistency refit* asks whether they can take
-    it: their folds' baseline genes are refitted with the effect genes held at the median
-    of the showing speeds' folds (:func:`torchcell.diagnose.joint.consistency_refit`), and
-    their held-out RMSE may rise by at most ``max_consistency_loss_pct``; (b) and (c) are
-    then asked of the showing speeds' folds. Joint refits only (the report makes the
-    refit); after a profile fit every speed must show the gain. (Added after the validation's clear
-    stiffening cohorts, found at 100 µm/s and rejected for no gain at 120 µm/s, where
-    the generating genes leave little to stiffen: post hoc, see the README's validation);
+    Where some speeds show the effect (by the test above) and others do not, the others
+    cannot fix its genes, and at some strengths they cannot show it at all (a
+    strain-stiffening of links the fit there makes soft). Then a *consistency refit* asks
+    whether they can take it: their folds' baseline genes are refitted with the effect
+    genes held at the median of the showing speeds' folds
+    (:func:`torchcell.diagnose.joint.consistency_refit`), and their held-out RMSE may rise
+    by at most ``max_consistency_loss_pct``; (b) and (c) are then asked of the showing
+    speeds' folds. Joint refits only (the report makes the refit); after a profile fit
+    every speed must show the gain. (Added after the validation's clear stiffening
+    cohorts, found at 100 µm/s and rejected for no gain at 120 µm/s, where the generating
+    genes leave little to stiffen: post hoc, see the README's validation);
 (b) a comparison that pays for the extra genes: a parametric bootstrap of the likelihood
     ratio. The statistic is ``LR = n ln(MSE_before / MSE_after)`` on the fold's training
     target. Its null distribution comes from replicates of that target made of the
@@ -633,31 +634,31 @@ def _criterion_a(per_speed: dict, partial: bool, thresholds) -> tuple[bool, str]
             f"bear out (paired sign-flip p ≤ {thresholds['heldout_alpha']:g})"
         )
     if all(shows):
-        carried = [v["transfer_reduction_pct"] for v in per_speed.values()]
-        if not all(math.isfinite(c) for c in carried):
-            return False, (
-                "(a) with the other speed's effect genes the prediction failed at some speed "
-                "(a simulation went non-finite)"
-            )
-        ok = all(c >= thresholds["min_transfer_pct"] for c in carried)
-        return ok, (
+        return _carried(
+            [v["transfer_reduction_pct"] for v in per_speed.values()],
+            thresholds["min_transfer_pct"],
+            "(a) with the other speed's effect genes the prediction failed at some speed",
             "(a) with the other speed's effect genes the held-out gain falls below "
-            f"{thresholds['min_transfer_pct']:g} % at some speed"
+            f"{thresholds['min_transfer_pct']:g} % at some speed",
         )
     loss = thresholds["max_consistency_loss_pct"]
-    consistent = [
-        v["consistent_reduction_pct"] for v in per_speed.values() if not v["shows_effect"]
-    ]
-    if not all(math.isfinite(c) for c in consistent):
-        return False, (
-            "(a) shown at some speeds only, and at another the prediction with their effect "
-            "genes failed (a simulation went non-finite)"
-        )
-    ok = all(c >= -loss for c in consistent)
-    return ok, (
+    return _carried(
+        [v["consistent_reduction_pct"] for v in per_speed.values() if not v["shows_effect"]],
+        -loss,
+        "(a) shown at some speeds only, and at another the prediction with their effect "
+        "genes failed",
         f"(a) shown at some speeds only, and at another the held-out RMSE rises by more "
-        f"than {loss:g} % with their effect genes, its baseline genes refitted"
+        f"than {loss:g} % with their effect genes, its baseline genes refitted",
     )
+
+
+def _carried(gains: list[float], floor: float, failed: str, fell: str) -> tuple[bool, str]:
+    """``(passed, why not)`` of the held-out gains (%) with carried effect genes, each of
+    which must reach ``floor``: ``failed`` where a prediction went non-finite, ``fell``
+    where a gain falls short."""
+    if not all(math.isfinite(g) for g in gains):
+        return False, f"{failed} (a simulation went non-finite)"
+    return all(g >= floor for g in gains), fell
 
 
 def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[dict]:
