@@ -153,6 +153,26 @@ def test_the_bootstrap_finds_no_offset_in_correlated_noise_but_a_planted_one():
     assert (planted.p_value <= gap.THRESHOLDS["alpha"]).all()
 
 
+def _effect_fit(effect, n, residual_before, residual_after, **changes):
+    """A fit of ``effect`` on ``n`` folds that halves every held-out RMSE, keeps that with
+    the other speed's genes, cuts the training MSE 100× and passes the bootstrap, with
+    ``changes`` made to it."""
+    fit = gap.EffectFit(
+        effect=effect,
+        params=np.zeros((n, len(effects.REGISTRY[effect].genes))),
+        train_mse_before=np.full(n, 1e-3),
+        train_mse_after=np.full(n, 1e-5),
+        test_rmse_before=np.full(n, 0.1),
+        test_rmse_after=np.full(n, 0.05),
+        test_transfer=np.full(n, 0.05),
+        lr=np.full(n, 50.0),
+        p_value=np.full(n, 0.025),
+        residual_before=residual_before,
+        residual_after=residual_after,
+    )
+    return dataclasses.replace(fit, **changes)
+
+
 def test_two_effects_with_close_gains_are_ambiguous_and_name_each_other():
     folds = [_fold(k, d0=0.0, f0=0.0) for k in range(1, 7)]
     d = np.linspace(0.0, 300.0, 30)
@@ -160,19 +180,8 @@ def test_two_effects_with_close_gains_are_ambiguous_and_name_each_other():
     flat = [(d, 0.001 * np.sin(d / 30.0))] * 6
 
     def fit(name, after):
-        return gap.EffectFit(
-            effect=name,
-            params=np.zeros((6, len(effects.REGISTRY[name].genes))),
-            train_mse_before=np.full(6, 1e-3),
-            train_mse_after=np.full(6, 1e-5),
-            test_rmse_before=np.full(6, 0.1),
-            test_rmse_after=np.full(6, after),
-            test_transfer=np.full(6, after),
-            lr=np.full(6, 50.0),
-            p_value=np.full(6, 0.025),
-            residual_before=bumpy,
-            residual_after=flat,
-        )
+        held_out = np.full(6, after)
+        return _effect_fit(name, 6, bumpy, flat, test_rmse_after=held_out, test_transfer=held_out)
 
     ranking = gap.judge([fit("offset", 0.05), fit("sensor_filter", 0.055)], folds, effects.REGISTRY)
     by = {r["effect"]: r for r in ranking}
@@ -204,20 +213,8 @@ def _two_speed_offset_fit(**changes):
     ]
     d = np.linspace(0.0, 300.0, 30)
     bumpy, flat = (d, 0.05 * np.sin(d / 30.0)), (d, 0.001 * np.sin(d / 30.0))
-    fit = gap.EffectFit(
-        effect="offset",
-        params=np.zeros((12, 2)),
-        train_mse_before=np.full(12, 1e-3),
-        train_mse_after=np.full(12, 1e-5),
-        test_rmse_before=np.full(12, 0.1),
-        test_rmse_after=np.full(12, 0.05),
-        test_transfer=np.full(12, 0.06),
-        lr=np.full(12, 50.0),
-        p_value=np.full(12, 0.025),
-        residual_before=[bumpy] * 12,
-        residual_after=[flat] * 12,
-    )
-    return folds, dataclasses.replace(fit, **changes)
+    changes = {"test_transfer": np.full(12, 0.06), **changes}
+    return folds, _effect_fit("offset", 12, [bumpy] * 12, [flat] * 12, **changes)
 
 
 def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected():
@@ -306,19 +303,9 @@ def test_a_disturbance_is_reported_with_its_amplitude_before_the_moving_average(
         folds.append(Fold(SPEED, k, (), grid, _quadratic(grid), np.zeros_like(grid), test))
     t = d / SPEED
     ripple = [(d, 0.03 * np.sin(2 * np.pi * 1.5 * t))] * 4
-    fit = gap.EffectFit(
-        effect="periodic_disturbance",
-        params=np.tile([0.0283, 1.5, 0.5], (4, 1)),
-        train_mse_before=np.full(4, 1e-3),
-        train_mse_after=np.full(4, 1e-5),
-        test_rmse_before=np.full(4, 0.1),
-        test_rmse_after=np.full(4, 0.05),
-        test_transfer=np.full(4, 0.05),
-        lr=np.full(4, 50.0),
-        p_value=np.full(4, 0.025),
-        residual_before=ripple,
-        residual_after=[(x, 0.01 * r) for x, r in ripple],
-    )
+    after = [(x, 0.01 * r) for x, r in ripple]
+    params = np.tile([0.0283, 1.5, 0.5], (4, 1))
+    fit = _effect_fit("periodic_disturbance", 4, ripple, after, params=params)
     row = gap.judge([fit], folds, effects.REGISTRY)[0]
     assert row["params"]["A"] == pytest.approx(0.0283)
     assert row["amplitude_before_smoothing_mN"] == pytest.approx(0.0283 / 0.5667, rel=1e-3)
