@@ -230,6 +230,55 @@ def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected(
     assert folded["verdict"] == "rejected" and "went non-finite" in folded["failed"]
 
 
+def test_each_speed_is_given_the_median_genes_of_the_other_speeds_that_show_the_effect():
+    ripple = effects.get("periodic_disturbance")
+    speeds = [100.0] * 3 + [120.0] * 3
+    values = torch.tensor(
+        [[0.01, 1.0, 0.1], [0.02, 2.0, 0.2], [0.03, 3.0, 0.3]]
+        + [[0.04, 4.0, 0.4], [0.05, 5.0, 0.5], [0.06, 6.0, 0.6]],
+        dtype=torch.float64,
+    )
+    both = gap.carried_genes(ripple, values, speeds, [100.0, 120.0])
+    assert torch.allclose(both[:3], values[4].expand(3, -1))  # the 120 µm/s median
+    assert torch.allclose(both[3:], values[1].expand(3, -1))
+    assert gap.receiving_speeds(speeds, [100.0, 120.0]) == [100.0, 120.0]
+    # Shown at 100 µm/s only: 120 takes its genes, 100 keeps its own (nothing to carry).
+    one = gap.carried_genes(ripple, values, speeds, [100.0])
+    assert torch.equal(one[:3], values[:3]) and torch.allclose(one[3:], values[1].expand(3, -1))
+    assert gap.receiving_speeds(speeds, [100.0]) == [120.0]
+    # After an accepted effect, its genes (the first ones) stay each fold's own.
+    given = gap.carried_genes(ripple, values, speeds, [100.0, 120.0], given=effects.get("offset"))
+    assert torch.equal(given[:, :2], values[:, :2]) and torch.equal(given[:, 2], both[:, 2])
+
+
+def test_where_every_speed_shows_it_a_joint_refit_carries_its_genes_on_refitted_baselines():
+    # Both speeds halve their held-out RMSE; with the other speed's genes on the fold's own
+    # baseline genes (the raw transfer) they lose 20 %.
+    folds, raw_fails = _two_speed_offset_fit(test_transfer=np.full(12, 0.12))
+    profile = gap.judge([raw_fails], folds, effects.REGISTRY)[0]  # no refit: the raw one decides
+    assert profile["verdict"] == "rejected" and "gain falls below 0 %" in profile["failed"]
+    assert "carried_reduction_pct" not in profile["per_speed"]["100"]
+    # A joint refit's baseline genes refitted under the carried genes: 30 % at both speeds.
+    carries = dataclasses.replace(raw_fails, test_carried=np.full(12, 0.07))
+    row = gap.judge([carries], folds, effects.REGISTRY)[0]
+    assert row["verdict"] == "accepted" and row["shown_at_speeds"] == [100.0, 120.0]
+    for speed in ("100", "120"):
+        assert row["per_speed"][speed]["carried_reduction_pct"] == pytest.approx(30.0)
+        assert row["per_speed"][speed]["transfer_reduction_pct"] == pytest.approx(-20.0)
+    assert row["lr_folds"] == 12  # (b) over every fold: no speed is left out
+    (line,) = report._ranking_table([row])[2:]
+    assert "30.0 % with the genes of the other speeds that show it" in line
+    assert "raw -20.0 % with the other speed's genes" in line and "only)" not in line
+    # A 5 % loss at 120 µm/s even with its baseline genes refitted: rejected for that.
+    lost = dataclasses.replace(raw_fails, test_carried=np.array([0.07] * 6 + [0.105] * 6))
+    lost = gap.judge([lost], folds, effects.REGISTRY)[0]
+    assert lost["verdict"] == "rejected"
+    assert "refitted under them, the held-out gain falls below 0 %" in lost["failed"]
+    folded = dataclasses.replace(raw_fails, test_carried=np.array([0.07] * 11 + [np.nan]))
+    folded = gap.judge([folded], folds, effects.REGISTRY)[0]
+    assert folded["verdict"] == "rejected" and "went non-finite" in folded["failed"]
+
+
 def test_a_phase_gene_has_a_circular_median_and_interval():
     phi = effects.get("periodic_disturbance").genes[2]
     assert phi.circular
@@ -327,7 +376,7 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
 
     def judged(consistent):
         held = None if consistent is None else np.array([np.nan] * 6 + consistent)
-        fit = dataclasses.replace(shown_at_100, test_consistent=held)
+        fit = dataclasses.replace(shown_at_100, test_carried=held)
         return gap.judge([fit], folds, effects.REGISTRY)[0]
 
     unrefitted = judged(None)  # as before: a gain at every speed is asked for
@@ -337,8 +386,8 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     assert takes_it["verdict"] == "accepted"
     assert takes_it["shown_at_speeds"] == [100.0]
     assert (takes_it["lr_wins"], takes_it["lr_folds"]) == (6, 6)
-    assert takes_it["per_speed"]["120"]["consistent_reduction_pct"] == pytest.approx(-0.5)
-    assert "consistent_reduction_pct" not in takes_it["per_speed"]["100"]
+    assert takes_it["per_speed"]["120"]["carried_reduction_pct"] == pytest.approx(-0.5)
+    assert "carried_reduction_pct" not in takes_it["per_speed"]["100"]
     (line,) = report._ranking_table([takes_it])[2:]
     assert "accepted (shown at 100 µm/s only)" in line and "not asked" in line
     refutes = judged([0.103] * 6)  # a 3 % loss: the 120 µm/s data speak against it
@@ -351,9 +400,7 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     # show" the effect: it is rejected.
     after = shown_at_100.test_rmse_after.copy()
     after[7] = np.nan
-    failed = dataclasses.replace(
-        shown_at_100, test_rmse_after=after, test_consistent=np.full(12, 0.1)
-    )
+    failed = dataclasses.replace(shown_at_100, test_rmse_after=after, test_carried=np.full(12, 0.1))
     failed = gap.judge([failed], folds, effects.REGISTRY)[0]
     assert failed["verdict"] == "rejected" and "prediction failed" in failed["failed"]
 

@@ -189,38 +189,41 @@ def _two_speed_fit(folds, beta: float):
     )  # fmt: skip
 
 
-def test_the_consistency_refit_moves_the_baseline_genes_under_the_held_effect():
+def test_the_carried_refit_moves_the_baseline_genes_under_the_held_effect():
     folds = folds_of(_truth, 5) + folds_of(_truth, 5, 120.0)  # p ≥ 2⁻⁵
     stiff = effects.get("stiffening")
     jf = _two_speed_fit(folds, beta=0.0)
     speeds = [f.speed for f in folds]
     # Held at the 100 µm/s folds' β: (60, …, 60, 0, …, 0) -> 60 everywhere.
     values = torch.tensor([[TRUE_BETA]] * 5 + [[0.0]] * 5, dtype=torch.float64)
-    held = gap.held_genes(stiff, values, speeds, [100.0])
+    held = gap.carried_genes(stiff, values, speeds, [100.0])
     assert torch.equal(held, torch.full((10, 1), TRUE_BETA, dtype=torch.float64))
     quiet = lambda *_: None  # noqa: E731
-    refit = joint.consistency_refit(jf, "stiffening", held, iterations=15, log=quiet)
+    refit = joint.carried_refit(jf, "stiffening", held, iterations=15, log=quiet)
     # Under the true β the power law's genes go back to the truth's in every fold ...
     assert torch.allclose(refit.params[:, 0], torch.tensor(TRUE_A).double(), rtol=0.02)
     assert torch.allclose(refit.params[:, 1], torch.tensor(TRUE_P).double(), rtol=0.02)
     # ... and with β held at 0 they stay an unstiffened power law: the held gene did not move.
-    plain = joint.consistency_refit(jf, "stiffening", 0 * held, iterations=15, log=quiet)
+    plain = joint.carried_refit(jf, "stiffening", 0 * held, iterations=15, log=quiet)
     assert (plain.params[:, 1] - TRUE_P).abs().min() > 0.1
     # The held-out RMSE of the refit, for the judge to read where the effect is not shown.
     fit = gap.EffectFit(
         "stiffening", values.numpy(), *[np.ones(10)] * 2, np.full(10, 0.1), np.array([0.05] * 5 + [0.1] * 5),
         np.zeros(10), np.zeros(10), np.zeros(10), [], [],
     )  # fmt: skip
-    judged = gap.with_consistency(fit, stiff, refit, held)
-    assert (judged.test_consistent < 0.01).all()  # it fits the 120 µm/s embryos too
-    # The report makes that refit only where some speeds show the effect and others not.
+    judged = gap.with_carried(fit, stiff, refit, held)
+    assert (judged.test_carried < 0.01).all()  # it fits the 120 µm/s embryos too
+    # The report makes that refit wherever some speed shows the effect, not where none does.
     jf.values["stiffening"] = values
-    made = report._consistency(jf, fit, None, 15, quiet).test_consistent
-    np.testing.assert_array_equal(made, judged.test_consistent)
+    made = report._carried(jf, fit, None, 15, quiet).test_carried
+    np.testing.assert_array_equal(made, judged.test_carried)
     nowhere = dataclasses.replace(fit, test_rmse_after=np.full(10, 0.1))
+    assert report._carried(jf, nowhere, None, 15, quiet) is nowhere
+    # Shown at both speeds, each takes the other's genes: β 0 from 120 µm/s cannot fit the
+    # stiffened embryos at 100 µm/s, β 60 from 100 µm/s fits those at 120 µm/s.
     everywhere = dataclasses.replace(fit, test_rmse_after=np.full(10, 0.05))
-    for shown in (nowhere, everywhere):
-        assert report._consistency(jf, shown, None, 15, quiet) is shown
+    both = report._carried(jf, everywhere, None, 15, quiet).test_carried
+    assert (both[5:] < 0.01).all() and (both[:5] > 0.01).all()
 
 
 def test_after_a_mechanical_effect_is_accepted_an_output_effect_is_refitted_on_top():

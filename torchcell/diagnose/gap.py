@@ -23,25 +23,33 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     (:func:`paired_gain_p`) gives ``p ≤ heldout_alpha``. (Until the validation's seed-2
     stiffening cohort gained 4.2 % where its embryo scatter left room for 3.5 % at most, a
     fixed 5 % was asked instead; the 1 % floor and the test were set before any cohort
-    was judged by them.) Every speed must show it. And fitting one speed while predicting
-    the other, both directions: with each fold's effect genes replaced by the median of
-    the other speed's folds, the held-out RMSE must not rise (``min_transfer_pct``) at any
-    speed. Every effect's genes are in units that do not depend on the speed (µm of shift,
-    s of lag, Hz and phase at contact), and each fold fits a mean over nine embryos, so a
-    real instrument or contact effect carries over; genes that only patch one speed's
-    baseline misfit do not (on a null cohort, a joint refit's offset gained 25 % held out
-    at one speed and lost 25 % when transferred to it).
-    Where some speeds show the effect (by the test above) and others do not, the others
-    cannot fix its genes, and at some strengths they cannot show it at all (a
-    strain-stiffening of links the fit there makes soft). Then a *consistency refit* asks
-    whether they can take it: their folds' baseline genes are refitted with the effect
-    genes held at the median of the showing speeds' folds
-    (:func:`torchcell.diagnose.joint.consistency_refit`), and their held-out RMSE may rise
-    by at most ``max_consistency_loss_pct``; (b) and (c) are then asked of the showing
-    speeds' folds. Joint refits only (the report makes the refit); after a profile fit
-    every speed must show the gain. (Added after the validation's clear stiffening
-    cohorts, found at 100 µm/s and rejected for no gain at 120 µm/s, where the generating
-    genes leave little to stiffen: post hoc, see the README's validation);
+    was judged by them.) Then fitting one speed while predicting the other: each fold's
+    effect genes are replaced by the median of the folds of the *other* speeds that show
+    it (:func:`carried_genes`), and for a joint refit the fold's baseline genes are
+    refitted under those genes (:func:`torchcell.diagnose.joint.carried_refit`, the
+    held-out RMSE read by :func:`with_carried`). Every effect's genes are in units that do
+    not depend on the speed (µm of shift, s of lag, Hz and phase at contact), and each
+    fold fits a mean over nine embryos, so a real effect carries over; genes that only
+    patch one speed's baseline misfit do not (on a null cohort, a joint refit's offset
+    gained 25 % held out at one speed and lost 25 % when transferred to it).
+
+    - Every speed shows it: with the carried genes each speed's held-out gain must stay
+      at ``min_transfer_pct`` at least. A joint refit refits the baseline genes under
+      them; a profile fit holds its baseline genes (the *raw* transfer, which the report
+      gives for a joint refit too). (Until the validation's seed-5 cohorts, the raw
+      transfer was asked of joint refits as well: there stiffening, the offset and the
+      holder compliance lost 7–26 % held out with the other speed's genes on baseline
+      genes that had been fitted together with their own, and gained 2–12 % with the
+      baseline genes refitted; post hoc, see the README's validation.)
+    - Some speeds show it and others not (joint refits only): the others cannot fix its
+      genes, and at some strengths they cannot show it at all (a strain-stiffening of
+      links the fit there makes soft). Their held-out RMSE under the carried genes, the
+      baseline genes refitted, may rise by at most ``max_consistency_loss_pct`` (the
+      *consistency refit*); (b) and (c) are then asked of the showing speeds' folds.
+      (Added after the validation's clear stiffening cohorts, found at 100 µm/s and
+      rejected for no gain at 120 µm/s, where the generating genes leave little to
+      stiffen: post hoc, see the README's validation.) After a profile fit every speed
+      must show the gain;
 (b) a comparison that pays for the extra genes: a parametric bootstrap of the likelihood
     ratio. The statistic is ``LR = n ln(MSE_before / MSE_after)`` on the fold's training
     target. Its null distribution comes from replicates of that target made of the
@@ -212,14 +220,15 @@ class EffectFit:
     test_rmse_before: np.ndarray
     test_rmse_after: np.ndarray
     test_transfer: np.ndarray  # [F] held-out RMSE with the other speed's median effect genes
+    # on the fold's own baseline genes (the raw transfer)
     lr: np.ndarray  # [F] the likelihood-ratio statistic on the training target
     p_value: np.ndarray  # [F] its parametric-bootstrap p-value
     residual_before: list
     residual_after: list
-    # [F] held-out RMSE with the effect genes held at the median of the speeds that show it
-    # and the baseline genes refitted under them (:func:`with_consistency`); None where no
-    # such refit was made.
-    test_consistent: np.ndarray | None = None
+    # [F] held-out RMSE with the effect genes carried from the other speeds that show it
+    # and the baseline genes refitted under them (:func:`with_carried`); None where no such
+    # refit was made (a profile fit, or no speed shows the effect).
+    test_carried: np.ndarray | None = None
 
 
 def _profile_fit(
@@ -283,16 +292,29 @@ def _ar1_replicates(residual: np.ndarray, n_rep: int, gen: np.random.Generator) 
     return out
 
 
-def _other_speed_genes(effect: Effect, values: torch.Tensor, speeds: list[float]) -> torch.Tensor:
-    """Per fold, the median effect genes of the folds at the other speed (fit one speed,
-    predict the other); a fold's own genes where there is no other speed."""
+def carried_genes(
+    effect: Effect, values: torch.Tensor, speeds: list[float], shown: list[float], given=None
+) -> torch.Tensor:
+    """Per fold, ``values [F, g]`` with the candidate's genes replaced by their median over
+    the folds of the speeds in ``shown`` other than the fold's own (fit one speed, predict
+    another); a fold keeps its own genes where there is no such speed. A given effect's
+    genes, the first ``len(given.genes)``, stay the fold's."""
     out = values.clone()
     speeds_t = torch.tensor(speeds)
+    showing = torch.isin(speeds_t, torch.tensor(shown, dtype=speeds_t.dtype))
     for s in speeds_t.unique():
-        other = speeds_t != s
+        other = showing & (speeds_t != s)
         if other.any():
             out[speeds_t == s] = effect.median(values[other]).to(values)
+    if given is not None:
+        out[:, : len(given.genes)] = values[:, : len(given.genes)]
     return out
+
+
+def receiving_speeds(speeds, shown: list[float]) -> list[float]:
+    """The speeds that :func:`carried_genes` carries genes to: those with another speed in
+    ``shown``."""
+    return [s for s in sorted(set(speeds)) if any(x != s for x in shown)]
 
 
 def fit_effect(
@@ -430,9 +452,8 @@ def assess(
     lr_rep = _bootstrap_lr(before, effect, config, seed, n_rep, jacobian, given, values_before)
     p_value = (1 + (lr_rep >= lr[:, None]).sum(1)) / (1 + n_rep)
     null = effect.null(len(folds)) if values_before is None else values_before
-    transferred = _other_speed_genes(effect, values, [f.speed for f in folds])
-    if given is not None:  # only the candidate's genes move; the given effect's stay the fold's
-        transferred[:, : len(given.genes)] = values[:, : len(given.genes)]
+    speeds = [f.speed for f in folds]
+    transferred = carried_genes(effect, values, speeds, sorted(set(speeds)), given)
     pairs = [(before, null), (after, values), (after, transferred)]
     test_before, test_after, test_transfer, res_b, res_a = [], [], [], [], []
     for f, (pb, pa, pt) in zip(folds, _heldout_predictions(effect, pairs), strict=True):
@@ -536,36 +557,14 @@ def shown_at(fit: EffectFit, folds, thresholds=THRESHOLDS) -> list[float]:
     return out
 
 
-def shown_at_some_only(fit: EffectFit, folds, thresholds=THRESHOLDS) -> list[float]:
-    """:func:`shown_at`'s speeds where some speeds show the effect and others not (where a
-    consistency refit is asked for); ``[]`` where every speed or none shows it."""
-    shown = shown_at(fit, folds, thresholds)
-    return shown if len(shown) < len({f.speed for f in folds}) else []
-
-
-def held_genes(
-    effect: Effect, values: torch.Tensor, speeds: list[float], shown: list[float], given=None
-) -> torch.Tensor:
-    """Per fold, ``values [F, g]`` with the candidate's genes replaced by their median over
-    the folds of the speeds ``shown`` (the genes the consistency refit holds; a given
-    effect's genes, the first ``len(given.genes)``, stay the fold's)."""
-    speeds_t = torch.tensor(speeds)
-    showing = torch.isin(speeds_t, torch.tensor(shown, dtype=speeds_t.dtype))
-    out = effect.median(values[showing]).to(values).expand_as(values).clone()
-    if given is not None:
-        out[:, : len(given.genes)] = values[:, : len(given.genes)]
-    return out
-
-
-def with_consistency(fit: EffectFit, effect: Effect, refit: Baseline, held: torch.Tensor):
-    """``fit`` with its consistency refit's held-out RMSE on every fold
-    (``test_consistent``): ``refit`` the baseline genes refitted with ``effect``'s genes
-    held at ``held [F, g]`` (:func:`held_genes`;
-    :func:`torchcell.diagnose.joint.consistency_refit`). :func:`judge` reads it at the
-    speeds that do not show the effect."""
+def with_carried(fit: EffectFit, effect: Effect, refit: Baseline, held: torch.Tensor):
+    """``fit`` with the held-out RMSE on every fold of ``refit``, the baseline genes refitted
+    with ``effect``'s genes held at ``held [F, g]`` (:func:`carried_genes`;
+    :func:`torchcell.diagnose.joint.carried_refit`), as ``test_carried``. :func:`judge`
+    reads it at the speeds the genes were carried to (:func:`receiving_speeds`)."""
     predicted = _heldout_predictions(effect, [(refit, held)])
     rmse = [_heldout_rmse(f, p) for f, (p,) in zip(refit.problem.folds, predicted, strict=True)]
-    return replace(fit, test_consistent=np.array(rmse))
+    return replace(fit, test_carried=np.array(rmse))
 
 
 def signature(residuals, bin_um: float = 50.0) -> float:
@@ -615,40 +614,41 @@ def _unsmoothed_amplitude(fit: EffectFit, genes, folds) -> float | None:
     return float(np.median(amp[keep] / gains[keep])) if keep.any() else None
 
 
-def _criterion_a(per_speed: dict, partial: bool, thresholds) -> tuple[bool, str]:
-    """Criterion (a)'s check ``(passed, why not)``; ``partial``: some speeds show the effect,
-    the others were refitted under its genes. Every speed shows the effect
-    (:func:`shown_at`): each speed's folds keep their held-out gain, within
-    ``min_transfer_pct``, with the other speeds' median effect genes. Some speeds show it:
-    at each other speed the consistency refit (its baseline genes refitted under the
-    effect genes of the speeds that show it, :func:`with_consistency`) may lose at most
-    ``max_consistency_loss_pct`` of its held-out RMSE; the speeds that do not show it
-    cannot fix the genes, so nothing is carried from them."""
+def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str]:
+    """Criterion (a)'s check ``(passed, why not)`` (module docstring); ``refitted``: the
+    baseline genes were refitted under the carried genes (a joint refit,
+    :func:`with_carried`), whose gains ``per_speed`` then gives as
+    ``carried_reduction_pct`` at the speeds they were carried to."""
     need = thresholds["min_reduction_pct"]
     if not all(math.isfinite(v["reduction_pct"]) for v in per_speed.values()):
         return False, "(a) the held-out prediction failed at some speed"
     shows = [v["shows_effect"] for v in per_speed.values()]
-    if not any(shows) or (not all(shows) and not partial):
+    if not any(shows) or (not all(shows) and not refitted):
         return False, (
             f"(a) at some speed no held-out gain of {need:g} % that its left-out embryos "
             f"bear out (paired sign-flip p ≤ {thresholds['heldout_alpha']:g})"
         )
-    if all(shows):
+    if not all(shows):
+        loss = thresholds["max_consistency_loss_pct"]
         return _carried(
-            [v["transfer_reduction_pct"] for v in per_speed.values()],
-            thresholds["min_transfer_pct"],
-            "(a) with the other speed's effect genes the prediction failed at some speed",
-            "(a) with the other speed's effect genes the held-out gain falls below "
-            f"{thresholds['min_transfer_pct']:g} % at some speed",
+            [v["carried_reduction_pct"] for v in per_speed.values() if not v["shows_effect"]],
+            -loss,
+            "(a) shown at some speeds only, and at another the prediction with their effect "
+            "genes failed",
+            f"(a) shown at some speeds only, and at another the held-out RMSE rises by more "
+            f"than {loss:g} % with their effect genes, its baseline genes refitted",
         )
-    loss = thresholds["max_consistency_loss_pct"]
+    key, held = (
+        ("carried_reduction_pct", ", its baseline genes refitted under them,")
+        if refitted
+        else ("transfer_reduction_pct", "")
+    )
     return _carried(
-        [v["consistent_reduction_pct"] for v in per_speed.values() if not v["shows_effect"]],
-        -loss,
-        "(a) shown at some speeds only, and at another the prediction with their effect "
-        "genes failed",
-        f"(a) shown at some speeds only, and at another the held-out RMSE rises by more "
-        f"than {loss:g} % with their effect genes, its baseline genes refitted",
+        [v[key] for v in per_speed.values() if key in v],
+        thresholds["min_transfer_pct"],
+        f"(a) with the other speed's effect genes{held} the prediction failed at some speed",
+        f"(a) with the other speed's effect genes{held} the held-out gain falls below "
+        f"{thresholds['min_transfer_pct']:g} % at some speed",
     )
 
 
@@ -667,11 +667,11 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
     rows = []
     for fit in fits:
         shown = shown_at(fit, folds, thresholds)
+        refitted = bool(shown) and fit.test_carried is not None
+        receiving = receiving_speeds(speeds, shown) if refitted else []
         # Shown at some speeds only, and refitted at the others: (b), (c) and the fitted
         # genes on the showing speeds' folds (the others cannot fix its genes); else all.
-        partial = (
-            bool(shown_at_some_only(fit, folds, thresholds)) and fit.test_consistent is not None
-        )
+        partial = refitted and len(shown) < len(speeds)
         per_speed = {}
         for s in speeds:
             idx = [k for k, f in enumerate(folds) if f.speed == s]
@@ -693,10 +693,10 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "signature_after_mN": sig_a,
                 "signature_drop_pct": float(100 * (sig_b - sig_a) / sig_b) if sig_b > 0 else 0.0,
             }
-            if partial and s not in shown:
-                c = fit.test_consistent[idx].mean()
-                per_speed[f"{s:g}"]["consistent_rmse_after_mN"] = float(c)
-                per_speed[f"{s:g}"]["consistent_reduction_pct"] = float(100 * (b - c) / b)
+            if s in receiving:
+                c = fit.test_carried[idx].mean()
+                per_speed[f"{s:g}"]["carried_rmse_after_mN"] = float(c)
+                per_speed[f"{s:g}"]["carried_reduction_pct"] = float(100 * (b - c) / b)
         before, after = fit.test_rmse_before.mean(), fit.test_rmse_after.mean()
         genes = effects[fit.effect].genes
         showing = [v for v in per_speed.values() if v["shows_effect"] or not partial]
@@ -704,7 +704,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
         summaries = [g.summary(torch.from_numpy(fit.params[at, i])) for i, g in enumerate(genes)]
         lr_wins = int((fit.p_value[at] <= thresholds["alpha"]).sum())
         checks = [
-            _criterion_a(per_speed, partial, thresholds),
+            _criterion_a(per_speed, refitted, thresholds),
             (
                 lr_wins > len(at) / 2,
                 f"(b) bootstrap p ≤ {thresholds['alpha']:g} in only {lr_wins} of "

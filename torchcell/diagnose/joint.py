@@ -499,14 +499,14 @@ def polish_arms(
     }
 
 
-def consistency_refit(
+def carried_refit(
     jf: JointFit, name: str, held: torch.Tensor, iterations: int, log=print
 ) -> Baseline:
     """Every fold's baseline genes refitted with effect ``name``'s genes held at ``held
-    [F, g]`` (:func:`torchcell.diagnose.gap.held_genes`: those of the speeds that show the
-    effect): Levenberg–Marquardt, ``iterations`` of it, from the fold's before arm and from
-    its ``name`` arm, the better end kept. Asks whether a speed that does not show the
-    effect can take it at the strength the others found (:func:`gap.with_consistency`)."""
+    [F, g]`` (:func:`torchcell.diagnose.gap.carried_genes`: those of the other speeds that
+    show the effect): Levenberg–Marquardt, ``iterations`` of it, from the fold's before arm
+    and from its ``name`` arm, the better end kept. Asks whether a speed can take the
+    effect at the strength the others found (:func:`gap.with_carried`)."""
     before, arm = jf.before, jf.effects[name]
     problem = before.problem
     unit = [

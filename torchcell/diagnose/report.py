@@ -222,7 +222,7 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
                     values_before=values_before,
                 )  # fmt: skip
             )
-        fits = [_consistency(jf, fit, given, polish, log) for fit in fits]
+        fits = [_carried(jf, fit, given, polish, log) for fit in fits]
         ranking = gap.judge(fits, base.problem.folds, {**effects.REGISTRY, **arms})
         rounds.append({"given": given.name if given else None, "fit": jf, "ranking": ranking})
         top = next((x for x in ranking if x["verdict"] == "accepted"), None)
@@ -239,22 +239,26 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
     return rounds
 
 
-def _consistency(jf, fit, given, iterations: int, log):
-    """``fit`` with its consistency refit (:func:`torchcell.diagnose.gap.with_consistency`)
-    where some speeds show the effect and others do not; as it is otherwise. The refit
-    runs ``iterations`` of Levenberg–Marquardt (the polish's; with 0 it only picks the
-    better of its two starts). A later round starts from each fold's own joint-refit genes,
-    not from this refit's (its GA and polish refit them anyway)."""
+def _carried(jf, fit, given, iterations: int, log):
+    """``fit`` with its carried refit (:func:`torchcell.diagnose.gap.with_carried`) where
+    some speed shows the effect: every fold's baseline genes refitted under the effect
+    genes of the other speeds that show it, for criterion (a)'s transfer (every speed
+    shows it) or consistency refit (some do); as it is otherwise. The refit runs
+    ``iterations`` of Levenberg–Marquardt (the polish's; with 0 it only picks the better of
+    its two starts). A later round starts from each fold's own joint-refit genes, not from
+    this refit's (its GA and polish refit them anyway)."""
     folds = jf.before.problem.folds
-    shown = gap.shown_at_some_only(fit, folds)
+    speeds = [f.speed for f in folds]
+    shown = gap.shown_at(fit, folds)
     if not shown:
         return fit
     arm = jf.effects[fit.effect]
-    log(f"{fit.effect}: shown at {', '.join(f'{s:g}' for s in shown)} µm/s only; refitting "
-        "the other speeds' baseline genes under its genes there ...")  # fmt: skip
-    held = gap.held_genes(arm, jf.values[fit.effect], [f.speed for f in folds], shown, given)
-    refit = joint.consistency_refit(jf, fit.effect, held, iterations, log)
-    return gap.with_consistency(fit, arm, refit, held)
+    to = ", ".join(f"{s:g}" for s in gap.receiving_speeds(speeds, shown))
+    log(f"{fit.effect}: shown at {', '.join(f'{s:g}' for s in shown)} µm/s; refitting the "
+        f"baseline genes at {to} µm/s under its genes from the other speeds ...")  # fmt: skip
+    held = gap.carried_genes(arm, jf.values[fit.effect], speeds, shown, given)
+    refit = joint.carried_refit(jf, fit.effect, held, iterations, log)
+    return gap.with_carried(fit, arm, refit, held)
 
 
 def _refit_lines(refit: dict) -> list[str]:
@@ -281,8 +285,9 @@ def _ranking_table(ranking) -> list[str]:
         "|---|---|---|---|---|---|---|",
     ]
     for r in ranking:
-        partial = any("consistent_reduction_pct" in v for v in r["per_speed"].values())
-        per = "; ".join(_speed_cell(s, v, partial) for s, v in r["per_speed"].items())
+        refitted = any("carried_reduction_pct" in v for v in r["per_speed"].values())
+        partial = refitted and len(r["shown_at_speeds"]) < len(r["per_speed"])
+        per = "; ".join(_speed_cell(s, v, refitted) for s, v in r["per_speed"].items())
         params = ", ".join(
             f"{k} {v:.3g} [{r['params_interval'][k][0]:.3g}, {r['params_interval'][k][1]:.3g}]"
             for k, v in r["params"].items()
@@ -301,18 +306,17 @@ def _ranking_table(ranking) -> list[str]:
     return lines
 
 
-def _speed_cell(speed: str, v: dict, partial: bool) -> str:
-    """One speed's part of the ranking table's per-speed column; ``partial``: some speeds
-    show the effect and others not (what is carried between them then differs)."""
-    if "consistent_reduction_pct" in v:  # a speed that does not show the effect
+def _speed_cell(speed: str, v: dict, refitted: bool) -> str:
+    """One speed's part of the ranking table's per-speed column; ``refitted``: the baseline
+    genes were refitted under the carried genes at the speeds they were carried to."""
+    raw = f"{v['transfer_reduction_pct']:.1f} % with the other speed's genes"
+    if "carried_reduction_pct" in v:
         carried = (
-            f"{v['consistent_reduction_pct']:.1f} % with the genes of the speeds that show "
-            "it, baseline genes refitted"
+            f"{v['carried_reduction_pct']:.1f} % with the genes of the other speeds that show "
+            f"it, baseline genes refitted; raw {raw}"
         )
-    else:
-        carried = f"{v['transfer_reduction_pct']:.1f} % with the other speed's genes"
-        if partial:  # from a speed that cannot fix the genes: not asked (criterion (a))
-            carried += ", not asked"
+    else:  # from a speed that cannot fix the genes where others were refitted: not asked
+        carried = raw + (", not asked" if refitted else "")
     p = v.get("heldout_p_value")  # (older reports: no paired test)
     paired = "" if p is None else f", paired p {p:.2g}"
     return (
