@@ -274,9 +274,34 @@ def test_where_every_speed_shows_it_a_joint_refit_carries_its_genes_on_refitted_
     lost = gap.judge([lost], folds, effects.REGISTRY)[0]
     assert lost["verdict"] == "rejected"
     assert "refitted under them, the held-out gain falls below 0 %" in lost["failed"]
+    # The floor is 0 % where every speed shows it (−1 % is the consistency refit's): a
+    # 0.5 % loss at one speed is rejected.
+    slight = dataclasses.replace(raw_fails, test_carried=np.array([0.07] * 6 + [0.1005] * 6))
+    assert gap.judge([slight], folds, effects.REGISTRY)[0]["verdict"] == "rejected"
     folded = dataclasses.replace(raw_fails, test_carried=np.array([0.07] * 11 + [np.nan]))
     folded = gap.judge([folded], folds, effects.REGISTRY)[0]
     assert folded["verdict"] == "rejected" and "went non-finite" in folded["failed"]
+
+
+def test_with_three_speeds_the_showing_ones_must_take_each_others_genes():
+    # 100 and 120 µm/s halve their held-out RMSE, 140 gains nothing; 140 takes their genes
+    # at no loss, but 100 and 120 lose 50 % under each other's (baseline genes refitted).
+    folds, fit = _two_speed_offset_fit(test_transfer=np.full(12, 0.2))
+    folds = folds + [
+        Fold(140.0, k, (), f.grid, f.target, f.target_sd, f.test) for k, f in enumerate(folds[:6])
+    ]
+    residuals = fit.residual_after + fit.residual_before[:6]
+    fit = _effect_fit(
+        "offset", 18, fit.residual_before + fit.residual_before[:6], residuals,
+        test_rmse_after=np.array([0.05] * 12 + [0.1] * 6), test_transfer=np.full(18, 0.2),
+        p_value=np.array([0.025] * 12 + [0.5] * 6),
+    )  # fmt: skip
+    assert gap.receiving_speeds([f.speed for f in folds], [100.0, 120.0]) == [100.0, 120.0, 140.0]
+    takes = dataclasses.replace(fit, test_carried=np.array([0.05] * 12 + [0.1] * 6))
+    assert gap.judge([takes], folds, effects.REGISTRY)[0]["verdict"] == "accepted"
+    patch = dataclasses.replace(fit, test_carried=np.array([0.15] * 12 + [0.1] * 6))
+    patch = gap.judge([patch], folds, effects.REGISTRY)[0]
+    assert patch["verdict"] == "rejected" and "another showing speed" in patch["failed"]
 
 
 def test_a_phase_gene_has_a_circular_median_and_interval():
@@ -374,8 +399,8 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     residuals = shown_at_100.residual_after[:6] + shown_at_100.residual_before[6:]
     shown_at_100 = dataclasses.replace(shown_at_100, residual_after=residuals)
 
-    def judged(consistent):
-        held = None if consistent is None else np.array([np.nan] * 6 + consistent)
+    def judged(carried):
+        held = None if carried is None else np.array([np.nan] * 6 + carried)
         fit = dataclasses.replace(shown_at_100, test_carried=held)
         return gap.judge([fit], folds, effects.REGISTRY)[0]
 

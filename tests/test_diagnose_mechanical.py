@@ -206,7 +206,7 @@ def test_the_carried_refit_moves_the_baseline_genes_under_the_held_effect():
     # ... and with β held at 0 they stay an unstiffened power law: the held gene did not move.
     plain = joint.carried_refit(jf, "stiffening", 0 * held, iterations=15, log=quiet)
     assert (plain.params[:, 1] - TRUE_P).abs().min() > 0.1
-    # The held-out RMSE of the refit, for the judge to read where the effect is not shown.
+    # The held-out RMSE of the refit, for the judge to read at the speeds the genes go to.
     fit = gap.EffectFit(
         "stiffening", values.numpy(), *[np.ones(10)] * 2, np.full(10, 0.1), np.array([0.05] * 5 + [0.1] * 5),
         np.zeros(10), np.zeros(10), np.zeros(10), [], [],

@@ -25,8 +25,8 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     fixed 5 % was asked instead; the 1 % floor and the test were set before any cohort
     was judged by them.) Then fitting one speed while predicting the other: each fold's
     effect genes are replaced by the median of the folds of the *other* speeds that show
-    it (:func:`carried_genes`), and for a joint refit the fold's baseline genes are
-    refitted under those genes (:func:`torchcell.diagnose.joint.carried_refit`, the
+    it (:func:`carried_genes`; the raw transfer below, of every other speed), and for a
+    joint refit the fold's baseline genes are refitted under those genes (:func:`torchcell.diagnose.joint.carried_refit`, the
     held-out RMSE read by :func:`with_carried`). Every effect's genes are in units that do
     not depend on the speed (µm of shift, s of lag, Hz and phase at contact), and each
     fold fits a mean over nine embryos, so a real effect carries over; genes that only
@@ -45,7 +45,9 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
       genes, and at some strengths they cannot show it at all (a strain-stiffening of
       links the fit there makes soft). Their held-out RMSE under the carried genes, the
       baseline genes refitted, may rise by at most ``max_consistency_loss_pct`` (the
-      *consistency refit*); (b) and (c) are then asked of the showing speeds' folds.
+      *consistency refit*); with three or more speeds, each showing speed must also keep
+      ``min_transfer_pct`` under the other showing speeds' genes; (b) and (c) are then
+      asked of the showing speeds' folds.
       (Added after the validation's clear stiffening cohorts, found at 100 µm/s and
       rejected for no gain at 120 µm/s, where the generating genes leave little to
       stiffen: post hoc, see the README's validation.) After a profile fit every speed
@@ -630,7 +632,7 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
         )
     if not all(shows):
         loss = thresholds["max_consistency_loss_pct"]
-        return _carried(
+        passed, why = _carried(
             [v["carried_reduction_pct"] for v in per_speed.values() if not v["shows_effect"]],
             -loss,
             "(a) shown at some speeds only, and at another the prediction with their effect "
@@ -638,6 +640,17 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
             f"(a) shown at some speeds only, and at another the held-out RMSE rises by more "
             f"than {loss:g} % with their effect genes, its baseline genes refitted",
         )
+        if not passed:
+            return passed, why
+        # With three or more speeds, the showing ones take each other's genes as well.
+        return _carried(
+            [v["carried_reduction_pct"] for v in per_speed.values()
+             if v["shows_effect"] and "carried_reduction_pct" in v],
+            thresholds["min_transfer_pct"],
+            "(a) with another showing speed's effect genes the prediction failed",
+            "(a) with another showing speed's effect genes, its baseline genes refitted "
+            f"under them, the held-out gain falls below {thresholds['min_transfer_pct']:g} %",
+        )  # fmt: skip
     key, held = (
         ("carried_reduction_pct", ", its baseline genes refitted under them,")
         if refitted
@@ -662,7 +675,9 @@ def _carried(gains: list[float], floor: float, failed: str, fell: str) -> tuple[
 
 
 def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[dict]:
-    """Criteria and verdicts of each effect, ranked by held-out gain (module docstring)."""
+    """Criteria and verdicts of each effect, ranked by held-out gain (module docstring).
+    A fit's ``test_carried`` must have been made for the speeds that show it under these
+    ``thresholds`` (:func:`torchcell.diagnose.report._carried` uses :data:`THRESHOLDS`)."""
     speeds = sorted({f.speed for f in folds})
     rows = []
     for fit in fits:

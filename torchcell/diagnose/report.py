@@ -241,7 +241,7 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
 
 def _carried(jf, fit, given, iterations: int, log):
     """``fit`` with its carried refit (:func:`torchcell.diagnose.gap.with_carried`) where
-    some speed shows the effect: every fold's baseline genes refitted under the effect
+    some speed shows the effect and there is another to carry it to: every fold's baseline genes refitted under the effect
     genes of the other speeds that show it, for criterion (a)'s transfer (every speed
     shows it) or consistency refit (some do); as it is otherwise. The refit runs
     ``iterations`` of Levenberg–Marquardt (the polish's; with 0 it only picks the better of
@@ -250,10 +250,11 @@ def _carried(jf, fit, given, iterations: int, log):
     folds = jf.before.problem.folds
     speeds = [f.speed for f in folds]
     shown = gap.shown_at(fit, folds)
-    if not shown:
+    receiving = gap.receiving_speeds(speeds, shown)
+    if not receiving:  # no speed shows it, or one speed only and nothing to carry it to
         return fit
     arm = jf.effects[fit.effect]
-    to = ", ".join(f"{s:g}" for s in gap.receiving_speeds(speeds, shown))
+    to = ", ".join(f"{s:g}" for s in receiving)
     log(f"{fit.effect}: shown at {', '.join(f'{s:g}' for s in shown)} µm/s; refitting the "
         f"baseline genes at {to} µm/s under its genes from the other speeds ...")  # fmt: skip
     held = gap.carried_genes(arm, jf.values[fit.effect], speeds, shown, given)
