@@ -630,42 +630,44 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
             f"(a) at some speed no held-out gain of {need:g} % that its left-out embryos "
             f"bear out (paired sign-flip p ≤ {thresholds['heldout_alpha']:g})"
         )
-    if not all(shows):
-        loss = thresholds["max_consistency_loss_pct"]
-        passed, why = _carried(
-            [v["carried_reduction_pct"] for v in per_speed.values() if not v["shows_effect"]],
+    floor = thresholds["min_transfer_pct"]
+    if not refitted:  # a profile fit that every speed shows: the raw transfer
+        return _reach_floor(
+            [v["transfer_reduction_pct"] for v in per_speed.values()],
+            floor,
+            "(a) with the other speed's effect genes the prediction failed at some speed",
+            f"(a) with the other speed's effect genes the held-out gain falls below {floor:g} % "
+            "at some speed",
+        )
+    # The baseline genes refitted under the carried genes, at every speed they went to: a
+    # speed that does not show the effect may lose a little, one that shows it nothing.
+    loss = thresholds["max_consistency_loss_pct"]
+    carried = [v for v in per_speed.values() if "carried_reduction_pct" in v]
+    checks = [
+        (
+            [v["carried_reduction_pct"] for v in carried if not v["shows_effect"]],
             -loss,
             "(a) shown at some speeds only, and at another the prediction with their effect "
             "genes failed",
             f"(a) shown at some speeds only, and at another the held-out RMSE rises by more "
             f"than {loss:g} % with their effect genes, its baseline genes refitted",
-        )
+        ),
+        (
+            [v["carried_reduction_pct"] for v in carried if v["shows_effect"]],
+            floor,
+            "(a) with another showing speed's effect genes the prediction failed at some speed",
+            "(a) with another showing speed's effect genes, its baseline genes refitted under "
+            f"them, the held-out gain falls below {floor:g} % at some speed",
+        ),
+    ]
+    for gains, at_least, failed, fell in checks:
+        passed, why = _reach_floor(gains, at_least, failed, fell)
         if not passed:
             return passed, why
-        # With three or more speeds, the showing ones take each other's genes as well.
-        return _carried(
-            [v["carried_reduction_pct"] for v in per_speed.values()
-             if v["shows_effect"] and "carried_reduction_pct" in v],
-            thresholds["min_transfer_pct"],
-            "(a) with another showing speed's effect genes the prediction failed",
-            "(a) with another showing speed's effect genes, its baseline genes refitted "
-            f"under them, the held-out gain falls below {thresholds['min_transfer_pct']:g} %",
-        )  # fmt: skip
-    key, held = (
-        ("carried_reduction_pct", ", its baseline genes refitted under them,")
-        if refitted
-        else ("transfer_reduction_pct", "")
-    )
-    return _carried(
-        [v[key] for v in per_speed.values() if key in v],
-        thresholds["min_transfer_pct"],
-        f"(a) with the other speed's effect genes{held} the prediction failed at some speed",
-        f"(a) with the other speed's effect genes{held} the held-out gain falls below "
-        f"{thresholds['min_transfer_pct']:g} % at some speed",
-    )
+    return True, ""
 
 
-def _carried(gains: list[float], floor: float, failed: str, fell: str) -> tuple[bool, str]:
+def _reach_floor(gains: list[float], floor: float, failed: str, fell: str) -> tuple[bool, str]:
     """``(passed, why not)`` of the held-out gains (%) with carried effect genes, each of
     which must reach ``floor``: ``failed`` where a prediction went non-finite, ``fell``
     where a gain falls short."""
