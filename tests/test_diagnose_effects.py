@@ -415,8 +415,17 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     assert "carried_reduction_pct" not in takes_it["per_speed"]["100"]
     (line,) = report._ranking_table([takes_it])[2:]
     assert "accepted (shown at 100 µm/s only)" in line and "not asked" in line
-    refutes = judged([0.103] * 6)  # a 3 % loss: the 120 µm/s data speak against it
+    refutes = judged([0.103] * 6)  # a 3 % loss on every embryo: the data speak against it
     assert refutes["verdict"] == "rejected" and "rises by more than 1 %" in refutes["failed"]
+    assert refutes["per_speed"]["120"]["carried_loss_p_value"] == pytest.approx(1 / 64)
+    # A 2.7 % loss of the mean, all of it one embryo's, the other five a little better: the
+    # embryos do not bear the loss out (p = 1/2), so it does not refute the effect.
+    one_embryo = judged([0.118] + [0.0996] * 5)
+    assert one_embryo["per_speed"]["120"]["carried_reduction_pct"] == pytest.approx(
+        -2.667, abs=1e-3
+    )
+    assert one_embryo["per_speed"]["120"]["carried_loss_p_value"] == pytest.approx(0.5)
+    assert one_embryo["verdict"] == "accepted"
     # A refit whose simulation failed under those genes (a prestress that folds the mesh)
     # is rejected for that, not reported as a loss.
     folded = judged([0.1] * 5 + [np.nan])

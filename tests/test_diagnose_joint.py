@@ -22,6 +22,10 @@ def _truth(d):
     return TRUE_A * (shifted / 100.0) ** TRUE_P + F0  # the effect's F0: a zero error
 
 
+def _quiet(*_):
+    pass
+
+
 def _folds(n=4):
     return folds_of(_truth, n)
 
@@ -119,8 +123,12 @@ def test_a_finished_polish_is_kept_in_the_checkpoint(tmp_path, monkeypatch):
     kw = dict(seed=2, checkpoint=tmp_path / "joint.pt", log=lambda *_: None, polish=3)
     first = joint.joint_refit(base, [offset], outer, inner, **kw)
 
-    def refuse(*_, **__):
-        raise AssertionError("polished again")
+    def refuse(residual, u0, iterations, **kw):  # (0 iterations: the nesting's evaluation)
+        if iterations > 0:
+            raise AssertionError("polished again")
+        return real(residual, u0, iterations, **kw)
+
+    real = joint.levenberg_marquardt
 
     monkeypatch.setattr(joint, "levenberg_marquardt", refuse)
     again = joint.joint_refit(base, [offset], outer, inner, **kw)
@@ -253,9 +261,71 @@ def test_the_baseline_arm_takes_an_effect_arms_better_baseline_genes():
     targets = gap.fold_targets(folds)
     own = (torch.cat([truth, off, off]), torch.tensor([0.0, 1e-3, 1e-3], dtype=torch.float64))
     found = (torch.cat([off, truth, off]), torch.full((3,), 5.0, dtype=torch.float64))  # its
-    u, mse = joint._best_baseline(problem, [own, found], t, targets, log=lambda *_: None)
+    offset = effects.get("offset")
+    far = torch.full((3, 2), 0.9, dtype=torch.float64)  # its effect genes: ignored
+    arms, u_eff = [None, offset], [None, far]
+    (u, mse), e = joint._best_before(problem, arms, [own, found], u_eff, t, targets, _quiet)
+    assert e is None
     assert torch.equal(u, torch.cat([truth, truth, off]))  # fold 1 takes the truth
     assert mse[0] == 0.0 and mse[1] < 1e-10 and mse[2] == 1e-3  # (interpolated)
+
+
+def test_after_an_accepted_effect_the_before_arm_takes_a_composed_arms_better_fit():
+    # The second round's before arm is the given effect; a composed arm's baseline genes
+    # and its leading (given) genes, its own effect at the null, may fit a fold better.
+    folds = _folds(2)
+    problem = PowerLaw(folds)
+    offset, ripple = effects.get("offset"), effects.get("periodic_disturbance")
+    both = effects.compose(offset, ripple)
+    truth = ga.encode(torch.tensor([[TRUE_A, TRUE_P]]).double(), problem.lower, problem.upper)
+    off = ga.encode(torch.tensor([[0.25, 1.6]]).double(), problem.lower, problem.upper)
+    planted = offset.encode(torch.tensor([[D0, F0]]).double())
+    wrong = offset.encode(torch.tensor([[0.0, 0.0]]).double())
+    t = torch.linspace(0.0, 3.6, 361, dtype=torch.float64)
+    targets = gap.fold_targets(folds)
+    own = (torch.cat([off, truth]), torch.tensor([1e-2, 0.0], dtype=torch.float64))
+    found = (torch.cat([truth, off]), torch.full((2,), 5.0, dtype=torch.float64))
+    ripple_genes = torch.full((2, len(ripple.genes)), 0.7, dtype=torch.float64)
+    u_eff = [torch.cat([wrong, planted]), torch.cat([torch.cat([planted, wrong]), ripple_genes], 1)]
+    (u, mse), e = joint._best_before(
+        problem, [offset, both], [own, found], u_eff, t, targets, _quiet
+    )
+    assert torch.equal(u, torch.cat([truth, truth]))  # fold 0 takes the composed arm's fit
+    assert torch.equal(e, torch.cat([planted, planted]))  # and its given genes, not the ripple
+    assert mse[0] < 1e-10 and mse[1] == 0.0
+
+
+def test_the_arms_nest_again_after_the_polish(monkeypatch):
+    # Where an effect arm's polish ends at better baseline genes than the baseline arm's
+    # (at its effect's null), the baseline arm ends with them: the effect is not credited.
+    folds = _folds(2)
+    base = _absorbed_baseline(folds)  # the best power law without an offset
+    offset = effects.get("offset")
+    outer = ga.GAConfig(population=4, max_generations=2, tolerance=0.0)
+    inner = ga.GAConfig(population=6, max_generations=2, tolerance=0.0)
+    problem = base.problem
+    best = ga.encode(base.params, problem.lower, problem.upper)
+    worse = ga.encode(torch.tensor([[0.25, 1.6]] * 2).double(), problem.lower, problem.upper)
+    null = joint._unit_null(offset).expand(2, -1).clone()
+    t = joint.fit_times(base, [None, offset])
+    targets = gap.fold_targets(folds)
+    real = joint.polish_from_starts
+
+    def polished(*args, **kw):
+        out = real(*args, **kw)
+        # The baseline arm's polish ends at a worse power law, the offset arm's at the best
+        # one with its offset at the null.
+        ends = joint.polish_arms(
+            problem, [None, offset], [worse, best], [None, null], t, targets, 0, _quiet
+        )
+        out["u"], out["u_eff"], out["mse"] = ends["u"], ends["u_eff"], ends["mse"]
+        return out
+
+    monkeypatch.setattr(joint, "polish_from_starts", polished)
+    fit = joint.joint_refit(base, [offset], outer, inner, seed=0, polish=1, log=_quiet)
+    assert torch.allclose(fit.before.params, base.params)
+    assert torch.allclose(fit.mse[None], gap.training_mse(base))
+    assert torch.equal(fit.mse[None], fit.mse["offset"])
 
 
 def test_each_fold_also_gets_the_other_speeds_median_fit_as_a_start():

@@ -32,11 +32,10 @@ arm is also polished from the median fit of each other speed's folds, its effect
 where its GA left them (:func:`other_speed_starts`), and keeps the better end: the GA is
 a local search, and another speed's fits may lie in another basin.
 
-The arms nest both ways before the polish: the baseline arm takes any effect arm's
-baseline genes (its effect at the null) on a fold where they fit better
-(:func:`_best_baseline`; first round only), and every effect arm takes the baseline arm's
-winner with its effect at the null where that fits better (:func:`_nested`; again after
-the polish).
+The arms nest both ways, before the polish and again after it: the before arm takes any
+effect arm's baseline genes (that arm's effect at the null) on a fold where they fit
+better (:func:`_best_before`), and every effect arm takes the before arm's winner with its
+effect at the null where that fits better (:func:`_nested`).
 
 A refit writes a checkpoint after every generation and after the polish, and resumes
 from it.
@@ -240,16 +239,16 @@ def joint_refit(
         for a, arm in enumerate(arms)
     ]
     winners = [(u[:, :n_base], m) for u, m in winners]
-    if given is None:
-        winners[0] = _best_baseline(problem, winners, t, targets, log)
-    winners, u_eff = _nested(arms, winners, u_eff)
+    winners, u_eff = _nest_both_ways(problem, arms, winners, u_eff, t, targets, log)
     if polish > 0 and polished is None:
         starts = [[u for u, _ in winners], *other_speed_starts(base)]
         polished = polish_from_starts(problem, arms, starts, u_eff, t, targets, polish, log)
         _save(checkpoint, settings, searches, found, generation, polished)
     if polished is not None:
         winners = [(u, m) for u, m in zip(polished["u"], polished["mse"], strict=True)]
-        winners, u_eff = _nested(arms, winners, polished["u_eff"])
+        winners, u_eff = _nest_both_ways(
+            problem, arms, winners, list(polished["u_eff"]), t, targets, log, "after the polish"
+        )
     params = torch.cat([problem.params(u) for u, _ in winners])  # every arm's, one batch
     force = simulate_folds(problem, params, torch.arange(n_folds).repeat(len(arms)), base.t_s)
     per_arm = [
@@ -291,32 +290,49 @@ def _nested(arms, winners, u_eff):
     return out_w, out_e
 
 
-def _best_baseline(problem, winners, t, targets, log=print):
-    """The baseline arm's winner ``(u [F, 7], mse [F])``, or on a fold where an effect arm's
-    baseline genes fit better as a plain baseline (its effect at the null) those genes.
+def _nest_both_ways(problem, arms, winners, u_eff, t, targets, log=print, when="before the polish"):
+    """The arms nested both ways (:func:`_best_before`, then :func:`_nested`): the before
+    arm is no worse than any arm's baseline genes under the before arm's model, and no
+    effect arm is worse than the before arm's."""
+    winners, u_eff = list(winners), list(u_eff)
+    winners[0], u_eff[0] = _best_before(problem, arms, winners, u_eff, t, targets, log, when)
+    return _nested(arms, winners, u_eff)
 
-    Every effect arm's GA searches the baseline genes too, and may find a better baseline
-    optimum than the baseline arm's own GA did; without this the effect would be credited
-    with that better baseline. (Found on the validation's nulls: the prestress arm's
-    training MSE was 1.6 and 4.7 times the baseline arm's lower, at p0 ≈ 0.) One simulation
-    per fold and effect arm, in one batch."""
-    (u0, m0), others = winners[0], winners[1:]
-    if not others:
-        return u0, m0
-    n_folds = len(u0)
-    u_all = torch.cat([u for u, _ in others])
-    fold = torch.arange(n_folds).repeat(len(others))
-    force = simulate_folds(problem, problem.params(u_all), fold, t)
-    curves = _simulated_curves(problem.folds, force, fold, t)
-    mse = grid_mse(curves, targets[fold]).reshape(len(others), n_folds)
-    mse = torch.where(torch.isfinite(mse), mse, math.inf)
-    best, arm = mse.min(0)
+
+def _best_before(problem, arms, winners, u_eff, t, targets, log=print, when=""):
+    """The before arm's winner ``(u [F, 7], mse [F])`` and its effect genes ``[F, g]``
+    (``None`` for the plain baseline), or, on a fold where another arm's baseline genes fit
+    better under the before arm's model, those: with the candidate effect at its null, and
+    a given effect's genes as that arm has them (a composed arm's leading genes).
+
+    Every effect arm's search and polish move the baseline genes too, and may find a better
+    baseline optimum than the before arm's own did; without this the effect would be
+    credited with that better baseline. (Found on the validation's nulls: the prestress
+    arm's training MSE was 1.6 and 4.7 times the baseline arm's lower, at p0 ≈ 0; and
+    after the polish on a relaxation cohort, every effect arm ended at 0.36–0.59 times the
+    baseline arm's training MSE, the relaxation arm at k_r ≈ 0.) One evaluation per fold
+    and arm, in one batch."""
+    (u0, m0), e0 = winners[0], u_eff[0]
+    if len(arms) < 2:
+        return (u0, m0), e0
+    before = arms[0]
+    n_given = 0 if before is None else len(before.genes)
+    bases = [u for u, _ in winners[1:]]
+    given = [None if before is None else e[:, :n_given] for e in u_eff[1:]]
+    quiet = lambda *_: None  # noqa: E731
+    at = polish_arms(problem, [before] * len(bases), bases, given, t, targets, 0, quiet)
+    best, arm = torch.stack(at["mse"]).min(0)
     better = best < m0
     if bool(better.any()):
-        log(f"joint refit: the baseline arm takes an effect arm's baseline genes on folds "
+        log(f"joint refit: {when}, the before arm takes another arm's baseline genes on folds "
             f"{better.nonzero()[:, 0].tolist()}")  # fmt: skip
-    u = torch.stack([others[int(a)][0][k] for k, a in enumerate(arm)])
-    return torch.where(better[:, None], u, u0), torch.where(better, best, m0)
+    folds = range(len(u0))
+    u = torch.stack([bases[int(a)][k] for k, a in zip(folds, arm, strict=True)])
+    u = torch.where(better[:, None], u, u0)
+    if before is not None:
+        e = torch.stack([given[int(a)][k] for k, a in zip(folds, arm, strict=True)])
+        e0 = torch.where(better[:, None], e, e0)
+    return (u, torch.where(better, best, m0)), e0
 
 
 def fit_times(base: Baseline, arms) -> torch.Tensor:

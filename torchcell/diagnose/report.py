@@ -312,9 +312,11 @@ def _speed_cell(speed: str, v: dict, refitted: bool) -> str:
     genes were refitted under the carried genes at the speeds they were carried to."""
     raw = f"{v['transfer_reduction_pct']:.1f} % with the other speed's genes"
     if "carried_reduction_pct" in v:
+        loss_p = v.get("carried_loss_p_value")  # (older reports: no paired test of a loss)
+        borne = "" if loss_p is None or v["shows_effect"] else f", a loss's paired p {loss_p:.2g}"
         carried = (
             f"{v['carried_reduction_pct']:.1f} % with the genes of the other speeds that show "
-            f"it, baseline genes refitted; raw {raw}"
+            f"it, baseline genes refitted{borne}; raw {raw}"
         )
     else:  # from a speed that cannot fix the genes where others were refitted: not asked
         carried = raw + (", not asked" if refitted else "")
