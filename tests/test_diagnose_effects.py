@@ -426,6 +426,17 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     )
     assert one_embryo["per_speed"]["120"]["carried_loss_p_value"] == pytest.approx(0.5)
     assert one_embryo["verdict"] == "accepted"
+    # With four embryos at 120 µm/s the test can never reach p 0.05 (1/16 at best): there a
+    # loss over 1 % refutes as it did before the test, even a uniform 3 % one (p 1/16).
+    fit = dataclasses.replace(shown_at_100, test_carried=np.array([np.nan] * 6 + [0.103] * 6))
+    few = {
+        f.name: v[:10] if isinstance(v, (np.ndarray, list)) else v
+        for f in dataclasses.fields(fit)
+        for v in [getattr(fit, f.name)]
+    }
+    few = gap.judge([gap.EffectFit(**few)], folds[:10], effects.REGISTRY)[0]
+    assert few["per_speed"]["120"]["carried_loss_p_value"] == pytest.approx(1 / 16)
+    assert few["verdict"] == "rejected" and "rises by more than 1 %" in few["failed"]
     # A refit whose simulation failed under those genes (a prestress that folds the mesh)
     # is rejected for that, not reported as a loss.
     folded = judged([0.1] * 5 + [np.nan])

@@ -134,6 +134,13 @@ def test_a_finished_polish_is_kept_in_the_checkpoint(tmp_path, monkeypatch):
     again = joint.joint_refit(base, [offset], outer, inner, **kw)
     assert torch.equal(again.values["offset"], first.values["offset"])
     assert torch.equal(again.mse[None], first.mse[None])
+    # A first round's checkpoint from before the nesting after the polish: its polish
+    # started from the same winners, so it is kept.
+    state = torch.load(kw["checkpoint"], weights_only=False)
+    del state["settings"]["nesting"]
+    torch.save(state, kw["checkpoint"])
+    kept = joint.joint_refit(base, [offset], outer, inner, **kw)
+    assert torch.equal(kept.mse["offset"], first.mse["offset"])
     # A checkpoint of the older polish (from the GA winners alone) keeps its GA and is
     # polished again.
     monkeypatch.undo()
@@ -326,6 +333,37 @@ def test_the_arms_nest_again_after_the_polish(monkeypatch):
     assert torch.allclose(fit.before.params, base.params)
     assert torch.allclose(fit.mse[None], gap.training_mse(base))
     assert torch.equal(fit.mse[None], fit.mse["offset"])
+
+
+def test_a_later_round_nests_its_before_arm_and_repolishes_an_older_checkpoint(tmp_path):
+    # Round 2 with the offset given: the before arm (the offset alone) ends no worse than
+    # the composed arm's baseline genes and offset genes under the offset alone; and a
+    # checkpoint of a later round written before that nesting existed is polished again.
+    folds = _rippled_folds(2)
+    base = _absorbed_baseline(folds)
+    offset, ripple = effects.get("offset"), effects.get("periodic_disturbance")
+    given_values = torch.tensor([[0.5 * D0, 0.0]] * 2).double()  # a rough first round
+    outer = ga.GAConfig(population=4, max_generations=2, tolerance=0.0)
+    inner = ga.GAConfig(population=6, max_generations=2, tolerance=0.0)
+    kw = dict(seed=4, polish=2, log=_quiet, given=offset, given_values=given_values)
+    path = tmp_path / "joint.pt"
+    fit = joint.joint_refit(base, [ripple], outer, inner, checkpoint=path, **kw)
+    problem, name = base.problem, "offset+periodic_disturbance"
+    composed = fit.after[name]
+    u = ga.encode(composed.params, problem.lower, problem.upper).clamp(0.0, 1.0)
+    leading = offset.encode(fit.values[name][:, :2]).clamp(0.0, 1.0)
+    t, targets = joint.fit_times(base, [offset]), gap.fold_targets(folds)
+    under_given = joint.polish_arms(problem, [offset], [u], [leading], t, targets, 0, _quiet)
+    assert (fit.mse[None] <= under_given["mse"][0] * (1 + 1e-9)).all()
+    state = torch.load(path, weights_only=False)
+    del state["settings"]["nesting"]
+    torch.save(state, path)
+    lines = []
+    again = joint.joint_refit(
+        base, [ripple], outer, inner, checkpoint=path, **{**kw, "log": lines.append}
+    )
+    assert any("polishing again" in x for x in lines)
+    assert torch.equal(again.mse[None], fit.mse[None])
 
 
 def test_each_fold_also_gets_the_other_speeds_median_fit_as_a_start():

@@ -46,8 +46,8 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
       links the fit there makes soft). Their held-out RMSE under the carried genes, the
       baseline genes refitted, may rise by at most ``max_consistency_loss_pct`` (the
       *consistency refit*), or by more where their left-out embryos do not bear the loss
-      out (the paired test of a gain, turned round: ``p > heldout_alpha``; a loss, like a
-      gain, counts only where the embryos agree on it; set after the seed-7 stiffening
+      out (the paired test of a gain, turned round: ``p > heldout_alpha``, where the test
+      can reach it at all; a loss, like a gain, counts only where the embryos agree on it; set after the seed-7 stiffening
       cohort lost 1.4 % at 120 µm/s, before the cohorts that checked it); with three or
       more speeds, each showing speed must also keep
       ``min_transfer_pct`` under the other showing speeds' genes; (b) and (c) are then
@@ -649,8 +649,12 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
     loss, alpha = thresholds["max_consistency_loss_pct"], thresholds["heldout_alpha"]
     carried = [v for v in per_speed.values() if "carried_reduction_pct" in v]
     borne_out = [
-        v for v in carried if not v["shows_effect"] and not v["carried_loss_p_value"] > alpha
-    ]  # (NaN where a prediction failed: kept, and named as failed)
+        v
+        for v in carried
+        if not v["shows_effect"]
+        and not (v["carried_loss_p_value"] > alpha and 2.0 ** -len(v["embryos"]) <= alpha)
+    ]  # (NaN where a prediction failed: kept, and named as failed; too few embryos for the
+    # test to reach alpha: every loss over the limit refutes)
     checks = [
         (
             [v["carried_reduction_pct"] for v in borne_out],

@@ -88,6 +88,9 @@ class JointFit:
 # What the polish starts from (kept in the checkpoint): every arm's GA winner and each
 # other speed's fits (:func:`other_speed_starts`).
 POLISH_STARTS = "winners and other speeds"
+# How the arms nest (:func:`_nest_both_ways`), kept in the checkpoint: a later round's polish
+# starts from nested winners.
+NESTING = "both ways, before and after the polish, every round"
 
 
 def _start(base: Baseline, search: ga.Search, spread: float, seed: int, arm=None) -> torch.Tensor:
@@ -154,6 +157,7 @@ def joint_refit(
         "params": base.params.tolist(),
         "polish": polish,
         "polish_starts": POLISH_STARTS,
+        "nesting": NESTING,
     }
     if given is not None:
         settings["given"] = [given.name, given_values.tolist()]
@@ -178,18 +182,28 @@ def joint_refit(
     polished = None
     if checkpoint is not None and checkpoint.exists():
         state = torch.load(checkpoint, weights_only=False)
-        # Older checkpoints: no polish, or polished from the GA winners alone.
-        old = {"polish": 0, "polish_starts": "winners", **state["settings"]}
-        if {**old, "polish_starts": POLISH_STARTS} != settings:
+        # Older checkpoints: no polish, polished from the GA winners alone, or nested
+        # before the polish in the first round only.
+        old = {
+            "polish": 0,
+            "polish_starts": "winners",
+            "nesting": "first round",
+            **state["settings"],
+        }
+        if {**old, "polish_starts": POLISH_STARTS, "nesting": NESTING} != settings:
             raise ValueError(
                 f"{checkpoint}: a checkpoint of a different joint refit (other effects, GA "
                 "settings, seed or baseline genes); remove it or use another --out"
             )
         searches = [ga.Search.from_state_dict(st, outer, seed) for st in state["searches"]]
         found, generation = state["found"], state["generation"]
-        polished = state.get("polished") if old["polish_starts"] == POLISH_STARTS else None
-        if polished is None and state.get("polished") is not None:
-            log("joint refit: its polish was from the GA winners alone; polishing again")
+        # A later round's polish started from winners the old nesting had not nested.
+        stale = old["polish_starts"] != POLISH_STARTS or (
+            given is not None and old["nesting"] != NESTING
+        )
+        polished = None if stale else state.get("polished")
+        if stale and state.get("polished") is not None:
+            log("joint refit: its polish started from other winners; polishing again")
         log(f"joint refit: resumed at generation {generation}")
     targets = fold_targets(folds)
     t = fit_times(base, arms)
@@ -273,7 +287,7 @@ def joint_refit(
 
 def _nested(arms, winners, u_eff):
     """Every effect arm contains the before arm's model (its own effect at the null): on a
-    fold where the before arm's GA winner fits better than the effect arm's (their GAs
+    fold where the before arm's winner (of the GA or the polish) fits better than the effect arm's (their GAs
     searched differently), the effect arm takes that winner with its effect at the null,
     so that no arm ends worse than the model it extends. ``winners`` per arm ``(u [F, 7],
     mse [F])``, ``u_eff`` per arm its unit effect genes ``[F, g]``."""
@@ -299,7 +313,7 @@ def _nest_both_ways(problem, arms, winners, u_eff, t, targets, log=print, when="
     return _nested(arms, winners, u_eff)
 
 
-def _best_before(problem, arms, winners, u_eff, t, targets, log=print, when=""):
+def _best_before(problem, arms, winners, u_eff, t, targets, log=print, when="before the polish"):
     """The before arm's winner ``(u [F, 7], mse [F])`` and its effect genes ``[F, g]``
     (``None`` for the plain baseline), or, on a fold where another arm's baseline genes fit
     better under the before arm's model, those: with the candidate effect at its null, and
@@ -311,7 +325,8 @@ def _best_before(problem, arms, winners, u_eff, t, targets, log=print, when=""):
     arm's training MSE was 1.6 and 4.7 times the baseline arm's lower, at p0 ≈ 0; and
     after the polish on a relaxation cohort, every effect arm ended at 0.36–0.59 times the
     baseline arm's training MSE, the relaxation arm at k_r ≈ 0.) One evaluation per fold
-    and arm, in one batch."""
+    and arm (:func:`polish_arms` with no iterations: one batch, or one per arm where the
+    before arm is mechanical)."""
     (u0, m0), e0 = winners[0], u_eff[0]
     if len(arms) < 2:
         return (u0, m0), e0
