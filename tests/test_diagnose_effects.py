@@ -386,6 +386,13 @@ def test_a_disturbance_is_reported_with_its_amplitude_before_the_moving_average(
     # At 1 / (5 × 75 ms) = 2.67 Hz the average removes the ripple: no amplitude to report.
     gone = dataclasses.replace(fit, params=np.tile([0.01, 1 / 0.375, 0.5], (4, 1)))
     assert gap.judge([gone], folds, effects.REGISTRY)[0]["amplitude_before_smoothing_mN"] is None
+    # Inside the bounds nothing is flagged; f at its 0.5 Hz bound is (its null is 1 Hz), and
+    # the report says so; A at 0 is its null, so it is not.
+    assert row["params_at_bound"] == {}
+    held = dataclasses.replace(fit, params=np.tile([0.0, 0.5, 0.5], (4, 1)))
+    held = gap.judge([held], folds, effects.REGISTRY)[0]
+    assert held["params_at_bound"] == {"f": "lower"}
+    assert "f 0.5 [0.5, 0.5] (at its lower bound)" in report._ranking_table([held])[2]
 
 
 def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():

@@ -680,6 +680,21 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
     return True, ""
 
 
+def _at_bound(genes, medians, tol: float = 0.01) -> dict[str, str]:
+    """``{name: "lower" | "upper"}`` of the genes whose median lies within ``tol`` of their
+    range (unit coordinates) from a bound that is not their null: there the bound, not the
+    data, holds the fitted value (the real data's disturbance, f at 0.5 Hz)."""
+    out = {}
+    for g, m in zip(genes, medians, strict=True):
+        if g.circular:
+            continue
+        u = float(g.encode(torch.tensor([m], dtype=torch.float64))[0])
+        for side, edge, value in (("lower", 0.0, g.lower), ("upper", 1.0, g.upper)):
+            if abs(u - edge) <= tol and g.null != value:
+                out[g.name] = side
+    return out
+
+
 def _reach_floor(gains: list[float], floor: float, failed: str, fell: str) -> tuple[bool, str]:
     """``(passed, why not)`` of the held-out gains (%) with carried effect genes, each of
     which must reach ``floor``: ``failed`` where a prediction went non-finite, ``fell``
@@ -769,6 +784,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "params_interval": {
                     g.name: [s[1], s[2]] for g, s in zip(genes, summaries, strict=True)
                 },
+                "params_at_bound": _at_bound(genes, [s[0] for s in summaries]),
             }
         )
         if effects[fit.effect].signature == "spectral":

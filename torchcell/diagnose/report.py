@@ -289,8 +289,10 @@ def _ranking_table(ranking) -> list[str]:
         refitted = any("carried_reduction_pct" in v for v in r["per_speed"].values())
         partial = refitted and len(r["shown_at_speeds"]) < len(r["per_speed"])
         per = "; ".join(_speed_cell(s, v, refitted) for s, v in r["per_speed"].items())
+        bound = r.get("params_at_bound", {})  # (older reports: not given)
         params = ", ".join(
             f"{k} {v:.3g} [{r['params_interval'][k][0]:.3g}, {r['params_interval'][k][1]:.3g}]"
+            + (f" (at its {bound[k]} bound)" if k in bound else "")
             for k, v in r["params"].items()
         )
         if r.get("amplitude_before_smoothing_mN") is not None:
