@@ -47,9 +47,10 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
       baseline genes refitted, may rise by at most ``max_consistency_loss_pct`` (the
       *consistency refit*), or by more where their left-out embryos do not bear the loss
       out (the paired test of a gain, turned round: ``p > heldout_alpha``, where the test
-      can reach it at all; a loss, like a gain, counts only where the embryos agree on it; set after the seed-7 stiffening
-      cohort lost 1.4 % at 120 µm/s, before the cohorts that checked it); with three or
-      more speeds, each showing speed must also keep
+      can reach it at all; a loss, like a gain, counts only where the embryos agree on
+      it; set after the seed-7 stiffening cohort lost 1.4 % at 120 µm/s, before the
+      cohorts that checked it); with three or more speeds, each showing speed must also
+      keep
       ``min_transfer_pct`` under the other showing speeds' genes; (b) and (c) are then
       asked of the showing speeds' folds.
       (Added after the validation's clear stiffening cohorts, found at 100 µm/s and

@@ -287,8 +287,8 @@ def joint_refit(
 
 def _nested(arms, winners, u_eff):
     """Every effect arm contains the before arm's model (its own effect at the null): on a
-    fold where the before arm's winner (of the GA or the polish) fits better than the effect arm's (their GAs
-    searched differently), the effect arm takes that winner with its effect at the null,
+    fold where the before arm's winner (of the GA or the polish) fits better than the
+    effect arm's (they searched differently), the effect arm takes that winner with its effect at the null,
     so that no arm ends worse than the model it extends. ``winners`` per arm ``(u [F, 7],
     mse [F])``, ``u_eff`` per arm its unit effect genes ``[F, g]``."""
     (u0, m0), before = winners[0], arms[0]
