@@ -321,3 +321,39 @@ def test_a_membrane_folding_through_itself_is_flagged_collapsed():
     )
     r = simulate(soft[None], 100.0, [450.0], mesh)
     assert int(r.status[0]) == COLLAPSED and torch.isnan(r.force).all()
+
+
+def test_the_centre_particle_leaving_the_cell_is_flagged_collapsed():
+    mesh = build_mesh(6, 12, dtype=torch.float64)
+    geo = axisym.axisym_geometry(mesh, ModelConfig())
+    q = axisym.rest_state(geo, 3)
+    q[:, geo.ztop] = -100.0  # a deep indentation: the top pole 100 µm below the equator,
+    q[:, geo.zc] = -150.0  # the centre pushed down ahead of it (still inside the cell)
+    q[1, geo.zc] = -99.0  # the pole driven through the centre: the centre is in the dimple
+    q[2, geo.zc] = -mesh.radius  # the centre on the fixed bottom pole
+    assert axisym.collapsed(q, geo).tolist() == [False, True, True]
+    # Without centre links the centre particle is free: where it sits is no failure.
+    free = axisym.axisym_geometry(
+        build_mesh(6, 12, centre=False, dtype=torch.float64), ModelConfig()
+    )
+    assert not axisym.collapsed(q, free).any()
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_a_pole_driven_through_the_centre_particle_ends_the_curve_as_collapsed(backend):
+    # Fitted genes (a LOOCV fold on synthetic data) whose top pole reaches the centre particle
+    # at 504.75 µm, both 195 µm above the bottom pole. The centre link's force turns round
+    # there: at dt 2.5 ms the force fell from +1.67 to -0.98 mN in one step, then read from
+    # -17.6 kN to +125 N (0.09 mN at 510 µm) with the status OK until the cell blew up near
+    # 512 µm; at the 5 ms here (the same crossing, half the steps) it read -383 mN at 510 µm.
+    mesh = build_mesh(6, 12, dtype=torch.float64)
+    p = make_params(m=1e-5, m_c=3.07e-09, k1=0.152, k2=3.79, b1=1.56e-03, b2=1e-5, kappa=1e-4)[None]
+    d = torch.linspace(400.0, 520.0, 13)
+    r = simulate(p, 100.0, d, mesh, dt=5e-3, backend=backend)
+    assert int(r.status[0]) == COLLAPSED
+    good = torch.isfinite(r.force[0])
+    n_good = int(good.sum())
+    assert n_good == 11 and bool(good[:n_good].all())  # up to 500 µm, NaN from 510 µm
+    assert bool((r.force[0, :n_good] > 1e3).all())  # µN: still pushing back, no sign flip
+    short = simulate(p, 100.0, d[:n_good], mesh, dt=5e-3, backend=backend)
+    assert int(short.status[0]) == OK and torch.equal(r.force[0, :n_good], short.force[0])

@@ -193,8 +193,21 @@ def volume(q: torch.Tensor, geo: Axisym) -> torch.Tensor:
 
 def collapsed(q: torch.Tensor, geo: Axisym) -> torch.Tensor:
     """``[B]``: a ring crossed the axis or the volume fell below ``COLLAPSE_FRACTION · V0``
-    (the membrane folded through itself; see :data:`torchcell.integrate.COLLAPSE_FRACTION`)."""
+    (the membrane folded through itself; see :data:`torchcell.integrate.COLLAPSE_FRACTION`),
+    or the centre particle left the cell: it is no longer between the two poles on the axis.
+
+    The last is the pipette driving the top pole through the centre particle (or the centre
+    falling through the fixed bottom pole). The centre is then outside the membrane, in the
+    dimple above the pole, and its link to that pole has passed through zero length, where
+    the link's force ``k2 (l − R) u`` turns round: the indentation force jumps by
+    ``2 k2 (R − l) ≈ 2 k2 R`` (2.65 mN at k2 = 3.79 µN/µm), the light centre particle is
+    kicked and the membrane turns inside out at a constant volume, which the volume test
+    does not see. Without centre links (``geo.centre`` False) the centre particle is free and
+    nothing happens there."""
     crossed = (q[:, : geo.n_rings] < 0).any(1)
+    if geo.centre:
+        zc = q[:, geo.zc]
+        crossed = crossed | (zc >= q[:, geo.ztop]) | (zc <= -geo.radius)
     return crossed | (volume(q.double(), geo) < COLLAPSE_FRACTION * geo.v0)
 
 
