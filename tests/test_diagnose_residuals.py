@@ -57,6 +57,27 @@ def test_the_worst_embryo_is_named_with_its_share():
     assert "Worst embryos: 4 (0.300 mN" in report.summary[0]
 
 
+def test_a_prediction_that_ends_early_is_named_and_its_missing_samples_left_out():
+    # Embryo 3's simulated cell failed after 300 µm (its prediction NaN beyond): the summary
+    # says where, and its residuals count only where they exist.
+    embryos = [_embryo(k, lambda d, t: 0.02 * np.ones_like(t)) for k in range(1, 5)]
+    cut = embryos[2]
+    pred = np.where(cut.deformation_um > 300.0, np.nan, cut.predicted_mN)
+    embryos[2] = EmbryoResidual(
+        cut.speed, cut.embryo, cut.deformation_um, cut.time_s, cut.measured_mN, pred
+    )
+    report = analyze_residuals(embryos)
+    last = cut.deformation_um[cut.deformation_um <= 300.0][-1]
+    assert (
+        f"fails before the end of the curve for embryos 3 (after {last:.0f} µm)"
+        in (report.summary[0])
+    )
+    assert embryos[2].rmse_mN == pytest.approx(0.02)
+    assert np.isfinite(report.by_deformation[100.0].mean).all()
+    whole = analyze_residuals([_embryo(k, lambda d, t: 0.01 + 0 * t) for k in range(1, 3)])
+    assert "fails before" not in whole.summary[0]
+
+
 def test_held_out_residuals_refit_nothing_and_name_a_missing_fold():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -9,7 +9,7 @@ import torch
 
 from torchcell import ga, runner
 from torchcell.data import load_indentation_series, preprocess, resample
-from torchcell.loocv import Problem, evaluate_folds, make_folds
+from torchcell.loocv import Problem, evaluate_folds, make_folds, summarize_speed
 from torchcell.mesh import build_mesh
 from torchcell.simulate import simulate
 
@@ -86,6 +86,23 @@ def _settings(**over):
 
 def _quiet(*_):
     pass
+
+
+def test_the_summary_averages_the_whole_curves_that_exist_and_counts_the_rest():
+    # Two of four folds' simulated cells failed before the end of their left-out curves.
+    genes = {g: 1.0 for g in ("m", "m_c", "k1", "k2", "b1", "b2", "kappa")}
+    rows = [
+        {**genes, "speed_um_s": 100.0, "test_rmse_mN": 0.1, "baseline_rmse_mN": 0.2,
+         "train_mse_mN2": 1e-4, "test_rmse_full_mN": full}
+        for full in (0.1, float("nan"), 0.3, float("nan"))
+    ]  # fmt: skip
+    s = summarize_speed(rows)
+    assert s["test_rmse_full_mN"] == pytest.approx({"mean": 0.2, "sd": 0.1414, "n": 2}, rel=1e-3)
+    assert s["test_rmse_mN"]["n"] == 4 and s["model_beats_baseline"] == 4
+    text = runner.format_summary({"summary": {"100": s}, "elapsed_s": 60.0})
+    assert "whole curve 0.2000 ± 0.1414 of 2 folds; 2 fail before the curve's end)" in text
+    s["test_rmse_full_mN"]["n"] = 4
+    assert "fail before" not in runner.format_summary({"summary": {"100": s}, "elapsed_s": 0})
 
 
 def test_a_run_writes_results_tensorboard_and_figures_and_refuses_to_overwrite(tmp_path):

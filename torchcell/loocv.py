@@ -20,7 +20,9 @@ Test errors, per fold (all in mN):
   training embryos — the reference a model must beat;
 - ``test_rmse_full_mN``: the prediction's RMSE over the left-out embryo's whole curve, up to
   its own penetration (beyond the training range the model extrapolates; the baseline
-  does not exist there).
+  does not exist there). NaN where the simulated cell fails before the curve's end
+  (:mod:`torchcell.integrate`'s statuses: it collapsed, e.g. the pipette drove the top
+  pole through the centre particle), since no prediction exists there.
 """
 
 from __future__ import annotations
@@ -205,14 +207,17 @@ def _rmse(a: np.ndarray, b: np.ndarray) -> float:
 
 def summarize_speed(rows: Sequence[dict]) -> dict:
     """Mean ± sd across folds of the test errors and of every gene, with each gene's
-    coefficient of variation (sd / mean: a first identifiability signal)."""
+    coefficient of variation (sd / mean: a first identifiability signal). Each statistic
+    is of the finite values, ``n`` of them (a whole-curve error is NaN where the simulated
+    cell failed before the end of the left-out curve)."""
 
-    def stats(values):
+    def stats(values):  # of the finite values, ``n`` of them
         v = np.asarray(values, dtype=float)
         v = v[np.isfinite(v)]
         if len(v) == 0:
-            return {"mean": math.nan, "sd": math.nan}
-        return {"mean": float(v.mean()), "sd": float(v.std(ddof=1)) if len(v) > 1 else 0.0}
+            return {"mean": math.nan, "sd": math.nan, "n": 0}
+        sd = float(v.std(ddof=1)) if len(v) > 1 else 0.0
+        return {"mean": float(v.mean()), "sd": sd, "n": len(v)}
 
     out = {
         key: stats([r[key] for r in rows])

@@ -420,10 +420,13 @@ def format_summary(results: dict) -> str:
     lines = []
     for speed, s in results["summary"].items():
         t, b, full = s["test_rmse_mN"], s["baseline_rmse_mN"], s["test_rmse_full_mN"]
+        failed = s["folds"] - full.get("n", s["folds"])
+        short = f" of {full['n']} folds; {failed} fail before the curve's end" if failed else ""
         lines.append(
             f"{speed} µm/s ({s['folds']} folds): test RMSE {t['mean']:.4f} ± {t['sd']:.4f} mN "
             f"(baseline {b['mean']:.4f} ± {b['sd']:.4f}; whole curve {full['mean']:.4f} ± "
-            f"{full['sd']:.4f}); model beats baseline in {s['model_beats_baseline']}/{s['folds']}"
+            f"{full['sd']:.4f}{short}); model beats baseline in "
+            f"{s['model_beats_baseline']}/{s['folds']}"
         )
         for g, gs in s["genes"].items():
             lines.append(f"    {g:6s} {gs['mean']:.3e} ± {gs['sd']:.3e}  (cv {gs['cv']:.2f})")

@@ -227,7 +227,8 @@ def _summary(report: ResidualReport) -> list[str]:
         acf1 = report.autocorrelation[speed][1]
         lines.append(
             f"{speed:g} µm/s: most squared error in {regions}. Worst embryos: {embryos}. "
-            f"Bins whose mean residual differs from 0 (95 % band): "
+            + _ended_early(group)
+            + f"Bins whose mean residual differs from 0 (95 % band): "
             f"{', '.join(biased) + ' µm' if biased else 'none'}. Lag-1 autocorrelation "
             f"{acf1:.2f}; dominant residual frequency {report.dominant_hz[speed]:.2f} Hz; "
             f"strongest peak above {report.ripple[speed]['above_hz']:g} Hz at "
@@ -235,6 +236,24 @@ def _summary(report: ResidualReport) -> list[str]:
             f"of the detrended power)."
         )
     return lines
+
+
+def _ended_early(group: Sequence[EmbryoResidual]) -> str:
+    """The embryos whose prediction stops short of their curve (the simulated cell failed,
+    e.g. collapsed: :mod:`torchcell.integrate`), each with the deformation of its last
+    finite prediction; an empty string where none did."""
+    ended = []
+    for e in group:
+        ok = np.isfinite(e.predicted_mN)
+        if not ok.all():
+            last = e.deformation_um[ok][-1] if ok.any() else math.nan
+            ended.append(f"{e.embryo} (after {last:.0f} µm)")
+    if not ended:
+        return ""
+    return (
+        f"The model fails before the end of the curve for embryos {', '.join(ended)}: "
+        "their residuals stop there. "
+    )
 
 
 def gap_budget(rows: Sequence[dict]) -> dict:
