@@ -6,7 +6,11 @@ deformation_um, force_mN``) from baseline genes per speed, with
 - per-embryo parameter scatter: the stiffness, damping and compressibility genes of each
   embryo are the baseline's times ``exp(σ z)``, ``z ~ N(0, 1)``;
 - a penetration depth per embryo drawn like the real ones' (mean ± sd per speed), after
-  which the force collapses (so the pre-processing cuts the curve as it cuts real ones);
+  which the force collapses (so the pre-processing cuts the curve as it cuts real ones).
+  Where an embryo's simulated cell fails before that depth (most often the pipette drives
+  the top pole through the centre particle, near 500 µm for the real fit's 100 µm/s genes:
+  :func:`torchcell.axisym.collapsed`), it penetrates at its last good sample instead: the
+  model has no force beyond it;
 - correlated noise like the real residuals': AR(1) with lag-1 correlation ``phi`` and
   marginal sd ``noise_mN`` at the samples (~13 Hz, as in the data);
 - one hidden effect: a catalogue effect (:mod:`torchcell.diagnose.effects`) with given
@@ -154,6 +158,12 @@ def make_dataset(
         times = np.arange(n_in + 6) * SAMPLE_MS
         times[1:] += rng.uniform(-8, 8, len(times) - 1)
         d = speed * times / 1000.0
+        good = torch.isfinite(force_all[i])
+        if not bool(good.all()):  # the cell failed: it penetrates at its last good sample
+            t_good = float(t[good][-1]) if bool(good.any()) else 0.0
+            before = int(np.searchsorted(times / 1000.0, t_good, side="right"))
+            n_in = max(min(n_in, before), 2)
+            times, d = times[: n_in + 6], d[: n_in + 6]  # (the same random draws as without)
         curve = Curve(speed, t, torch.nan_to_num(force_all[i], nan=0.0), torch.tensor(d))
         if effect in OUT_OF_CATALOGUE:
             f = curve_force = np.interp(d, speed * t.numpy(), curve.force_mN.numpy())
