@@ -329,7 +329,7 @@ def test_the_centre_particle_leaving_the_cell_is_flagged_collapsed():
     q = axisym.rest_state(geo, 3)
     q[:, geo.ztop] = -100.0  # a deep indentation: the top pole 100 µm below the equator,
     q[:, geo.zc] = -150.0  # the centre pushed down ahead of it (still inside the cell)
-    q[1, geo.zc] = -99.0  # the pole driven through the centre: the centre is in the dimple
+    q[1, geo.zc] = -100.0  # the pole driven onto the centre: from here on it is in the dimple
     q[2, geo.zc] = -mesh.radius  # the centre on the fixed bottom pole
     assert axisym.collapsed(q, geo).tolist() == [False, True, True]
     # Without centre links the centre particle is free: where it sits is no failure.

@@ -42,21 +42,29 @@ def test_an_embryo_whose_cell_fails_before_its_depth_penetrates_where_it_failed(
     # Genes whose top pole reaches the centre particle at 505 µm (flagged collapsed; see
     # tests/test_axisym.py), drawn to 560 µm: each curve rises to the failure, then falls
     # as at a penetration, with no sample of the failed simulation in it.
+    # The other embryos' draws are those of a cohort where none failed.
     deep = make_params(m=1e-5, m_c=3.07e-09, k1=0.152, k2=3.79, b1=1.56e-03, b2=1e-5, kappa=1e-4)
-    frame = make_dataset(
-        {100.0: deep}, build_mesh(6, 12), None, None, seed=1, n_embryos=2, scatter=0.0,
-        noise_mN=0.0, depth_um={100.0: (560.0, 1.0)},
-    )  # fmt: skip
+
+    def cohort(at_100):
+        return make_dataset(
+            {100.0: at_100, 120.0: BASE}, build_mesh(6, 12), None, None, seed=1, n_embryos=2,
+            scatter=0.0, noise_mN=0.01, depth_um={100.0: (560.0, 1.0), 120.0: (300.0, 1.0)},
+        )  # fmt: skip
+
+    frame, healthy = cohort(deep), cohort(BASE)
     path = tmp_path / "deep.csv"
     frame.to_csv(path, index=False)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         items = preprocess(to_series(load_indentation_csv(path)))
-    for p in items:
+    for p in items[:2]:  # 100 µm/s
         kept = p.series
         assert 480.0 < kept.deformation_um[-1] <= 505.0  # cut where the cell failed
-        assert np.all(np.diff(kept.force_mN) > 0)  # still rising: no failed sample
+        assert np.all(np.diff(kept.force_mN[kept.deformation_um > 50]) > 0)  # no failed sample
         assert p.raw.n_samples - p.n_kept == 6  # then the 6 samples of a penetration
+    assert healthy[healthy.speed_um_s == 100].deformation_um.max() > 555.0  # BASE reaches it
+    at_120 = [f[f.speed_um_s == 120].reset_index(drop=True) for f in (frame, healthy)]
+    assert at_120[0].equals(at_120[1])
 
 
 def test_without_noise_or_scatter_the_hidden_offset_is_exactly_the_catalogue_effect():

@@ -158,24 +158,27 @@ def make_dataset(
         times = np.arange(n_in + 6) * SAMPLE_MS
         times[1:] += rng.uniform(-8, 8, len(times) - 1)
         d = speed * times / 1000.0
-        good = torch.isfinite(force_all[i])
-        if not bool(good.all()):  # the cell failed: it penetrates at its last good sample
-            t_good = float(t[good][-1]) if bool(good.any()) else 0.0
-            before = int(np.searchsorted(times / 1000.0, t_good, side="right"))
-            n_in = max(min(n_in, before), 2)
-            times, d = times[: n_in + 6], d[: n_in + 6]  # (the same random draws as without)
-        curve = Curve(speed, t, torch.nan_to_num(force_all[i], nan=0.0), torch.tensor(d))
-        if effect in OUT_OF_CATALOGUE:
-            f = curve_force = np.interp(d, speed * t.numpy(), curve.force_mN.numpy())
-            f = _softening(d, curve_force, depth, values["s"])
-        elif hidden is not None and hidden.kind == "output":
-            f = hidden.apply(curve, hidden_values)[0].numpy()
-        else:  # no effect, or a mechanical one (already in the simulation)
-            f = np.interp(d, speed * t.numpy(), curve.force_mN.numpy())
-        noise = np.empty(len(d))
+        noise = np.empty(len(d))  # drawn in full, whatever is cut below
         noise[0] = rng.standard_normal()
         for k in range(1, len(d)):
             noise[k] = phi * noise[k - 1] + math.sqrt(1 - phi**2) * rng.standard_normal()
+        curve = Curve(speed, t, force_all[i], torch.tensor(d))  # NaN after a failure
+        if hidden is not None and hidden.kind == "output":
+            f = hidden.apply(curve, hidden_values)[0].numpy()
+        else:  # no effect, a mechanical one (already in the simulation) or the softening
+            f = np.interp(d, speed * t.numpy(), curve.force_mN.numpy())
+        failed = ~np.isfinite(f[:n_in])
+        if failed.any():  # the cell failed before the depth: it penetrates at its last sample
+            n_in = int(np.argmax(failed))
+            if n_in < 2:
+                raise ValueError(
+                    f"make_dataset: embryo {i % n_embryos + 1} at {speed:g} µm/s: its simulated "
+                    f"cell failed (status {int(result.status[i])}) before its second sample"
+                )
+            depth = float(d[n_in - 1])
+            times, d, f, noise = times[: n_in + 6], d[: n_in + 6], f[: n_in + 6], noise[: n_in + 6]
+        if effect in OUT_OF_CATALOGUE:
+            f = _softening(d, f, depth, values["s"])
         f = f + noise_mN * noise
         f[0] = 0.0
         peak = f[n_in - 1]
