@@ -23,8 +23,8 @@ mechanical effects stiffening, prestress, holder_compliance, relaxation, tip_con
 from __future__ import annotations
 
 import argparse
-import functools
 import sys
+import time
 
 from torchcell.cli import check_mesh, check_minimums
 from torchcell.diagnose import effects
@@ -101,7 +101,12 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    log = (lambda *_: None) if args.quiet else functools.partial(print, flush=True)
+    start = time.perf_counter()
+
+    def log(*parts):  # progress lines, stamped with the minutes since the start
+        if not args.quiet:
+            print(f"[{(time.perf_counter() - start) / 60:5.1f} min]", *parts, flush=True)
+
     try:
         payload = diagnose(
             args.data,

@@ -257,6 +257,27 @@ def test_the_refit_simulates_as_far_as_any_arms_offset_reads():
         assert joint.fit_times(base, arms)[-1] == pytest.approx(3.3, abs=base.problem.dt)
 
 
+def test_each_fold_is_simulated_only_as_far_as_its_own_grid_is_read():
+    # Grids end at 300 µm: 3 s at 100 µm/s, 2.5 s at 120 µm/s (and 30 µm more with an
+    # offset). Each fold's curve is simulated to the first step at or after its own end
+    # and is NaN beyond, so that a reading further than that shows.
+    folds = folds_of(_truth, 1) + folds_of(_truth, 1, 120.0)
+    problem = PowerLaw(folds)
+    ends = joint.fit_ends(problem, [None, effects.get("periodic_disturbance")])
+    assert torch.allclose(ends, torch.tensor([3.0, 2.5]).double())
+    shifted = joint.fit_ends(problem, [effects.get("offset")])
+    assert torch.allclose(shifted, torch.tensor([3.3, 330.0 / 120.0]).double())
+    t = torch.arange(0, 401, dtype=torch.float64) * problem.dt  # to 4 s
+    genes = torch.tensor([[0.3, 2.0], [0.3, 2.0]]).double()
+    fold = torch.tensor([0, 1])
+    whole = gap.simulate_folds(problem, genes, fold, t)
+    cut = gap.simulate_folds(problem, genes, fold, t, shifted)
+    last = [330, 275]  # the first steps at or after 3.3 s and 2.75 s
+    for i, n in enumerate(last):
+        assert torch.equal(cut[i, : n + 1], whole[i, : n + 1])
+        assert torch.isnan(cut[i, n + 1 :]).all()
+
+
 def test_the_baseline_arm_takes_an_effect_arms_better_baseline_genes():
     # An effect arm's GA searches the baseline genes too; where it found a better baseline
     # (its effect at the null), the baseline arm must have it, or the effect is credited.
@@ -417,3 +438,38 @@ def test_a_fold_stuck_far_from_the_optimum_is_polished_from_the_other_speeds_fit
     assert ((helped.values["offset"][:2, 0] - D0).abs() < 5.0).all()
     # Nested after the polish: no effect arm ends worse than the baseline arm.
     assert (helped.mse["offset"] <= helped.mse[None]).all()
+
+
+def test_the_polish_starts_race_and_only_each_arms_leader_goes_on(monkeypatch):
+    # Two starts, one near the planted offset's fit, one far: both are polished for the
+    # race's iterations, then only the leader of each arm and fold, for the rest.
+    folds = _folds(2)
+    problem = PowerLaw(folds)
+    offset = effects.get("offset")
+    near = ga.encode(torch.tensor([[TRUE_A, TRUE_P]] * 2).double(), problem.lower, problem.upper)
+    far = ga.encode(torch.tensor([[0.9, 2.9]] * 2).double(), problem.lower, problem.upper)
+    null = joint._unit_null(offset).expand(2, -1).clone()
+    t = joint.fit_times(gap.predict(problem, problem.params(near)), [None, offset])
+    targets = gap.fold_targets(folds)
+    calls = []
+    real = joint.polish_arms
+
+    def counted(problem, arms, u_base, u_eff, t, targets, iterations, *rest):
+        calls.append((len(arms), iterations))
+        return real(problem, arms, u_base, u_eff, t, targets, iterations, *rest)
+
+    monkeypatch.setattr(joint, "polish_arms", counted)
+    arms = [None, offset]
+    out = joint.polish_from_starts(
+        problem, arms, [far, near], [None, null], t, targets, 5, _quiet, race=2
+    )
+    assert calls == [(4, 2), (2, 3)]  # 2 arms x 2 starts for 2 iterations, then 2 arms for 3
+    assert [p.tolist() for p in out["start"]] == [[1, 1], [1, 1]]  # the near start led
+    calls.clear()
+    raced = joint.polish_from_starts(
+        problem, arms, [far, near], [None, null], t, targets, 2, _quiet, race=2
+    )
+    assert calls == [(4, 2)]  # no iterations left after the race
+    for a in range(2):  # the leaders' later iterations never made them worse
+        assert (out["mse"][a] <= raced["mse"][a]).all()
+    assert (out["mse"][1] < 1e-6).all()  # the offset arm reached the planted offset's fit

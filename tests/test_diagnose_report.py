@@ -53,6 +53,12 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
     visible_at = [float(s) for s, v in probe["per_speed"].items() if v["visible"]]
     assert probe["visible_at"] == visible_at and probe["visible"] == bool(visible_at)
     assert "What these data can show" in (out / "report.md").read_text()
+    # Every stage timed, in the order it ran; together no longer than the whole.
+    stages = saved["stage_s"]
+    first = ["baseline_fit", "residuals", "round1_refit", "round1_verdicts"]
+    assert list(stages)[:4] == first and list(stages)[-1] == "detectability"
+    assert all(v >= 0 for v in stages.values())
+    assert sum(stages.values()) <= saved["elapsed_s"]
     lines = []
     again = diagnose(
         cohort, out, ["offset"], joint_population=3, joint_generations=1, detect=False,

@@ -191,3 +191,31 @@ def test_the_compiled_step_carries_a_float32_run_in_float64():
     high = simulate(p.float().double(), 100.0, d, mesh32.to(dtype=torch.float64))
     assert low.force.dtype == torch.float32
     assert torch.equal(low.force, high.force.float())
+
+
+@pytest.mark.parametrize(
+    "options",
+    [{}, {"backend": "torch"}, {"model": "full"}],
+    ids=["axisym-compiled", "axisym-eager", "full"],
+)
+def test_individuals_leave_the_batch_at_their_own_end_with_the_same_numbers(options):
+    # A short curve, a long one and a set that fails on the way: each individual stops being
+    # stepped at its own last sample or its failure. Asking for positions keeps every one
+    # stepped to the end of the longest, so the two runs must agree: to the bit on the
+    # compiled step (one individual at a time); the eager steps' batched linear algebra
+    # moves the last digits with the batch's make-up (1e-11 relative, as in
+    # tests/test_integrate.py).
+    mesh = build_mesh(6, 12, dtype=torch.float64)
+    soft = make_params(
+        m=2.54e-09, m_c=2.94e-09, k1=5.17e-03, k2=0.347, b1=1.51e-06, b2=6.81e-05, kappa=2.65e-04
+    )
+    p = torch.stack([_typical(), _typical(k1=2.0), soft])
+    steps = torch.linspace(0.0, 1.0, 21, dtype=F64)
+    d = torch.stack([60.0 * steps, 300.0 * steps, 450.0 * steps])
+    speed = torch.tensor([100.0, 120.0, 100.0], dtype=F64)
+    fast = simulate(p, speed, d, mesh, **options)
+    stepped = simulate(p, speed, d, mesh, position_times=[0.0], **options)
+    assert torch.equal(fast.status, stepped.status)
+    assert fast.status[:2].tolist() == [OK, OK] and int(fast.status[2]) != OK
+    tol = 0.0 if not options else 1e-10
+    assert torch.allclose(fast.force, stepped.force, rtol=tol, atol=0, equal_nan=True)

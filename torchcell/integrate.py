@@ -69,6 +69,27 @@ class State:
     internal: torch.Tensor | None = None
 
 
+def take(state: State, rows: torch.Tensor) -> State:
+    """The individuals ``rows`` of ``state`` (every per-individual tensor indexed, the
+    step functions' ``warm`` history included, whether one tensor or a tuple of them)."""
+
+    def pick(value):
+        if isinstance(value, torch.Tensor):
+            return value[rows]
+        if isinstance(value, tuple):
+            return tuple(pick(v) for v in value)
+        return value  # None
+
+    return replace(
+        state,
+        x=state.x[rows],
+        v=state.v[rows],
+        status=state.status[rows],
+        warm=pick(state.warm),
+        internal=pick(state.internal),
+    )
+
+
 def initial_state(mesh: Mesh, speed: torch.Tensor) -> State:
     """Every particle at rest on the sphere except the top pole, moving at ``−speed ẑ``.
 

@@ -123,8 +123,8 @@ def simulate(
         state = integrate.initial_state(mesh, speed)
         step_fn = integrate.METHODS[method]
 
-        def top_force(st):
-            return indentation_force(internal_force(st.x, st.v, params, mesh, config), mesh)
+        def top_force(st, p, _):
+            return indentation_force(internal_force(st.x, st.v, p, mesh, config), mesh)
 
         def positions(st):
             return st.x
@@ -138,8 +138,8 @@ def simulate(
         state = axisym.initial_state(space, speed)
         step_fn = axisym.METHODS[method]
 
-        def top_force(st):  # from the same implementation as the steps' forces
-            return axisym.top_force(st, params, speed, space, config, backend)
+        def top_force(st, p, s):  # from the same implementation as the steps' forces
+            return axisym.top_force(st, p, s, space, config, backend)
 
         def positions(st):
             return axisym.expand(st.x, mesh)
@@ -153,32 +153,63 @@ def simulate(
         record_steps.setdefault(min(steps, round(t / dt)), []).append(i)
     frames: list[torch.Tensor | None] = [None] * len(record)
 
-    history = []
+    # The individuals still stepped: an individual leaves the batch once its own last sample
+    # is reached or it failed (frozen, its later samples NaN), so a batch of short and long
+    # curves costs the steps each needs. (Rows are independent: the same numbers either way.)
+    # With positions asked, every individual is stepped to the end.
+    own_steps = torch.ceil(sample_t.amax(1) / dt - 1e-9).clamp(min=1).long()
+    if record:
+        own_steps = torch.full_like(own_steps, steps)
+    alive = torch.arange(batch, device=speed.device)
+    status = state.status.clone()
+    history = []  # the force at every step, [B] each; a departed individual's is its last
     failed_at = torch.full_like(speed, math.inf)  # time of the last good state (s)
     for n in range(steps + 1):
         for i in record_steps.get(n, []):
             frames[i] = positions(state)
         if n == steps:
-            history.append(top_force(state))
+            history.append(_scatter(history, alive, top_force(state, params[alive], speed[alive])))
             break
-        new, f = step_fn(state, params, speed, space, config, dt, **step_options)
-        history.append(f)
+        new, f = step_fn(state, params[alive], speed[alive], space, config, dt, **step_options)
+        history.append(_scatter(history, alive, f))
         state = guard(state, new, rest, mesh.radius, collapsed(new))
-        newly = (state.status != OK) & torch.isinf(failed_at)
-        failed_at = torch.where(newly, torch.full_like(failed_at, n * dt), failed_at)
-    force_t = torch.stack(history, 1)  # [B, steps + 1], at t = n dt
+        newly = (state.status != OK) & torch.isinf(failed_at[alive])
+        failed_at[alive[newly]] = n * dt
+        status[alive] = state.status
+        leave = own_steps[alive] <= n
+        if not record:
+            leave |= state.status != OK
+        if bool(leave.any()):
+            kept = (~leave).nonzero()[:, 0]
+            state, alive = integrate.take(state, kept), alive[kept]
+            if len(alive) == 0:  # every force needed is in the history
+                break
+    if len(history) == 1:  # every individual failed in the first step
+        history.append(history[0])
+    force_t = torch.stack(history, 1)  # [B, ≤ steps + 1], at t = n dt
     force = _interpolate_in_time(force_t, sample_t, dt)
     # Samples up to the last good state stand; later ones are NaN.
     valid = sample_t <= failed_at[:, None] * (1 + 1e-9)
     force = torch.where(valid, force, torch.full_like(force, math.nan))
     return SimResult(
         force=force.to(out_dtype),
-        status=state.status,
+        status=status,
         steps=steps,
         dt=dt,
         positions=torch.stack(frames, 1).to(out_dtype) if record else None,
         position_times=torch.tensor(record) if record else None,
     )
+
+
+def _scatter(history: list, rows: torch.Tensor, values: torch.Tensor) -> torch.Tensor:
+    """This step's force ``[B]``: ``values`` at the individuals ``rows`` still stepped, the
+    last step's elsewhere (an individual that left keeps its last force, so that reading it
+    at its last sample, with zero weight on the next step, gives that sample exactly)."""
+    if not history:
+        return values
+    out = history[-1].clone()
+    out[rows] = values
+    return out
 
 
 def _interpolate_in_time(series: torch.Tensor, t: torch.Tensor, dt: float) -> torch.Tensor:

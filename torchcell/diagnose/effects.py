@@ -138,23 +138,35 @@ def _sensor_filter(curve: Curve, values: torch.Tensor) -> torch.Tensor:
     The exact step is the recursion ``y_k = α y_{k−1} + u_k`` with ``α = exp(−h/τ)`` and
     ``u_k = x_k − α x_{k−1} − (1 − α) τ (x_k − x_{k−1}) / h`` (``u_0 = x_0``), so
     ``y = u ∗ α^m``: evaluated as one causal convolution by FFT, not a loop over samples.
+    ``u`` is linear in three series of the curve alone (``x``, ``x`` a sample later, its
+    slope), so their spectra are taken once per curve, not once per row of ``values``, and
+    the spectrum of ``α^m`` (``m < T``, zero-padded to ``2T``) is the geometric sum's
+    closed form ``(1 − α^T (−1)^j) / (1 − α e^{−iπj/T})``: one inverse FFT per row.
     """
     tau = values[:, :1]
     h = float(curve.t_s[1] - curve.t_s[0])
-    x = curve.force_mN.expand(len(tau), -1)  # [n, T]
+    x = curve.force_mN if curve.force_mN.ndim == 2 else curve.force_mN[None, :]  # [1 or n, T]
     # A failed simulation is NaN from some sample on; the filter is causal, so the samples
     # before stay exact (the FFT would spread a NaN over the whole curve).
     bad = ~torch.isfinite(x)
     x = torch.where(bad, 0.0, x)
-    alpha = torch.exp(-h / tau.clamp_min(1e-300))  # [n, 1]; 0 where tau = 0
-    slope = torch.diff(x, dim=1) / h
-    u = torch.cat([x[:, :1], x[:, 1:] - alpha * x[:, :-1] - (1 - alpha) * tau * slope], 1)
     n_t = x.shape[1]
-    m = torch.arange(n_t, dtype=x.dtype, device=x.device)
-    kernel = torch.exp(-m * (h / tau.clamp_min(1e-300)))  # α^m, exactly [1, 0, …] at τ = 0
+    zero = torch.zeros_like(x[:, :1])
+    before = torch.cat([zero, x[:, :-1]], 1)  # x_{k−1} (u_0 = x_0)
+    slope = torch.cat([zero, torch.diff(x, dim=1) / h], 1)
     size = 2 * n_t
-    filtered = torch.fft.irfft(torch.fft.rfft(u, size) * torch.fft.rfft(kernel, size), size)
-    filtered = torch.where(bad.cumsum(1) > 0, math.nan, filtered[:, :n_t])
+    spectra = torch.fft.rfft(torch.stack([x, before, slope], 1), size)  # [1 or n, 3, T + 1]
+    alpha = torch.exp(-h / tau.clamp_min(1e-300))  # [n, 1]; 0 where tau = 0
+    weights = torch.cat([torch.ones_like(alpha), -alpha, -(1 - alpha) * tau], 1)  # [n, 3]
+    u_hat = (weights.to(spectra.dtype)[:, None, :] @ spectra)[:, 0]  # [n, T + 1]
+    # The kernel's spectrum in real arithmetic: 1 / (p + i q) = (p − i q) / (p² + q²).
+    angle = math.pi * torch.arange(n_t + 1, dtype=x.dtype, device=x.device) / n_t
+    p, q = 1.0 - alpha * torch.cos(angle), alpha * torch.sin(angle)
+    sign = 1.0 - 2.0 * (torch.arange(n_t + 1, device=x.device) % 2)  # (−1)^j
+    gain = (1.0 - alpha**n_t * sign) / (p * p + q * q)
+    kernel_hat = torch.complex(gain * p, -gain * q)
+    filtered = torch.fft.irfft(u_hat * kernel_hat, size)[:, :n_t]
+    filtered = torch.where(bad.cumsum(1) > 0, math.nan, filtered).expand(len(tau), -1)
     return _interp(curve.query_t[None, :].expand(len(tau), -1), curve.t_s, filtered)
 
 

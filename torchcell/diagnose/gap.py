@@ -143,9 +143,16 @@ class Baseline:
     t_s: torch.Tensor
     force_mN: torch.Tensor
 
-    def grid_curves(self) -> list[Curve]:
-        """Each fold's curve read at its training grid."""
-        return [self.curve(k, f.grid) for k, f in enumerate(self.problem.folds)]
+    def grid_curves(self, effects=()) -> list[Curve]:
+        """Each fold's curve read at its training grid, on the times that a fit of
+        ``effects`` reads (:func:`fit_times`; the baseline's own times cover the left-out
+        embryos too), and simulated anew, with mechanical effects, only that far."""
+        t = fit_times(self, effects)
+        sim = functools.partial(simulate_folds, self.problem, until=fit_ends(self.problem, effects))
+        return [
+            replace(self.curve(k, f.grid), t_s=t, force_mN=self.force_mN[k, : len(t)], simulate=sim)
+            for k, f in enumerate(self.problem.folds)
+        ]
 
     def curve(self, k: int, query_d) -> Curve:
         """Fold ``k``'s curve read at ``query_d``; it can be simulated anew with mechanical
@@ -177,12 +184,49 @@ def predict(problem: Problem, params: torch.Tensor) -> Baseline:
     return Baseline(problem, params, t, force)
 
 
-def simulate_folds(problem: Problem, params: torch.Tensor, fold: torch.Tensor, t) -> torch.Tensor:
+def fit_ends(problem, arms) -> torch.Tensor:
+    """Per fold the last time ``[F]`` (s) that a refit of ``arms`` reads its model: the end
+    of its training grid, and as far beyond as any arm's touch-point shift (a gene ``d0``,
+    composed effects included) reads. Each fold's simulations stop there
+    (:func:`~torchcell.diagnose.gap.simulate_folds`)."""
+    shift = max(
+        [max(-g.lower, g.upper) for a in arms if a for g in a.genes if g.name == "d0"] + [0]
+    )
+    return torch.tensor([(f.grid[-1] + shift) / f.speed for f in problem.folds])
+
+
+def fit_times(base: Baseline, arms) -> torch.Tensor:
+    """The times ``[T]`` the refit simulates: to the last of :func:`fit_ends`, within
+    ``base``'s times (which cover the left-out embryos' curves)."""
+    t_fit = float(fit_ends(base.problem, arms).max())
+    dt = float(base.t_s[1] - base.t_s[0])  # the problem's step
+    return base.t_s[base.t_s <= t_fit + dt]
+
+
+def simulate_folds(
+    problem: Problem, params: torch.Tensor, fold: torch.Tensor, t, until=None
+) -> torch.Tensor:
     """Force ``[n, T]`` (mN, float64, CPU; NaN after a failure) of genes ``params [n, 7]``
-    (or ``[n, 13]`` with mechanical extensions) at the speeds of ``fold [n]``, at times
-    ``t [T]`` (s)."""
-    d = torch.stack([problem.folds[k].speed * t for k in fold.tolist()])
-    return problem.force_mN(params, fold, d).double().cpu()
+    (or ``[n, 13]`` with mechanical extensions) at the speeds of ``fold [n]``, at increasing
+    times ``t [T]`` (s).
+
+    ``until [F]`` (s), if given, is the last time each fold's curve is read: a row is
+    simulated to the first of ``t`` at or after it (the simulation stops there), and is NaN
+    beyond, so that reading it further cannot pass unseen."""
+    t = torch.as_tensor(t, dtype=torch.float64)
+    if until is None:
+        last = torch.full((len(fold),), len(t) - 1)
+    else:
+        last = torch.searchsorted(t, until[fold].to(t)).clamp(max=len(t) - 1)
+    keep = torch.arange(len(t))[None, :] <= last[:, None]  # [n, T]
+    d = torch.stack(
+        [
+            problem.folds[k].speed * torch.where(keep[i], t, t[last[i]])
+            for i, k in enumerate(fold.tolist())
+        ]
+    )
+    force = problem.force_mN(params, fold, d).double().cpu()
+    return torch.where(keep, force, math.nan)
 
 
 def fold_targets(folds) -> torch.Tensor:
@@ -279,7 +323,7 @@ def profile_fit(base: Baseline, effect: Effect, config: ga.GAConfig, seed: int):
     """Fit ``effect``'s genes on top of every fold's ``base`` curve, the baseline genes held:
     the effect genes ``[F, g]`` and the training MSE after and at the null ``[F]``."""
     folds = base.problem.folds
-    train, targets = base.grid_curves(), fold_targets(folds)
+    train, targets = base.grid_curves([effect]), fold_targets(folds)
     owner = torch.arange(len(folds))
     u, after, before = _profile_fit(
         train, targets, owner, effect, config, seed, [f.key for f in folds]
@@ -347,17 +391,19 @@ def baseline_jacobian(
             return torch.stack([grid_curve(c) for c in curves])
         return evaluate(effect, curves, values[fold])
 
+    train = base.grid_curves([effect])
+
     def curves(u, fold):  # [n, S]: the curves of unit genes u [n, 7] of the folds fold [n]
         params = problem.params(u)
-        force = simulate_folds(problem, params, fold, base.t_s)
+        force = simulate_folds(problem, params, fold, train[0].t_s, fit_ends(problem, [effect]))
         made = [
-            replace(base.curve(k, folds[k].grid), force_mN=force[i], genes=params[i])
+            replace(train[k], force_mN=force[i], genes=params[i])
             for i, k in enumerate(fold.tolist())
         ]
         return read(made, fold)
 
     u = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
-    at = read(base.grid_curves(), torch.arange(len(folds)))  # [F, S]
+    at = read(train, torch.arange(len(folds)))  # [F, S]
     return forward_jacobian(curves, u, torch.arange(len(folds)), at, h)
 
 
@@ -396,7 +442,7 @@ def _bootstrap_lr(
     alone and with ``effect``, each started from the fitted genes."""
     folds = before.problem.folds
     n = len(folds)
-    train, targets = before.grid_curves(), fold_targets(folds)
+    train, targets = before.grid_curves([effect]), fold_targets(folds)
     if effect.kind == "mechanical":  # thousands of refits: interpolate a table of curves
         train = tabulate(effect, train)
     null = effect.null(n) if values_before is None else values_before

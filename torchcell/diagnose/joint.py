@@ -62,6 +62,8 @@ from torchcell.diagnose.gap import (
     Baseline,
     _profile_fit,
     _unit_null,
+    fit_ends,
+    fit_times,
     fold_targets,
     grid_curve,
     grid_mse,
@@ -87,7 +89,7 @@ class JointFit:
 
 # What the polish starts from (kept in the checkpoint): every arm's GA winner and each
 # other speed's fits (:func:`other_speed_starts`).
-POLISH_STARTS = "winners and other speeds"
+POLISH_STARTS = "winners and other speeds, raced"
 # How the arms nest (:func:`_nest_both_ways`), kept in the checkpoint: a later round's polish
 # starts from nested winners.
 NESTING = "both ways, before and after the polish, every round"
@@ -186,7 +188,7 @@ def joint_refit(
         # before the polish in the first round only.
         old = {
             "polish": 0,
-            "polish_starts": "winners",
+            "polish_starts": "winners",  # (then "winners and other speeds", not raced)
             "nesting": "first round",
             **state["settings"],
         }
@@ -217,7 +219,8 @@ def joint_refit(
         if plain and sum(len(rows[a]) for a in plain):
             fold_all = torch.cat([pending[a][0] for a in plain])
             u_all = torch.cat([rows[a] for a in plain])
-            force = simulate_folds(problem, problem.params(u_all), fold_all, t)
+            until = fit_ends(problem, [arms[a] for a in plain])
+            force = simulate_folds(problem, problem.params(u_all), fold_all, t, until)
         start_row = 0
         for a, (arm, (fo, _), u) in enumerate(zip(arms, pending, rows, strict=True)):
             if _searches_effect(arm):
@@ -350,17 +353,6 @@ def _best_before(problem, arms, winners, u_eff, t, targets, log=print, when="bef
     return (u, torch.where(better, best, m0)), e0
 
 
-def fit_times(base: Baseline, arms) -> torch.Tensor:
-    """The times ``[T]`` the refit simulates: up to the end of the training grids, and as
-    far beyond as any arm's touch-point shift (a gene ``d0``, composed effects included)
-    reads the model, within ``base``'s times (which cover the left-out embryos' curves)."""
-    shift = max(
-        [max(-g.lower, g.upper) for a in arms if a for g in a.genes if g.name == "d0"] + [0]
-    )
-    t_fit = max((f.grid[-1] + shift) / f.speed for f in base.problem.folds)
-    return base.t_s[base.t_s <= t_fit + base.problem.dt]
-
-
 def _save(checkpoint, settings, searches, found, generation, polished) -> None:
     if checkpoint is None:
         return
@@ -399,6 +391,11 @@ def other_speed_starts(base: Baseline) -> list[torch.Tensor]:
     return out
 
 
+# Every start of the polish is stepped this many iterations; then only the best of each arm
+# and fold goes on (:func:`polish_from_starts`).
+RACE_ITERATIONS = 3
+
+
 def polish_from_starts(
     problem,
     arms,
@@ -410,14 +407,22 @@ def polish_from_starts(
     log=print,
     hold_effect=False,
     later="another speed's fits",
+    race: int = RACE_ITERATIONS,
 ):
     """:func:`polish_arms` of every arm from each of ``starts`` (per start, per arm its
     baseline unit genes ``[F, 7]``, or one ``[F, 7]`` for every arm; the effect genes start
     at ``u_eff``, and stay there with ``hold_effect``), all in one batched polish; per arm
     and fold the start that ends with the lower training MSE is kept (``"start"``: its
-    index, 0 the first; the log names the arms and folds where a ``later`` start won)."""
+    index, 0 the first; the log names the arms and folds where a ``later`` start won).
+
+    The starts race: all are polished for the first ``race`` iterations, and only the one
+    ahead of each arm and fold then for the rest (a fresh Levenberg–Marquardt from where it
+    stands). That halves the cost of the later iterations; a start behind after ``race``
+    iterations that would have ended ahead is lost (measured on the real data: the
+    README)."""
     n_arms = len(arms)
     per_start = [s if isinstance(s, list) else [s] * n_arms for s in starts]
+    first = iterations if len(starts) == 1 else min(race, iterations)
     flat = polish_arms(
         problem,
         list(arms) * len(starts),
@@ -425,7 +430,7 @@ def polish_from_starts(
         list(u_eff) * len(starts),
         t,
         targets,
-        iterations,
+        first,
         log,
         hold_effect,
     )
@@ -445,6 +450,12 @@ def polish_from_starts(
             out[key].append(None if every is None else every[pick, folds])
         out["mse"].append(mse[pick, folds])
         out["start"].append(pick)
+    if first < iterations:  # the leaders go on alone
+        rest = polish_arms(
+            problem, arms, out["u"], out["u_eff"], t, targets, iterations - first, log,
+            hold_effect,
+        )  # fmt: skip
+        out.update({key: rest[key] for key in ("u", "u_eff", "mse")})
     moved = [(a, p.nonzero()[:, 0].tolist()) for a, p in enumerate(out["start"]) if p.any()]
     for a, folds in moved:
         name = arms[a].name if arms[a] is not None else "the baseline"
@@ -479,6 +490,7 @@ def polish_arms(
     fold_of = torch.arange(n_folds).repeat(n_arms)
     grids = [torch.as_tensor(f.grid, dtype=torch.float64) for f in folds]
     mechanical = torch.tensor([_searches_effect(a) for a in arms])
+    until_plain = fit_ends(problem, [a for a in arms if not _searches_effect(a)])
 
     def residual(x, row):
         fold = fold_of[row]
@@ -492,7 +504,7 @@ def polish_arms(
             used = torch.cat([x[rows, : n_base + len(arm.genes)], fold[rows, None].to(x)], 1)
             unique, inverse = torch.unique(used, dim=0, return_inverse=True)
             values = arm.decode(unique[:, n_base:-1])
-            curves = _curves(problem, unique[:, :n_base], unique[:, -1].long(), t)
+            curves = _curves(problem, unique[:, :n_base], unique[:, -1].long(), t, arm)
             made = evaluate(arm, curves, values)
             out[rows] = made[inverse] - targets[fold[rows]]
         plain = (~mech).nonzero()[:, 0]
@@ -500,7 +512,8 @@ def polish_arms(
             return out
         key = torch.cat([x[plain, :n_base], fold[plain, None].to(x)], 1)
         unique, inverse = torch.unique(key, dim=0, return_inverse=True)
-        force = simulate_folds(problem, problem.params(unique[:, :n_base]), unique[:, -1].long(), t)
+        params, at = problem.params(unique[:, :n_base]), unique[:, -1].long()
+        force = simulate_folds(problem, params, at, t, until_plain)
         for j, i in enumerate(plain.tolist()):
             k, a = int(fold[i]), int(arm_of[row][i])
             curve = Curve(folds[k].speed, t, force[inverse[j]], grids[k])
@@ -568,12 +581,13 @@ def _simulated_curves(folds, force: torch.Tensor, fold: torch.Tensor, t) -> list
     ]
 
 
-def _curves(problem, u: torch.Tensor, fold: torch.Tensor, t) -> list[Curve]:
+def _curves(problem, u: torch.Tensor, fold: torch.Tensor, t, arm) -> list[Curve]:
     """Curves of baseline unit genes ``u [n, 7]`` on the folds ``fold [n]``, at times ``t``,
-    read at their training grids, not yet simulated: for a mechanical effect's
-    :func:`~torchcell.diagnose.effects.evaluate`, which simulates them with its genes."""
+    read at their training grids, not yet simulated: for mechanical effect ``arm``'s
+    :func:`~torchcell.diagnose.effects.evaluate`, which simulates them with its genes (each
+    fold as far as ``arm`` reads it, :func:`fit_ends`)."""
     params = problem.params(u)
-    sim = functools.partial(simulate_folds, problem)
+    sim = functools.partial(simulate_folds, problem, until=fit_ends(problem, [arm]))
     return [
         Curve(
             problem.folds[k].speed,
@@ -592,7 +606,7 @@ def _evaluate_mechanical(base, arm, u, fold, targets, t, found) -> torch.Tensor:
     """Training MSE ``[n]`` of the individuals ``u [n, 7 + g]`` of a mechanical arm (its
     baseline and effect genes together; one batch), inf where the simulation failed."""
     n_base = base.params.shape[1]
-    curves = _curves(base.problem, u[:, :n_base], fold, t)
+    curves = _curves(base.problem, u[:, :n_base], fold, t, arm)
     force = evaluate(arm, curves, arm.decode(u[:, n_base:]))
     mse = ((force - targets) ** 2).mean(1)
     for i in range(len(u)):

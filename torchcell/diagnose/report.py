@@ -84,17 +84,19 @@ def diagnose(
     out.mkdir(parents=True, exist_ok=True)
     names = list(effect_names) if effect_names is not None else effects.implemented()
     chosen = [effects.get(n) for n in names]
-    t0 = time.perf_counter()
+    clock = _Clock()
     baseline_ga = ga.GAConfig(population=population, max_generations=baseline_generations)
     loocv_dir = _baseline_fit(
         data, out, loocv, mesh, baseline_ga, restarts, polish, seed, device, log
     )
+    clock.lap("baseline_fit")
     results, problem = load_run(loocv_dir, device)
     folds = problem.folds
 
     log("where the gap lies: held-out residuals ...")
     report = analyze_residuals(held_out_residuals(problem, results["folds"]))
     figures.residual_figures(report, out / "residuals")
+    clock.lap("residuals")
 
     log(f"which effect: {refit} refits of each candidate ...")
     base = gap.baseline(problem, results["folds"])
@@ -104,12 +106,13 @@ def diagnose(
     if refit == "profile":
         fits = [gap.fit_effect(base, e, cfg, seed) for e in chosen]
         ranking = gap.judge(fits, folds, effects.REGISTRY)
+        clock.lap("profile_refits_and_verdicts")
     else:
         outer = ga.GAConfig(
             population=joint_population, max_generations=joint_generations, tolerance=0.0
         )
         inner = ga.GAConfig(population=16, max_generations=max(1, generations // 2), tolerance=0.0)
-        rounds = _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out, log)
+        rounds = _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out, log, clock)
         ranking, jf = rounds[0]["ranking"], rounds[0]["fit"]
         later_rounds = [{"given": r["given"], "ranking": r["ranking"]} for r in rounds[1:]]
         refit_summary.update(
@@ -142,6 +145,7 @@ def diagnose(
             problem.dt,
             log=lambda *_: None,
         )
+        clock.lap("detectability")
     accepted = [r for r in ranking if r["verdict"] == "accepted"]
     added = [  # the candidate a later round accepted: the last part of its composed name
         r["effect"].split("+")[-1]
@@ -168,7 +172,8 @@ def diagnose(
         "gap_budget": gap_budget(results["folds"]),
         "residuals": report.as_dict(),
         "validation_on_withheld_effect_data": "see experiments/validate_diagnosis.py",
-        "elapsed_s": time.perf_counter() - t0,
+        "elapsed_s": clock.total(),
+        "stage_s": clock.stages,
     }
     (out / "report.json").write_text(json.dumps(payload, indent=2))
     (out / "report.md").write_text(_markdown(payload, report))
@@ -178,11 +183,32 @@ def diagnose(
 REFITS = ("joint", "profile")
 
 
-def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log) -> list[dict]:
+class _Clock:
+    """Wall-clock seconds of a diagnosis's stages, in the order they ran (``stages``; a
+    resumed stage counts only its resumed part)."""
+
+    def __init__(self):
+        self.start = self.last = time.perf_counter()
+        self.stages: dict[str, float] = {}
+
+    def lap(self, stage: str) -> None:
+        now = time.perf_counter()
+        self.stages[stage] = now - self.last
+        self.last = now
+
+    def total(self) -> float:
+        return time.perf_counter() - self.start
+
+
+def _joint_rounds(
+    base, chosen, outer, inner, cfg, polish, seed, out: Path, log, clock=None
+) -> list[dict]:
     """Joint refits and verdicts of the candidates, then, while one is accepted, of the
     rest on top of it (each round's before is the model with the effects accepted so far,
     composed in the order accepted). Returns per round the given effect's name, the
-    :class:`~torchcell.diagnose.joint.JointFit` and the ranking."""
+    :class:`~torchcell.diagnose.joint.JointFit` and the ranking; ``clock`` (a
+    :class:`_Clock`) times each round's refit and verdicts."""
+    clock = clock or _Clock()
     rounds, given, given_values, remaining = [], None, None, list(chosen)
     while remaining:
         r = len(rounds) + 1
@@ -201,6 +227,7 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
             given=given,
             given_values=given_values,
         )
+        clock.lap(f"round{r}_refit")
         # For the bootstrap's baseline refits: the derivative of the before model's curve.
         jacobian = gap.baseline_jacobian(jf.before, effect=given, values=jf.values.get(None))
         arms = jf.effects
@@ -224,6 +251,7 @@ def _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out: Path, log)
             )
         fits = [_carried(jf, fit, given, polish, log) for fit in fits]
         ranking = gap.judge(fits, base.problem.folds, {**effects.REGISTRY, **arms})
+        clock.lap(f"round{r}_verdicts")
         rounds.append({"given": given.name if given else None, "fit": jf, "ranking": ranking})
         top = next((x for x in ranking if x["verdict"] == "accepted"), None)
         if top is None:
