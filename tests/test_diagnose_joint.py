@@ -454,9 +454,9 @@ def test_the_polish_starts_race_and_only_each_arms_leader_goes_on(monkeypatch):
     calls = []
     real = joint.polish_arms
 
-    def counted(problem, arms, u_base, u_eff, t, targets, iterations, *rest):
+    def counted(problem, arms, u_base, u_eff, t, targets, iterations, *rest, **kw):
         calls.append((len(arms), iterations))
-        return real(problem, arms, u_base, u_eff, t, targets, iterations, *rest)
+        return real(problem, arms, u_base, u_eff, t, targets, iterations, *rest, **kw)
 
     monkeypatch.setattr(joint, "polish_arms", counted)
     arms = [None, offset]
@@ -465,6 +465,10 @@ def test_the_polish_starts_race_and_only_each_arms_leader_goes_on(monkeypatch):
     )
     assert calls == [(4, 2), (2, 3)]  # 2 arms x 2 starts for 2 iterations, then 2 arms for 3
     assert [p.tolist() for p in out["start"]] == [[1, 1], [1, 1]]  # the near start led
+    # Its polish went on where it stopped: it ends where 5 iterations from it alone end.
+    alone = real(problem, arms, [near, near], [None, null], t, targets, 5, _quiet)
+    for key in ("u", "mse"):
+        assert all(torch.equal(x, y) for x, y in zip(out[key], alone[key], strict=True))
     calls.clear()
     raced = joint.polish_from_starts(
         problem, arms, [far, near], [None, null], t, targets, 2, _quiet, race=2

@@ -94,3 +94,23 @@ def test_bad_arguments_are_refused():
         levenberg_marquardt(lambda u, f: u, torch.zeros(3))
     with pytest.raises(ValueError, match="h > 0"):
         levenberg_marquardt(lambda u, f: u, torch.zeros(1, 2), h=0.0)
+
+
+def test_a_polish_in_two_parts_takes_the_steps_of_one():
+    # The Rosenbrock valley from two starts, the near one out of descent directions within
+    # the first part: 15 + 15 iterations, the second part given the first's damping and
+    # reasons, end where 30 do.
+    def residual(u, fold):
+        w, v = 2 * u[:, 0] - 0.5, 2 * u[:, 1] - 0.5
+        return torch.stack([10 * (v - w * w), 1 - w], 1)
+
+    u0 = torch.tensor([[0.1, 0.6], [0.75, 0.7501]])
+    whole = levenberg_marquardt(residual, u0, iterations=30)
+    first = levenberg_marquardt(residual, u0, iterations=15)
+    assert first.reason == ["iterations", "no descent"]
+    rest = levenberg_marquardt(
+        residual, first.u, iterations=15, damping=first.damping, stopped=first.reason
+    )
+    assert torch.equal(rest.u, whole.u) and torch.equal(rest.damping, whole.damping)
+    assert rest.reason == whole.reason
+    assert rest.history[0] == whole.history[0][15:]

@@ -36,13 +36,16 @@ DAMPING_TRIALS = (0.1, 1.0, 10.0)
 @dataclass(frozen=True)
 class PolishResult:
     """The polished unit genes ``u [F, G]``, their cost (mean squared residual) ``[F]``,
-    the cost before ``[F]``, each fold's cost per iteration and why it stopped."""
+    the cost before ``[F]``, each fold's cost per iteration and why it stopped, and its
+    damping ``λ`` at the end ``[F]`` (to go on where it stopped: ``damping`` and ``stopped``
+    of :func:`levenberg_marquardt`)."""
 
     u: torch.Tensor
     cost: torch.Tensor
     cost_before: torch.Tensor
     history: list[list[float]]
     reason: list[str]
+    damping: torch.Tensor
 
 
 def levenberg_marquardt(
@@ -54,13 +57,20 @@ def levenberg_marquardt(
     tolerance: float = 1e-4,
     max_damping: float = 1e6,
     log=None,
+    stopped: list[str | None] | None = None,
 ) -> PolishResult:
     """Polish ``u0 [F, G]`` (unit coordinates in ``[0, 1]``) to lower each fold's mean
     squared residual. ``residual(u [n, G], fold [n]) -> [n, S]`` evaluates a batch of
-    candidates of the given folds (NaN where one failed). See the module docstring."""
+    candidates of the given folds (NaN where one failed). See the module docstring.
+
+    To go on with an earlier polish: ``damping`` may be each fold's ``[F]`` (its
+    :attr:`PolishResult.damping`), and ``stopped`` its reasons (a fold with one does not
+    move; ``"iterations"`` or ``None``: it goes on). The Jacobian is formed anew at the
+    start, at the same point, so on a residual whose rows are independent the two parts
+    take the steps of one polish run through."""
     if u0.ndim != 2:
         raise ValueError(f"levenberg_marquardt: u0 must be [folds, genes]; got {tuple(u0.shape)}")
-    if iterations < 0 or h <= 0 or damping <= 0:
+    if iterations < 0 or h <= 0 or not bool((torch.as_tensor(damping) > 0).all()):
         raise ValueError(
             f"levenberg_marquardt: need iterations >= 0, h > 0, damping > 0; got "
             f"{iterations}, {h}, {damping}"
@@ -70,9 +80,13 @@ def levenberg_marquardt(
     r = residual(u, torch.arange(n_folds)).to(torch.float64)
     cost = _cost(r)
     cost_before = cost.clone()
-    lam = torch.full((n_folds,), float(damping), dtype=torch.float64)
+    lam = torch.as_tensor(damping, dtype=torch.float64).expand(n_folds).clone()
     history = [[float(c)] for c in cost]
     reason = [None if math.isfinite(float(c)) else "start failed" for c in cost]
+    if stopped is not None:
+        reason = [
+            r or (x if x != "iterations" else None) for r, x in zip(reason, stopped, strict=True)
+        ]
     jac: dict[int, torch.Tensor] = {}
     trials = torch.tensor(DAMPING_TRIALS, dtype=torch.float64)
     for it in range(iterations):
@@ -129,7 +143,9 @@ def levenberg_marquardt(
                 f"evaluations, median cost {med:.4g}, running {sum(x is None for x in reason)}"
             )
     reason = [x if x is not None else "iterations" for x in reason]
-    return PolishResult(u=u, cost=cost, cost_before=cost_before, history=history, reason=reason)
+    return PolishResult(
+        u=u, cost=cost, cost_before=cost_before, history=history, reason=reason, damping=lam
+    )
 
 
 def forward_jacobian(residual, u: torch.Tensor, rows: torch.Tensor, r: torch.Tensor, h: float):

@@ -416,10 +416,11 @@ def polish_from_starts(
     index, 0 the first; the log names the arms and folds where a ``later`` start won).
 
     The starts race: all are polished for the first ``race`` iterations, and only the one
-    ahead of each arm and fold then for the rest (a fresh Levenberg–Marquardt from where it
-    stands). That halves the cost of the later iterations; a start behind after ``race``
-    iterations that would have ended ahead is lost (measured on the real data: the
-    README)."""
+    ahead of each arm and fold then for the rest, its polish going on where it stopped (its
+    damping and stopping reason carried), so that the leader ends where one polish of all
+    ``iterations`` would have taken it. That halves the cost of the later iterations; a
+    start behind after ``race`` iterations that would have ended ahead is lost (measured
+    on the real data: the README)."""
     n_arms = len(arms)
     per_start = [s if isinstance(s, list) else [s] * n_arms for s in starts]
     first = iterations if len(starts) == 1 else min(race, iterations)
@@ -439,23 +440,25 @@ def polish_from_starts(
         rows = [flat[key][j * n_arms + a] for j in range(len(starts))]
         return None if rows[0] is None else torch.stack(rows)  # None: the baseline's effect
 
-    out = {"u": [], "u_eff": [], "mse": [], "start": []}
+    out = {"u": [], "u_eff": [], "mse": [], "start": [], "damping": [], "reason": []}
     for a in range(n_arms):
         mse = of_arm("mse", a)
         mse = torch.where(torch.isfinite(mse), mse, math.inf)
         pick = mse.argmin(0)  # the first start on ties
         folds = torch.arange(len(pick))
-        for key in ("u", "u_eff"):
+        for key in ("u", "u_eff", "damping"):
             every = of_arm(key, a)
             out[key].append(None if every is None else every[pick, folds])
         out["mse"].append(mse[pick, folds])
         out["start"].append(pick)
-    if first < iterations:  # the leaders go on alone
+        reasons = [flat["reason"][j * n_arms + a] for j in range(len(starts))]
+        out["reason"].append([reasons[int(j)][k] for k, j in enumerate(pick)])
+    if first < iterations:  # the leaders go on alone, each where its polish stopped
         rest = polish_arms(
             problem, arms, out["u"], out["u_eff"], t, targets, iterations - first, log,
-            hold_effect,
+            hold_effect, resume=out,
         )  # fmt: skip
-        out.update({key: rest[key] for key in ("u", "u_eff", "mse")})
+        out.update({key: rest[key] for key in ("u", "u_eff", "mse", "damping", "reason")})
     moved = [(a, p.nonzero()[:, 0].tolist()) for a, p in enumerate(out["start"]) if p.any()]
     for a, folds in moved:
         name = arms[a].name if arms[a] is not None else "the baseline"
@@ -464,7 +467,16 @@ def polish_from_starts(
 
 
 def polish_arms(
-    problem, arms, u_base, u_eff, t, targets, iterations: int, log=print, hold_effect=False
+    problem,
+    arms,
+    u_base,
+    u_eff,
+    t,
+    targets,
+    iterations: int,
+    log=print,
+    hold_effect=False,
+    resume: dict | None = None,
 ) -> dict:
     """Levenberg–Marquardt over each arm's baseline and effect genes together (over the
     baseline genes alone, the effect genes held, with ``hold_effect``), every arm and fold
@@ -474,7 +486,10 @@ def polish_arms(
     unit genes ``[F, g]`` (``None`` for the baseline arm); the curves are simulated at
     times ``t`` and compared with ``targets [F, S]``. Candidates that share baseline genes
     (the effect genes' Jacobian columns, arms at the same point) share one simulation.
-    Returns per arm the polished ``u`` and ``u_eff`` and the training ``mse [F]``.
+    ``resume``: per arm the ``"damping"`` ``[F]`` and ``"reason"`` of an earlier polish of
+    the same arms that ended at these genes, to go on with it (one polish in two parts).
+    Returns per arm the polished ``u`` and ``u_eff``, the training ``mse [F]``, and the
+    polish's ``damping`` and ``reason`` at the end.
     """
     folds = problem.folds
     n_folds, n_arms = len(folds), len(arms)
@@ -523,15 +538,23 @@ def polish_arms(
             out[i] = (arm.apply(curve, values)[0] if arm else grid_curve(curve)) - targets[k]
         return out
 
+    going_on = {}
+    if resume is not None:  # arm-major, as the rows
+        going_on = {
+            "damping": torch.cat(list(resume["damping"])),
+            "stopped": [x for reasons in resume["reason"] for x in reasons],
+        }
     if hold_effect:
 
         def held(x, row):  # the baseline genes x [n, 7]; the effect's as they started
             return residual(torch.cat([x, x0[row, n_base:]], 1), row)
 
-        result = levenberg_marquardt(held, x0[:, :n_base], iterations=iterations, log=log)
+        result = levenberg_marquardt(
+            held, x0[:, :n_base], iterations=iterations, log=log, **going_on
+        )
         u = torch.cat([result.u, x0[:, n_base:]], 1).reshape(n_arms, n_folds, -1)
     else:
-        result = levenberg_marquardt(residual, x0, iterations=iterations, log=log)
+        result = levenberg_marquardt(residual, x0, iterations=iterations, log=log, **going_on)
         u = result.u.reshape(n_arms, n_folds, -1)
     return {
         "u": [u[a, :, :n_base] for a in range(n_arms)],
@@ -540,6 +563,8 @@ def polish_arms(
             for a, arm in enumerate(arms)
         ],
         "mse": list(result.cost.reshape(n_arms, n_folds)),
+        "damping": list(result.damping.reshape(n_arms, n_folds)),
+        "reason": [result.reason[a * n_folds : (a + 1) * n_folds] for a in range(n_arms)],
     }
 
 
