@@ -30,7 +30,8 @@ number of iterations for every arm: the GA alone leaves the arms unequally conve
 effect arm gets an inner fit for every outer individual, the baseline arm none). Every
 arm is also polished from the median fit of each other speed's folds, its effect genes
 where its GA left them (:func:`other_speed_starts`), and keeps the better end: the GA is
-a local search, and another speed's fits may lie in another basin.
+a local search, and another speed's fits may lie in another basin. The two starts race:
+after a few iterations only the one ahead goes on (:func:`polish_from_starts`).
 
 The arms nest both ways, before the polish and again after it: the before arm takes any
 effect arm's baseline genes (that arm's effect at the null) on a fold where they fit
@@ -188,7 +189,7 @@ def joint_refit(
         # before the polish in the first round only.
         old = {
             "polish": 0,
-            "polish_starts": "winners",  # (then "winners and other speeds", not raced)
+            "polish_starts": "winners",  # (and "winners and other speeds": not raced)
             "nesting": "first round",
             **state["settings"],
         }
