@@ -260,7 +260,8 @@ def test_the_refit_simulates_as_far_as_any_arms_offset_reads():
 def test_each_fold_is_simulated_only_as_far_as_its_own_grid_is_read():
     # Grids end at 300 µm: 3 s at 100 µm/s, 2.5 s at 120 µm/s (and 30 µm more with an
     # offset). Each fold's curve is simulated to the first step at or after its own end
-    # and is NaN beyond, so that a reading further than that shows.
+    # and one step more (for a reader that shifts it by up to a step), and is NaN beyond,
+    # so that a reading further than that shows.
     folds = folds_of(_truth, 1) + folds_of(_truth, 1, 120.0)
     problem = PowerLaw(folds)
     ends = joint.fit_ends(problem, [None, effects.get("periodic_disturbance")])
@@ -272,7 +273,7 @@ def test_each_fold_is_simulated_only_as_far_as_its_own_grid_is_read():
     fold = torch.tensor([0, 1])
     whole = gap.simulate_folds(problem, genes, fold, t)
     cut = gap.simulate_folds(problem, genes, fold, t, shifted)
-    last = [330, 275]  # the first steps at or after 3.3 s and 2.75 s
+    last = [331, 276]  # a step past the first steps at or after 3.3 s and 2.75 s
     for i, n in enumerate(last):
         assert torch.equal(cut[i, : n + 1], whole[i, : n + 1])
         assert torch.isnan(cut[i, n + 1 :]).all()
@@ -477,3 +478,20 @@ def test_the_polish_starts_race_and_only_each_arms_leader_goes_on(monkeypatch):
     for a in range(2):  # the leaders' later iterations never made them worse
         assert (out["mse"][a] <= raced["mse"][a]).all()
     assert (out["mse"][1] < 1e-6).all()  # the offset arm reached the planted offset's fit
+
+
+def test_a_composed_offset_at_its_bound_reads_no_further_than_the_simulation_went():
+    # offset + filter: the offset shifts the whole simulated curve by d0 = −30 µm, then the
+    # filter reads it at the grid, interpolating to the step after the grid's end; the
+    # curve simulated as far as the refit reads it must hold that step.
+    folds = folds_of(_truth, 1)
+    problem = PowerLaw(folds)
+    arm = effects.compose(effects.get("offset"), effects.get("sensor_filter"))
+    t = torch.arange(0, 1501, dtype=torch.float64) * 0.0023  # steps that miss 3.0 and 3.3 s
+    force = gap.simulate_folds(
+        problem, torch.tensor([[0.3, 2.0]]).double(), torch.tensor([0]), t,
+        joint.fit_ends(problem, [arm]),
+    )  # fmt: skip
+    curve = effects.Curve(SPEED, t, force[0], torch.as_tensor(folds[0].grid))
+    values = torch.tensor([[-30.0, 0.0, 0.05]]).double()
+    assert torch.isfinite(arm.apply(curve, values)).all()

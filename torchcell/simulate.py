@@ -30,7 +30,8 @@ DEFAULT_METHOD = {"axisymmetric": "bdf2", "full": "semi_implicit"}
 class SimResult:
     """``force [B, S]`` (µN) at the requested deformations (NaN after an individual failed:
     the samples reached before its last good state stand),
-    ``status [B]`` (0 ok; see :data:`torchcell.integrate.STATUS_NAMES`), ``steps`` taken,
+    ``status [B]`` (0 ok; see :data:`torchcell.integrate.STATUS_NAMES`; as of each
+    individual's own last sample, where it stops being stepped), ``steps`` taken,
     ``dt`` (s), and, if asked, ``positions [B, T, P, 3]`` (µm) at ``position_times [T]`` (s).
     """
 

@@ -211,13 +211,15 @@ def simulate_folds(
     times ``t [T]`` (s).
 
     ``until [F]`` (s), if given, is the last time each fold's curve is read: a row is
-    simulated to the first of ``t`` at or after it (the simulation stops there), and is NaN
-    beyond, so that reading it further cannot pass unseen."""
+    simulated one step past the first of ``t`` at or after it (the simulation stops there;
+    the step more covers a reader that shifts the curve by up to a step, as a composed
+    offset does before the filter or the disturbance reads it), and is NaN beyond, so that
+    reading it further cannot pass unseen."""
     t = torch.as_tensor(t, dtype=torch.float64)
     if until is None:
         last = torch.full((len(fold),), len(t) - 1)
     else:
-        last = torch.searchsorted(t, until[fold].to(t)).clamp(max=len(t) - 1)
+        last = (torch.searchsorted(t, until[fold].to(t)) + 1).clamp(max=len(t) - 1)
     keep = torch.arange(len(t))[None, :] <= last[:, None]  # [n, T]
     d = torch.stack(
         [
