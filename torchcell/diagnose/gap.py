@@ -393,11 +393,11 @@ def baseline_jacobian(
             return torch.stack([grid_curve(c) for c in curves])
         return evaluate(effect, curves, values[fold])
 
-    train = base.grid_curves([effect])
+    train, ends = base.grid_curves([effect]), fit_ends(problem, [effect])
 
     def curves(u, fold):  # [n, S]: the curves of unit genes u [n, 7] of the folds fold [n]
         params = problem.params(u)
-        force = simulate_folds(problem, params, fold, train[0].t_s, fit_ends(problem, [effect]))
+        force = simulate_folds(problem, params, fold, train[0].t_s, ends)
         made = [
             replace(train[k], force_mN=force[i], genes=params[i])
             for i, k in enumerate(fold.tolist())
