@@ -26,7 +26,7 @@ import argparse
 import sys
 import time
 
-from torchcell.cli import check_mesh, check_minimums
+from torchcell.cli import add_smooth_window, check_mesh, check_minimums, check_smooth_window
 from torchcell.diagnose import effects
 from torchcell.diagnose.report import REFITS, diagnose
 
@@ -62,6 +62,7 @@ def parse_args(argv=None):
         default=10,
         help="Levenberg–Marquardt iterations after the baseline fit and after each joint refit",
     )
+    add_smooth_window(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--quick", action="store_true", help="6x12 baseline, small GAs: a smoke run")
@@ -92,6 +93,7 @@ def parse_args(argv=None):
             ("--polish", args.polish, 0),
         ],
     )
+    check_smooth_window(p, args.smooth_window)
     if args.quick:
         args.generations, args.mesh, args.population, args.baseline_generations = 5, "6x12", 8, 3
         args.joint_population, args.joint_generations = 4, 2
@@ -118,6 +120,7 @@ def main(argv=None) -> int:
             baseline_generations=args.baseline_generations,
             restarts=args.restarts,
             polish=args.polish,
+            smooth_window=args.smooth_window,
             generations=args.generations,
             refit=args.refit,
             joint_population=args.joint_population,

@@ -17,7 +17,7 @@ import time
 
 import torch
 
-from torchcell.cli import check_mesh, check_minimums
+from torchcell.cli import add_smooth_window, check_mesh, check_minimums, check_smooth_window
 from torchcell.ga import GAConfig
 from torchcell.runner import RunSettings, file_sha256, format_summary, run
 
@@ -49,6 +49,7 @@ def parse_args(argv=None):
     p.add_argument("--n-points", type=int, default=40, help="training grid points per fold")
     p.add_argument("--dt", type=float, default=2.5e-3, help="time step (s)")
     p.add_argument("--dtype", default="float32", choices=["float32", "float64"])
+    add_smooth_window(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu", help="cpu or cuda")
     p.add_argument("--logdir", default="logs/loocv")
@@ -60,6 +61,7 @@ def parse_args(argv=None):
         for k, v in QUICK.items():
             setattr(args, k, v)
     check_mesh(p, "--mesh", args.mesh)
+    check_smooth_window(p, args.smooth_window)
     check_minimums(
         p,
         [
@@ -108,6 +110,7 @@ def main(argv=None) -> int:
         dtype=args.dtype,
         restarts=args.restarts,
         polish=args.polish,
+        smooth_window=args.smooth_window,
     )
     t0 = time.perf_counter()
     try:

@@ -6,7 +6,9 @@ Reads LOOCV/results.json (the fitted genes and the run's settings), re-simulates
 fold's prediction of its left-out embryo, and writes OUT/residuals.json, OUT/residuals.md
 and OUT/*.png: residual vs deformation and vs time since contact (mean across embryos with
 95 % bands, per speed), the embryos × deformation heatmap, held-out RMSE per embryo, and
-the residuals' autocorrelation and spectrum.
+the residuals' autocorrelation and spectrum; and the ripple of the raw records, before the
+pre-processing's moving average (torchcell/diagnose/ripple.py: its frequency, size, and
+whether its phase is locked to contact across embryos).
 """
 
 from __future__ import annotations
@@ -17,7 +19,7 @@ import sys
 from pathlib import Path
 
 from torchcell import figures
-from torchcell.diagnose import analyze_residuals, held_out_residuals
+from torchcell.diagnose import analyze_residuals, held_out_residuals, ripple
 from torchcell.runner import load_run
 
 
@@ -47,16 +49,23 @@ def main(argv=None) -> int:
     report = analyze_residuals(
         held_out_residuals(problem, results["folds"]), args.bin_um, args.bin_s
     )
+    settings = results["settings"]
+    try:
+        raw = ripple.scan_file(settings["data"], settings.get("smooth_window", 5))
+    except (ValueError, OSError) as e:
+        print(f"error: the run's data file {settings['data']}: {e}", file=sys.stderr)
+        return 2
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "residuals.json").write_text(json.dumps(report.as_dict(), indent=2))
+    payload = {**report.as_dict(), "raw_ripple": [s.as_dict() for s in raw]}
+    (out / "residuals.json").write_text(json.dumps(payload, indent=2))
     figures.residual_figures(report, out)
     lines = ["# Where the gap lies: held-out residuals", "", f"From `{path}`.", ""]
-    lines += [f"- {line}" for line in report.summary]
+    lines += [f"- {line}" for line in report.summary + [ripple.summary(s) for s in raw]]
     lines += ["", "| speed | embryo | held-out RMSE (mN) |", "|---|---|---|"]
     lines += [f"| {e.speed:g} | {e.embryo} | {e.rmse_mN:.4f} |" for e in report.embryos]
     (out / "residuals.md").write_text("\n".join(lines) + "\n")
-    print("\n".join(report.summary))
+    print("\n".join(report.summary + [ripple.summary(s) for s in raw]))
     print(f"wrote {out}/residuals.md, residuals.json and figures")
     return 0
 

@@ -365,7 +365,8 @@ def test_moving_average_known_values_and_edges():
     assert moving_average([6, 0, 0, 0, 0, 0, 6], 5) == pytest.approx([6, 2, 1.2, 0, 1.2, 2, 6])
     x = 2.0 + 0.5 * np.arange(11)
     assert moving_average(x, 7) == pytest.approx(x)  # linear data reproduced, edges included
-    assert moving_average(x, 1) == pytest.approx(x)
+    noisy = np.random.default_rng(0).normal(size=50)
+    assert np.array_equal(moving_average(noisy, 1), noisy)  # the identity, to the bit
     assert moving_average([1.0, 5.0], 9) == pytest.approx([1.0, 5.0])
 
 

@@ -386,6 +386,11 @@ def test_a_disturbance_is_reported_with_its_amplitude_before_the_moving_average(
     # At 1 / (5 × 75 ms) = 2.67 Hz the average removes the ripple: no amplitude to report.
     gone = dataclasses.replace(fit, params=np.tile([0.01, 1 / 0.375, 0.5], (4, 1)))
     assert gap.judge([gone], folds, effects.REGISTRY)[0]["amplitude_before_smoothing_mN"] is None
+    # Folds of the raw force (no moving average): the fitted A is the recorded one.
+    raw = [dataclasses.replace(f, smooth_window=1) for f in folds]
+    for case in (fit, gone):
+        row = gap.judge([case], raw, effects.REGISTRY)[0]
+        assert row["amplitude_before_smoothing_mN"] == pytest.approx(row["params"]["A"])
     # Inside the bounds nothing is flagged; f at its 0.5 Hz bound is (its null is 1 Hz), and
     # the report says so; A at 0 is its null, so it is not.
     assert row["params_at_bound"] == {}

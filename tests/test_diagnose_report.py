@@ -53,6 +53,12 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
     visible_at = [float(s) for s, v in probe["per_speed"].items() if v["visible"]]
     assert probe["visible_at"] == visible_at and probe["visible"] == bool(visible_at)
     assert "What these data can show" in (out / "report.md").read_text()
+    # The smoothing the fits saw, and the raw records' ripple, per speed.
+    assert saved["smooth_window"] == 5
+    assert "the force smoothed by a 5-sample moving average" in (out / "report.md").read_text()
+    assert [r["speed_um_s"] for r in saved["raw_ripple"]] == [100.0, 120.0]
+    assert all(0 < r["smoothing_gain"] <= 1 for r in saved["raw_ripple"])
+    assert "120 µm/s, raw force: strongest ripple at" in (out / "report.md").read_text()
     # Every stage timed, in the order it ran; together no longer than the whole.
     stages = saved["stage_s"]
     first = ["baseline_fit", "residuals", "round1_refit", "round1_verdicts"]
@@ -70,6 +76,16 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
     assert again["ranking"][0]["params"] == row["params"]
     with pytest.raises(ValueError, match="joint_checkpoint.pt: a checkpoint of a different"):
         diagnose(cohort, out, ["offset"], joint_population=4, joint_generations=1, **TINY)
+    # A baseline fit of other smoothing is not reused: the error names it and the way out.
+    with pytest.raises(
+        ValueError,
+        match=r"loocv: its baseline fit smoothed the force with a "
+        r"5-sample moving average, not 1 as asked \(--smooth-window 5",
+    ):
+        diagnose(cohort, out, ["offset"], smooth_window=1, **TINY)
+    with pytest.raises(ValueError, match="not 3 as asked"):
+        diagnose(cohort, tmp_path / "other", ["offset"], loocv=out / "loocv", smooth_window=3,
+                 **TINY)  # fmt: skip
 
 
 def test_an_unknown_refit_mode_is_refused(cohort, tmp_path):

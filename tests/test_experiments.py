@@ -27,6 +27,7 @@ def _script(name):
         (["--speed", "110"], "--speed"),
         (["--restarts", "0"], "--restarts"),
         (["--polish", "-1"], "--polish"),
+        (["--smooth-window", "2"], "--smooth-window"),
         (["--device", "cuda:7"], "--device"),
     ],
 )
@@ -69,6 +70,8 @@ def test_mesh_study_refuses_bad_meshes(capsys):
         (["--restarts", "0"], "--restarts"),
         (["--polish", "-2"], "--polish"),
         (["--effects", "offset,wobble"], "--effects"),
+        (["--smooth-window", "4"], "--smooth-window"),
+        (["--smooth-window", "0"], "--smooth-window"),
     ],
 )
 def test_diagnose_refuses_bad_flags_naming_them(argv, message, capsys):
@@ -98,7 +101,7 @@ def test_diagnose_flags_default_to_the_library_and_quick_shrinks_them():
     diagnose = _script("diagnose")
     args = diagnose.parse_args([])
     assert args.refit == defaults["refit"] == "joint"
-    for name in (*SIZES, "mesh", "seed"):
+    for name in (*SIZES, "mesh", "seed", "smooth_window"):
         assert getattr(args, name) == defaults[name], name
     quick = diagnose.parse_args(["--quick"])
     assert all(getattr(quick, n) <= getattr(args, n) for n in SIZES)

@@ -23,6 +23,21 @@ def curves():
         return [p.series for p in preprocess(load_indentation_series(DATA))]
 
 
+def test_the_folds_smooth_the_force_as_the_run_says_and_record_it():
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        items = preprocess(load_indentation_series(DATA))
+    for window, curves_of in ((5, lambda p: p.series), (1, lambda p: p.cut)):
+        settings = runner.RunSettings(data=DATA, data_sha256="", smooth_window=window)
+        folds = runner.load_folds(settings)
+        assert {f.smooth_window for f in folds} == {window}
+        for f in folds[::7]:
+            (p,) = [p for p in items if (p.raw.speed_um_s, p.raw.embryo) == (f.speed, f.left_out)]
+            assert np.array_equal(f.test.force_mN, curves_of(p).force_mN)
+    with pytest.raises(ValueError, match="smooth_window must be an odd integer >= 1; got 4"):
+        runner.RunSettings(data=DATA, data_sha256="", smooth_window=4)
+
+
 def test_each_fold_trains_on_the_mean_of_the_other_nine_embryos(curves):
     folds = make_folds(curves, [100.0, 120.0], n_points=20)
     assert [f.left_out for f in folds] == list(range(1, 11)) * 2

@@ -15,6 +15,22 @@ def check_mesh(parser: argparse.ArgumentParser, flag: str, value: str) -> None:
         parser.error(f"{flag}: {e}")
 
 
+def add_smooth_window(parser: argparse.ArgumentParser) -> None:
+    """The ``--smooth-window`` flag: the pre-processing's moving average of the force."""
+    parser.add_argument(
+        "--smooth-window",
+        type=int,
+        default=5,
+        help="the pre-processing's moving average of the force, in samples (odd; the thesis's "
+        "5; 1: fit the raw force, which keeps a ripple that the average removes)",
+    )
+
+
+def check_smooth_window(parser: argparse.ArgumentParser, value: int) -> None:
+    if value < 1 or value % 2 == 0:
+        parser.error(f"--smooth-window: expected an odd integer >= 1, got {value}")
+
+
 def check_minimums(parser: argparse.ArgumentParser, checks: Iterable[tuple[str, float, float]]):
     """``parser.error`` for the first ``(flag, value, lowest allowed)`` below its minimum."""
     for flag, value, low in checks:

@@ -45,7 +45,9 @@ from torchcell.simulate import DEFAULT_DT, simulate
 @dataclass(frozen=True, eq=False)
 class Fold:
     """One leave-one-out fold: ``grid [S]`` (µm), ``target`` and ``target_sd [S]`` (mN)
-    of the training embryos, and the left-out embryo's ``test`` series."""
+    of the training embryos, and the left-out embryo's ``test`` series; ``smooth_window``:
+    the pre-processing's moving-average window (samples) its curves were smoothed with
+    (1: the raw force)."""
 
     speed: float
     left_out: int
@@ -54,6 +56,7 @@ class Fold:
     target: np.ndarray
     target_sd: np.ndarray
     test: IndentationSeries
+    smooth_window: int = 5
 
     @property
     def key(self) -> int:
@@ -66,10 +69,15 @@ class Fold:
 
 
 def make_folds(
-    series: Sequence[IndentationSeries], speeds: Sequence[float], n_points: int = 40
+    series: Sequence[IndentationSeries],
+    speeds: Sequence[float],
+    n_points: int = 40,
+    smooth_window: int = 5,
 ) -> list[Fold]:
     """The leave-one-out folds of ``series`` (pre-processed curves) for each of ``speeds``,
-    in order of speed then left-out embryo; ``n_points`` grid points per training target."""
+    in order of speed then left-out embryo; ``n_points`` grid points per training target;
+    ``smooth_window``: the moving-average window ``series`` were smoothed with (recorded
+    on each fold)."""
     folds = []
     for speed in speeds:
         group = sorted((s for s in series if s.speed_um_s == speed), key=lambda s: s.embryo)
@@ -92,6 +100,7 @@ def make_folds(
                     target=target,
                     target_sd=sd,
                     test=out,
+                    smooth_window=smooth_window,
                 )
             )
     return folds

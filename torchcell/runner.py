@@ -72,12 +72,17 @@ class RunSettings:
     dtype: str = "float32"
     restarts: int = 1
     polish: int = 0
+    smooth_window: int = 5  # the pre-processing's moving average (samples; 1: raw force)
 
     def __post_init__(self):
         if self.restarts < 1 or self.polish < 0:
             raise ValueError(
                 f"RunSettings: need restarts >= 1 and polish >= 0; got {self.restarts}, "
                 f"{self.polish}"
+            )
+        if self.smooth_window < 1 or self.smooth_window % 2 == 0:
+            raise ValueError(
+                f"RunSettings: smooth_window must be an odd integer >= 1; got {self.smooth_window}"
             )
 
     def as_dict(self) -> dict:
@@ -143,8 +148,8 @@ def load_folds(settings: RunSettings):
     series = load_indentation_series(settings.data)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the data summary reports what preprocessing removed
-        curves = [p.series for p in preprocess(series)]
-    return make_folds(curves, settings.speeds, settings.n_points)
+        curves = [p.series for p in preprocess(series, smooth_window=settings.smooth_window)]
+    return make_folds(curves, settings.speeds, settings.n_points, settings.smooth_window)
 
 
 def problem_of(settings: RunSettings, device: str = "cpu") -> Problem:

@@ -55,7 +55,7 @@ def moving_average(x, window: int) -> np.ndarray:
     """
     window = _check_window(window, "moving_average")
     x = _vector(x, "moving_average")
-    if x.size == 0:
+    if x.size == 0 or window == 1:  # exactly: the running sums below would round
         return x.copy()
     h = _half_widths(x.size, window)
     csum = np.concatenate([[0.0], np.cumsum(x)])

@@ -73,10 +73,12 @@ def clean_targets(
     seed: int,
     dt: float = 2.5e-3,
     depth_um: dict[float, tuple[float, float]] | None = None,
+    smooth_window: int = 5,
 ) -> list[Fold]:
     """The first leave-one-out fold of each speed of a cohort without scatter or noise: its
     training target is what the diagnosis would fit, had the data no noise. ``depth_um``:
-    as :func:`~torchcell.diagnose.synthetic.make_dataset`'s."""
+    as :func:`~torchcell.diagnose.synthetic.make_dataset`'s; ``smooth_window``: the
+    pre-processing's moving average, as the diagnosed data's."""
     frame = make_dataset(
         base_genes,
         mesh,
@@ -90,9 +92,9 @@ def clean_targets(
     )
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the pre-processing's notes on cut samples
-        curves = [p.series for p in preprocess(to_series(frame))]
+        curves = [p.series for p in preprocess(to_series(frame), smooth_window=smooth_window)]
     speeds = sorted(base_genes)
-    folds = make_folds(curves, speeds)
+    folds = make_folds(curves, speeds, smooth_window=smooth_window)
     return [next(f for f in folds if f.speed == s) for s in speeds]
 
 
@@ -141,16 +143,22 @@ def absorption(
     dt: float = 2.5e-3,
     shared: bool = False,
     depth_um: dict[float, tuple[float, float]] | None = None,
+    smooth_window: int = 5,
     log=print,
 ) -> list[list[Absorption]]:
     """Per case ``(effect, values)`` (``effect`` a catalogue name or ``"softening"``), one
     :class:`Absorption` per speed of ``base_genes`` (module docstring). ``shared``: also fit
-    one gene set to every speed's target of a case at once (``left_shared_mN``)."""
+    one gene set to every speed's target of a case at once (``left_shared_mN``).
+    ``depth_um``, ``smooth_window``: :func:`clean_targets`'s."""
     if restarts < 1 or polish < 0:
         raise ValueError(
             f"absorption: need restarts >= 1 and polish >= 0; got {restarts}, {polish}"
         )
-    folds = [f for e, v in cases for f in clean_targets(base_genes, mesh, e, v, seed, dt, depth_um)]
+    folds = [
+        f
+        for e, v in cases
+        for f in clean_targets(base_genes, mesh, e, v, seed, dt, depth_um, smooth_window)
+    ]
     problem = Problem(folds, mesh, dt=dt)
     n, per_case = len(folds), len(base_genes)
     truth = torch.stack([base_genes[f.speed].to(torch.float64) for f in folds])
@@ -208,7 +216,7 @@ def detectability(
     """Could data like ``folds`` show each effect of ``names`` at all? Each is probed at the
     strongest strength of :data:`~torchcell.diagnose.synthetic.LADDER` (at or near the edge
     of its bounds), on clean cohorts made from ``base_genes`` with the penetration depths of
-    ``folds``, and the baseline refitted to them (:func:`absorption`). It is *visible* at a
+    ``folds`` (and their smoothing), and the baseline refitted to them (:func:`absorption`). It is *visible* at a
     speed where what the baseline leaves of it, removed, would gain criterion (a)'s floor
     (``min_reduction_pct``) of that speed's held-out RMSE ``heldout_mN`` (a bias
     ``≥ VISIBLE_RATIO ×`` the held-out RMSE, the two added in quadrature: an estimate, and
@@ -219,7 +227,17 @@ def detectability(
         ends = [f.test.deformation_um[-1] for f in folds if f.speed == speed]
         depth[speed] = (float(np.mean(ends)), float(np.std(ends, ddof=1)) if len(ends) > 1 else 0.0)
     results = absorption(
-        cases, base_genes, mesh, config, restarts, polish, seed, dt, depth_um=depth, log=log
+        cases,
+        base_genes,
+        mesh,
+        config,
+        restarts,
+        polish,
+        seed,
+        dt,
+        depth_um=depth,
+        smooth_window=folds[0].smooth_window,
+        log=log,
     )
     rows = []
     for (name, values), per_speed in zip(cases, results, strict=True):

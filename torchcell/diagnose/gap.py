@@ -98,7 +98,7 @@ import numpy as np
 import torch
 
 from torchcell import ga
-from torchcell.data import moving_average_gain, preprocess_settings
+from torchcell.data import moving_average_gain
 from torchcell.diagnose.effects import Curve, Effect, _interp, evaluate, tabulate
 from torchcell.diagnose.residuals import _binned
 from torchcell.loocv import Problem, fitted_params
@@ -662,7 +662,7 @@ def _unsmoothed_amplitude(fit: EffectFit, genes, folds) -> float | None:
     ``None`` if that is every fold."""
     names = [g.name for g in genes]
     interval = float(np.median(np.concatenate([np.diff(f.test.time_ms) for f in folds]))) / 1e3
-    window = preprocess_settings()["smooth_window"]
+    window = folds[0].smooth_window
     amp, freq = fit.params[:, names.index("A")], fit.params[:, names.index("f")]
     gains = np.abs([moving_average_gain(float(f), interval, window) for f in freq])
     keep = gains >= 0.1

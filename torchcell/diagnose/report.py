@@ -8,22 +8,24 @@ import time
 from pathlib import Path
 
 from torchcell import figures, ga
-from torchcell.diagnose import absorption, effects, gap, joint
+from torchcell.diagnose import absorption, effects, gap, joint, ripple
 from torchcell.diagnose.residuals import analyze_residuals, gap_budget, held_out_residuals
 from torchcell.diagnose.synthetic import generating_genes
 from torchcell.runner import RunSettings, file_sha256, load_run, run
 
 
 def _baseline_fit(
-    data, out: Path, loocv, mesh, ga_config, restarts, polish, seed, device, log
+    data, out: Path, loocv, mesh, ga_config, restarts, polish, smooth_window, seed, device, log
 ) -> Path:
     if loocv:
         path = Path(loocv)
         if not (path / "results.json").exists():
             raise ValueError(f"--loocv: {path / 'results.json'} not found")
+        _check_smoothing(path, smooth_window)
         return path
     logdir = out / "loocv"
     if (logdir / "results.json").exists():
+        _check_smoothing(logdir, smooth_window)
         log(f"reusing the finished baseline fit in {logdir}")
         return logdir
     settings = RunSettings(
@@ -34,10 +36,22 @@ def _baseline_fit(
         seed=seed,
         restarts=restarts,
         polish=polish,
+        smooth_window=smooth_window,
     )
     resume = (logdir / "checkpoint.pt").exists()
     run(settings, logdir, device=device, resume=resume, log=log)
     return logdir
+
+
+def _check_smoothing(logdir: Path, smooth_window: int) -> None:
+    """A reused baseline fit must have smoothed its curves as asked (runs before the
+    setting existed smoothed with 5 samples)."""
+    theirs = json.loads((logdir / "results.json").read_text())["settings"].get("smooth_window", 5)
+    if theirs != smooth_window:
+        raise ValueError(
+            f"{logdir}: its baseline fit smoothed the force with a {theirs}-sample moving "
+            f"average, not {smooth_window} as asked (--smooth-window {theirs} to reuse it)"
+        )
 
 
 def diagnose(
@@ -51,6 +65,7 @@ def diagnose(
     baseline_generations: int = 12,
     restarts: int = 4,
     polish: int = 10,
+    smooth_window: int = 5,
     generations: int = 30,
     refit: str = "joint",
     joint_population: int = 8,
@@ -87,7 +102,7 @@ def diagnose(
     clock = _Clock()
     baseline_ga = ga.GAConfig(population=population, max_generations=baseline_generations)
     loocv_dir = _baseline_fit(
-        data, out, loocv, mesh, baseline_ga, restarts, polish, seed, device, log
+        data, out, loocv, mesh, baseline_ga, restarts, polish, smooth_window, seed, device, log
     )
     clock.lap("baseline_fit")
     results, problem = load_run(loocv_dir, device)
@@ -96,6 +111,7 @@ def diagnose(
     log("where the gap lies: held-out residuals ...")
     report = analyze_residuals(held_out_residuals(problem, results["folds"]))
     figures.residual_figures(report, out / "residuals")
+    raw_ripple = ripple.scan_file(data, folds[0].smooth_window)
     clock.lap("residuals")
 
     log(f"which effect: {refit} refits of each candidate ...")
@@ -161,6 +177,7 @@ def diagnose(
     payload = {
         "data": str(data),
         "baseline_fit": str(loocv_dir),
+        "smooth_window": folds[0].smooth_window,
         "top_effect": accepted[0]["effect"] if accepted else None,
         "ranking": ranking,
         "accepted_in_turn": ([accepted[0]["effect"]] if accepted else []) + added,
@@ -171,12 +188,13 @@ def diagnose(
         "thresholds": gap.THRESHOLDS,
         "gap_budget": gap_budget(results["folds"]),
         "residuals": report.as_dict(),
+        "raw_ripple": [s.as_dict() for s in raw_ripple],
         "validation_on_withheld_effect_data": "see experiments/validate_diagnosis.py",
         "elapsed_s": clock.total(),
         "stage_s": clock.stages,
     }
     (out / "report.json").write_text(json.dumps(payload, indent=2))
-    (out / "report.md").write_text(_markdown(payload, report))
+    (out / "report.md").write_text(_markdown(payload, report, raw_ripple))
     return payload
 
 
@@ -408,15 +426,23 @@ def _visible_cell(row: dict) -> str:
     return "at " + ", ".join(f"{s:g}" for s in at) + " µm/s" if at else "yes"
 
 
-def _markdown(payload, report) -> str:
+def _markdown(payload, report, raw_ripple) -> str:
+    window = payload["smooth_window"]
+    smoothing = (
+        "the raw force (no moving average)"
+        if window == 1
+        else f"the force smoothed by a {window}-sample moving average"
+    )
     lines = [
         "# Sim-to-real gap diagnosis",
         "",
-        f"Data: `{payload['data']}`; baseline fit: `{payload['baseline_fit']}`.",
+        f"Data: `{payload['data']}`; baseline fit: `{payload['baseline_fit']}`; fitted to "
+        f"{smoothing}.",
         "",
         "## Where the gap lies",
         "",
         *[f"- {line}" for line in report.summary],
+        *[f"- {ripple.summary(s)}" for s in raw_ripple],
         "",
         "Figures: `residuals/residual_bins.png`, `residual_heatmap.png`, `residual_correlation.png`.",
         "",
