@@ -29,7 +29,7 @@ from pathlib import Path
 
 import torch
 
-from torchcell.cli import check_mesh, check_minimums
+from torchcell.cli import add_smooth_window, check_mesh, check_minimums, check_smooth_window
 from torchcell.diagnose import effects, gap
 from torchcell.diagnose.report import REFITS, diagnose
 from torchcell.diagnose.synthetic import (
@@ -41,7 +41,7 @@ from torchcell.diagnose.synthetic import (
 from torchcell.mesh import build_mesh, parse_mesh_spec
 from torchcell.runner import load_run
 
-STRENGTH_NAMES = ("weak", "strong", "clear")
+STRENGTH_NAMES = ("weak", "strong", "clear", "masked")
 
 
 def parse_args(argv=None):
@@ -52,7 +52,10 @@ def parse_args(argv=None):
     p.add_argument("--out", default="logs/validate")
     p.add_argument("--nulls", type=int, default=2, help="null datasets")
     p.add_argument(
-        "--strengths", default="weak,strong", help="comma-separated: weak, strong, clear"
+        "--strengths",
+        default="weak,strong",
+        help="comma-separated: weak, strong, clear, masked (a ripple near the moving "
+        "average's zero; periodic_disturbance only)",
     )
     p.add_argument(
         "--inject",
@@ -70,6 +73,7 @@ def parse_args(argv=None):
     p.add_argument("--joint-generations", type=int, default=4)
     p.add_argument("--noise-mN", type=float, default=0.02)
     p.add_argument("--scatter", type=float, default=0.15)
+    add_smooth_window(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
@@ -81,6 +85,7 @@ def parse_args(argv=None):
     if unknown:
         p.error(f"--inject: unknown {unknown}; choose from {', '.join(STRENGTHS)}")
     check_mesh(p, "--mesh", args.mesh)
+    check_smooth_window(p, args.smooth_window)
     check_minimums(
         p,
         [
@@ -160,6 +165,7 @@ def main(argv=None) -> int:
                 baseline_generations=args.baseline_generations,
                 restarts=args.restarts,
                 polish=args.polish,
+                smooth_window=args.smooth_window,
                 generations=args.generations,
                 refit=args.refit,
                 joint_population=args.joint_population,
@@ -183,6 +189,7 @@ def main(argv=None) -> int:
                 "strength": strength,
                 "true": values,
                 "diagnosed": found,
+                "smooth_window": report.get("smooth_window", 5),  # older reports: the default
                 "recovered": recovered,
                 "train_mse_blind_fit_mN2": fit_mse,
                 "train_mse_generating_genes_mN2": truth_mse,
@@ -231,6 +238,9 @@ def _markdown(cases, s) -> str:
     columns = list(next(iter(s["confusion"].values())))
     lines = [
         "# Validation of the diagnosis on withheld-effect data",
+        "",
+        "Moving average of the force the fits saw (samples; 1: the raw force): "
+        + ", ".join(sorted({f"{c['smooth_window']}" for c in cases})),
         "",
         "| injected \\ diagnosed | " + " | ".join(columns) + " |",
         "|---" * (len(columns) + 1) + "|",

@@ -122,6 +122,16 @@ def test_validate_cohorts_keep_their_seeds_whichever_subset_is_injected(capsys):
         (0, "null0"), (1, "null1"), (2, "periodic_disturbance_clear"), (3, "stiffening_clear"),
         (4, "offset_clear"), (5, "relaxation_clear"),
     ]  # fmt: skip
+    # The masked ripple exists for the disturbance only, and does not move the others.
+    masked = validate._datasets(validate.parse_args(["--strengths", "clear,masked"]))
+    assert [(k, name) for k, name, *_ in masked] == [
+        *[(k, name) for k, name, *_ in clear[:3]], (3, "periodic_disturbance_masked"),
+        (4, "stiffening_clear"), (5, "offset_clear"), (6, "relaxation_clear"),
+    ]  # fmt: skip
+    assert validate.parse_args(["--smooth-window", "1"]).smooth_window == 1
+    with pytest.raises(SystemExit):
+        validate.parse_args(["--smooth-window", "2"])
+    assert "--smooth-window" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         validate.parse_args(["--inject", "offset,wobble"])
     assert "--inject" in capsys.readouterr().err
