@@ -60,6 +60,7 @@ def main(argv=None) -> int:
     payload = {**report.as_dict(), "raw_ripple": [s.as_dict() for s in raw]}
     (out / "residuals.json").write_text(json.dumps(payload, indent=2))
     figures.residual_figures(report, out)
+    figures.ripple_figure(raw, out / "raw_ripple.png")
     lines = ["# Where the gap lies: held-out residuals", "", f"From `{path}`.", ""]
     lines += [f"- {line}" for line in report.summary + [ripple.summary(s) for s in raw]]
     lines += ["", "| speed | embryo | held-out RMSE (mN) |", "|---|---|---|"]

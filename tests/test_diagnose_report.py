@@ -59,6 +59,7 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
     assert [r["speed_um_s"] for r in saved["raw_ripple"]] == [100.0, 120.0]
     assert all(0 < r["smoothing_gain"] <= 1 for r in saved["raw_ripple"])
     assert "120 µm/s, raw force: strongest ripple at" in (out / "report.md").read_text()
+    assert (out / "residuals" / "raw_ripple.png").stat().st_size > 0
     # Every stage timed, in the order it ran; together no longer than the whole.
     stages = saved["stage_s"]
     first = ["baseline_fit", "residuals", "round1_refit", "round1_verdicts"]

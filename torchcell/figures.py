@@ -158,3 +158,52 @@ def residual_figures(report, out) -> None:
         ax.legend()
     fig.tight_layout()
     fig.savefig(out / "residual_correlation.png", dpi=120)
+
+
+def ripple_figure(scans, path) -> None:
+    """The raw records' ripple (:func:`torchcell.diagnose.ripple.scan_ripple`'s scans) into
+    ``path``: per speed, the pooled spectrum with the moving average's gain beside it, and
+    each embryo's amplitude and phase at the peak (locked phases point one way)."""
+    from torchcell.data import moving_average_gain
+
+    fig = Figure(figsize=(11, 4.2))
+    a = fig.add_subplot(1, 2, 1)
+    b = fig.add_subplot(1, 2, 2, projection="polar")
+    for scan in scans:
+        (line,) = a.plot(
+            scan.freq_hz,
+            np.sqrt(scan.power / len(scan.embryos)),
+            label=f"{scan.speed:g} µm/s (peak {scan.peak_hz:.2f} Hz)",
+        )
+        b.plot(
+            scan.phase_rad,
+            scan.amplitude_mN,
+            "o",
+            color=line.get_color(),
+            label=f"{scan.speed:g} µm/s, R {scan.resultant:.2f}, Rayleigh p {scan.rayleigh_p:.2g}",
+        )
+    window = scans[0].smooth_window if scans else 1
+    if window > 1:
+        g = a.twinx()
+        freq = scans[0].freq_hz
+        g.plot(
+            freq,
+            [abs(moving_average_gain(f, scans[0].interval_s, window)) for f in freq],
+            "k:",
+            label=f"{window}-sample moving average's gain",
+        )
+        g.set(ylabel="gain of the smoothing", ylim=(0, 1.05))
+        g.legend(loc="center right", fontsize=8)
+    a.set(
+        xlabel="frequency (Hz)",
+        ylabel="ripple amplitude, RMS over embryos (mN)",
+        title="Raw force, detrended: pooled spectrum",
+    )
+    a.legend(loc="upper right", fontsize=8)
+    top = max((float(s.amplitude_mN.max()) for s in scans), default=1.0)
+    b.set_rticks(np.round(np.linspace(0, top, 4)[1:], 3))
+    b.set_rlabel_position(100)
+    b.set_title("Each embryo at its peak: amplitude (mN), phase at contact", fontsize=10)
+    b.legend(loc="lower left", bbox_to_anchor=(-0.1, -0.25), fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)

@@ -112,6 +112,7 @@ def diagnose(
     report = analyze_residuals(held_out_residuals(problem, results["folds"]))
     figures.residual_figures(report, out / "residuals")
     raw_ripple = ripple.scan_file(data, folds[0].smooth_window)
+    figures.ripple_figure(raw_ripple, out / "residuals" / "raw_ripple.png")
     clock.lap("residuals")
 
     log(f"which effect: {refit} refits of each candidate ...")
@@ -444,7 +445,8 @@ def _markdown(payload, report, raw_ripple) -> str:
         *[f"- {line}" for line in report.summary],
         *[f"- {ripple.summary(s)}" for s in raw_ripple],
         "",
-        "Figures: `residuals/residual_bins.png`, `residual_heatmap.png`, `residual_correlation.png`.",
+        "Figures: `residuals/residual_bins.png`, `residual_heatmap.png`, `residual_correlation.png`, "
+        "`raw_ripple.png`.",
         "",
         "**Gap budget** (inside the training range): what a perfect model of the training mean would score",
         "is the data-only baseline; the rest is embryo-to-embryo variability, which no extension with one",

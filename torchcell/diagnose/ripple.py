@@ -54,6 +54,7 @@ class RippleScan:
     rayleigh_p: float
     smoothing_gain: float
     smooth_window: int
+    interval_s: float  # the median sample interval
 
     @property
     def coherent_mN(self) -> float:
@@ -74,6 +75,7 @@ class RippleScan:
             "rayleigh_p": self.rayleigh_p,
             "smoothing_gain": self.smoothing_gain,
             "smooth_window": self.smooth_window,
+            "interval_s": self.interval_s,
         }
 
 
@@ -155,6 +157,7 @@ def scan_ripple(
                 rayleigh_p=rayleigh_p(phases),
                 smoothing_gain=abs(moving_average_gain(peak, interval, smooth_window)),
                 smooth_window=smooth_window,
+                interval_s=interval,
             )
         )
     return out
