@@ -80,6 +80,7 @@ def test_a_ripple_locked_to_contact_is_found_with_its_frequency_size_and_phase()
         abs(moving_average_gain(scan.peak_hz, interval, 5)), abs=0.01
     )
     assert "locked to contact" in summary(scan) and "keeps" in summary(scan)
+    assert "fit the raw force (--smooth-window 1)" in summary(scan)  # 2.4 Hz: 5 % kept
 
 
 def test_a_ripple_of_random_phase_is_not_locked_and_averages_away():
@@ -90,6 +91,7 @@ def test_a_ripple_of_random_phase_is_not_locked_and_averages_away():
     assert scan.rayleigh_p > 0.5 and scan.coherent_mN < 0.02
     assert scan.smoothing_gain == 1.0
     assert "not locked" in summary(scan) and "raw force" in summary(scan)
+    assert "--smooth-window" not in summary(scan)
 
 
 def test_speeds_are_scanned_apart_and_a_short_series_is_named():

@@ -185,9 +185,11 @@ def summary(scan: RippleScan) -> str:
         else f"the {scan.smooth_window}-sample moving average the fits see keeps "
         f"{100 * scan.smoothing_gain:.0f} % of it"
     )
+    hidden = scan.rayleigh_p <= 0.05 and scan.smooth_window > 1 and scan.smoothing_gain < 0.5
+    hint = " To diagnose it, fit the raw force (--smooth-window 1)." if hidden else ""
     return (
         f"{scan.speed:g} µm/s, raw force: strongest ripple at {scan.peak_hz:.2f} Hz, amplitude "
         f"{np.median(scan.amplitude_mN):.3f} mN (median over {len(scan.embryos)} embryos; "
         f"{scan.coherent_mN:.3f} mN in their mean), {locked}: resultant length "
-        f"{scan.resultant:.2f}, Rayleigh p {scan.rayleigh_p:.2g}); {kept}."
+        f"{scan.resultant:.2f}, Rayleigh p {scan.rayleigh_p:.2g}); {kept}.{hint}"
     )
