@@ -386,6 +386,15 @@ def test_a_disturbance_is_reported_with_its_amplitude_before_the_moving_average(
     # At 1 / (5 × 75 ms) = 2.67 Hz the average removes the ripple: no amplitude to report.
     gone = dataclasses.replace(fit, params=np.tile([0.01, 1 / 0.375, 0.5], (4, 1)))
     assert gap.judge([gone], folds, effects.REGISTRY)[0]["amplitude_before_smoothing_mN"] is None
+    # The amplitude is the median over the folds the row's genes come from (the speeds
+    # that show the effect), not over every fold.
+    mixed = dataclasses.replace(
+        fit, params=np.array([[0.0283, 1.5, 0.5]] * 2 + [[0.1, 1.5, 0.5]] * 2)
+    )
+    genes = effects.REGISTRY["periodic_disturbance"].genes
+    assert gap._unsmoothed_amplitude(mixed, genes, folds, [0, 1]) == pytest.approx(
+        0.0283 / 0.5667, rel=1e-3
+    )
     # Folds of the raw force (no moving average): the fitted A is the recorded one.
     raw = [dataclasses.replace(f, smooth_window=1) for f in folds]
     for case in (fit, gone):
@@ -430,6 +439,15 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     refutes = judged([0.103] * 6)  # a 3 % loss on every embryo: the data speak against it
     assert refutes["verdict"] == "rejected" and "rises by more than 1 %" in refutes["failed"]
     assert refutes["per_speed"]["120"]["carried_loss_p_value"] == pytest.approx(1 / 64)
+    # ... and is named speed-specific: (b) and (c) pass where it is shown. Taken at 100 µm/s
+    # alone, the mean held-out RMSE would go from 0.1 to (0.05 + 0.1) / 2: 25 %.
+    assert refutes["speed_specific"] and refutes["refuted_at_speeds"] == [120.0]
+    assert refutes["speed_specific_reduction_pct"] == pytest.approx(25.0)
+    (words,) = [x for x in report._speed_specific_lines([refutes]) if x]
+    assert "**Speed-specific: offset** is shown at 100 µm/s" in words
+    assert "refuted at 120 µm/s" in words and "remove 25.0 % of the held-out gap" in words
+    assert not takes_it["speed_specific"] and takes_it["refuted_at_speeds"] == []
+    assert report._speed_specific_lines([takes_it]) == []
     # A 2.7 % loss of the mean, all of it one embryo's, the other five a little better: the
     # embryos do not bear the loss out (p = 1/2), so it does not refute the effect.
     one_embryo = judged([0.118] + [0.0996] * 5)
@@ -449,6 +467,7 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     few = gap.judge([gap.EffectFit(**few)], folds[:10], effects.REGISTRY)[0]
     assert few["per_speed"]["120"]["carried_loss_p_value"] == pytest.approx(1 / 16)
     assert few["verdict"] == "rejected" and "rises by more than 1 %" in few["failed"]
+    assert few["speed_specific"] and few["refuted_at_speeds"] == [120.0]
     # A refit whose simulation failed under those genes (a prestress that folds the mesh)
     # is rejected for that, not reported as a loss.
     folded = judged([0.1] * 5 + [np.nan])

@@ -654,19 +654,44 @@ def _signatures(fit: EffectFit, effect: Effect, idx: list[int], speed: float):
     return signature(before), signature(after)
 
 
-def _unsmoothed_amplitude(fit: EffectFit, genes, folds) -> float | None:
-    """The median over folds of a disturbance's amplitude before the pre-processing's
-    moving average: the fit compares the model's ripple with the smoothed data, so its
-    ``A`` is the amplitude as smoothed (:func:`torchcell.data.moving_average_gain`).
-    Folds whose frequency the average all but removes (gain under 0.1) are left out;
-    ``None`` if that is every fold."""
+def _unsmoothed_amplitude(fit: EffectFit, genes, folds, at) -> float | None:
+    """The median over the folds ``at`` (those whose genes the row reports) of a
+    disturbance's amplitude before the pre-processing's moving average: the fit compares
+    the model's ripple with the smoothed data, so its ``A`` is the amplitude as smoothed
+    (:func:`torchcell.data.moving_average_gain`). Folds whose frequency the average all
+    but removes (gain under 0.1) are left out; ``None`` if that is every fold."""
     names = [g.name for g in genes]
     interval = float(np.median(np.concatenate([np.diff(f.test.time_ms) for f in folds]))) / 1e3
     window = folds[0].smooth_window
-    amp, freq = fit.params[:, names.index("A")], fit.params[:, names.index("f")]
+    amp, freq = fit.params[at, names.index("A")], fit.params[at, names.index("f")]
     gains = np.abs([moving_average_gain(float(f), interval, window) for f in freq])
     keep = gains >= 0.1
     return float(np.median(amp[keep] / gains[keep])) if keep.any() else None
+
+
+def _refuted_at(per_speed: dict, thresholds) -> list[float]:
+    """The speeds that do not show an effect and lose under the genes carried from those
+    that do, their baseline genes refitted: more than the consistency limit, a loss their
+    left-out embryos bear out, or any such loss where they are too few for the test to
+    reach ``heldout_alpha`` (criterion (a)'s refutation, :func:`_criterion_a`)."""
+    loss, alpha = thresholds["max_consistency_loss_pct"], thresholds["heldout_alpha"]
+    return [
+        float(s)
+        for s, v in per_speed.items()
+        if not v["shows_effect"]
+        and "carried_reduction_pct" in v
+        and v["carried_reduction_pct"] < -loss
+        and (v["carried_loss_p_value"] <= alpha or 2.0 ** -len(v["embryos"]) > alpha)
+    ]
+
+
+def _reduction_where_shown(fit: EffectFit, folds, shown) -> float:
+    """The held-out gain (%) over every fold with the effect taken at the speeds in
+    ``shown`` only (the others keep their before prediction)."""
+    there = np.array([f.speed in shown for f in folds])
+    after = np.where(there, fit.test_rmse_after, fit.test_rmse_before)
+    before = fit.test_rmse_before.mean()
+    return float(100 * (before - after.mean()) / before)
 
 
 def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str]:
@@ -816,6 +841,8 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
             ),
         ]
         failed = [msg for ok, msg in checks if not ok]
+        refuted = _refuted_at(per_speed, thresholds)
+        specific = bool(shown) and bool(refuted) and all(ok for ok, _ in checks[1:])
         rows.append(
             {
                 "effect": fit.effect,
@@ -834,10 +861,16 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                     g.name: [s[1], s[2]] for g, s in zip(genes, summaries, strict=True)
                 },
                 "params_at_bound": _at_bound(genes, [s[0] for s in summaries]),
+                "refuted_at_speeds": refuted,
+                # shown at some speeds, passing (b) and (c) there, refuted at the others
+                "speed_specific": specific,
+                "speed_specific_reduction_pct": _reduction_where_shown(fit, folds, shown)
+                if specific
+                else None,
             }
         )
         if effects[fit.effect].signature == "spectral":
-            rows[-1]["amplitude_before_smoothing_mN"] = _unsmoothed_amplitude(fit, genes, folds)
+            rows[-1]["amplitude_before_smoothing_mN"] = _unsmoothed_amplitude(fit, genes, folds, at)
     rows.sort(key=lambda r: -r["reduction_pct"])
     passing = [r for r in rows if r["verdict"] == "accepted"]
     if passing:

@@ -427,6 +427,42 @@ def _visible_cell(row: dict) -> str:
     return "at " + ", ".join(f"{s:g}" for s in at) + " µm/s" if at else "yes"
 
 
+def _speed_specific_lines(ranking) -> list[str]:
+    """Words for each rejected effect that is shown at some speeds and refuted at the
+    others (``speed_specific``): a finding of those recordings, not of the setup."""
+    lines = []
+    for r in ranking:
+        if not r.get("speed_specific") or r["verdict"] == "accepted":
+            continue
+        shown = ", ".join(f"{s:g}" for s in r["shown_at_speeds"])
+        refuted = ", ".join(f"{s:g}" for s in r["refuted_at_speeds"])
+        gains = "; ".join(
+            f"{s}: {v['reduction_pct']:.1f} %, paired p {v['heldout_p_value']:.2g}, signature "
+            f"down {v['signature_drop_pct']:.0f} %"
+            for s, v in r["per_speed"].items()
+            if v["shows_effect"]
+        )
+        losses = "; ".join(
+            f"{s}: {v['carried_reduction_pct']:.1f} %, a loss's paired p "
+            f"{v['carried_loss_p_value']:.2g}"
+            for s, v in r["per_speed"].items()
+            if float(s) in r["refuted_at_speeds"]
+        )
+        lines += [
+            "",
+            f"**Speed-specific: {r['effect']}** is shown at {shown} µm/s ({gains}; bootstrap "
+            f"p ≤ 0.05 in {r['lr_wins']} of {r['lr_folds']} folds) and refuted at {refuted} µm/s "
+            f"(its genes carried there, the baseline genes refitted: {losses}). So the "
+            f"{shown} µm/s records carry it and the {refuted} µm/s records do not: as an effect "
+            "of the setup, shared by every speed, it is rejected. Taken at "
+            f"{shown} µm/s alone it would remove {r['speed_specific_reduction_pct']:.1f} % of "
+            "the held-out gap. Something of that speed (a drive resonance) or of those "
+            "recordings (their session) would do it; recording the speeds interleaved in one "
+            "session, and the instrument unloaded at each speed, would tell them apart.",
+        ]
+    return lines
+
+
 def _markdown(payload, report, raw_ripple) -> str:
     window = payload["smooth_window"]
     smoothing = (
@@ -465,6 +501,7 @@ def _markdown(payload, report, raw_ripple) -> str:
         *_ranking_table(payload["ranking"]),
     ]
     lines += _too_few_lines(payload["ranking"], payload["thresholds"])
+    lines += _speed_specific_lines(payload["ranking"])
     top = payload["top_effect"]
     lines += [
         "",
