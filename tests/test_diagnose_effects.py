@@ -443,11 +443,11 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     # alone, the mean held-out RMSE would go from 0.1 to (0.05 + 0.1) / 2: 25 %.
     assert refutes["speed_specific"] and refutes["refuted_at_speeds"] == [120.0]
     assert refutes["speed_specific_reduction_pct"] == pytest.approx(25.0)
-    (words,) = [x for x in report._speed_specific_lines([refutes]) if x]
+    (words,) = [x for x in report._speed_specific_lines([refutes], gap.THRESHOLDS) if x]
     assert "**Speed-specific: offset** is shown at 100 µm/s" in words
     assert "refuted at 120 µm/s" in words and "remove 25.0 % of the held-out gap" in words
     assert not takes_it["speed_specific"] and takes_it["refuted_at_speeds"] == []
-    assert report._speed_specific_lines([takes_it]) == []
+    assert report._speed_specific_lines([takes_it], gap.THRESHOLDS) == []
     # A 2.7 % loss of the mean, all of it one embryo's, the other five a little better: the
     # embryos do not bear the loss out (p = 1/2), so it does not refute the effect.
     one_embryo = judged([0.118] + [0.0996] * 5)

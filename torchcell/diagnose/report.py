@@ -427,7 +427,7 @@ def _visible_cell(row: dict) -> str:
     return "at " + ", ".join(f"{s:g}" for s in at) + " µm/s" if at else "yes"
 
 
-def _speed_specific_lines(ranking) -> list[str]:
+def _speed_specific_lines(ranking, thresholds) -> list[str]:
     """Words for each rejected effect that is shown at some speeds and refuted at the
     others (``speed_specific``): a finding of those recordings, not of the setup."""
     lines = []
@@ -451,7 +451,7 @@ def _speed_specific_lines(ranking) -> list[str]:
         lines += [
             "",
             f"**Speed-specific: {r['effect']}** is shown at {shown} µm/s ({gains}; bootstrap "
-            f"p ≤ 0.05 in {r['lr_wins']} of {r['lr_folds']} folds) and refuted at {refuted} µm/s "
+            f"p ≤ {thresholds['alpha']:g} in {r['lr_wins']} of {r['lr_folds']} folds) and refuted at {refuted} µm/s "
             f"(its genes carried there, the baseline genes refitted: {losses}). So the "
             f"{shown} µm/s records carry it and the {refuted} µm/s records do not: as an effect "
             "of the setup, shared by every speed, it is rejected. Taken at "
@@ -501,7 +501,7 @@ def _markdown(payload, report, raw_ripple) -> str:
         *_ranking_table(payload["ranking"]),
     ]
     lines += _too_few_lines(payload["ranking"], payload["thresholds"])
-    lines += _speed_specific_lines(payload["ranking"])
+    lines += _speed_specific_lines(payload["ranking"], payload["thresholds"])
     top = payload["top_effect"]
     lines += [
         "",
