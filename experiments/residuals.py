@@ -51,7 +51,9 @@ def main(argv=None) -> int:
     )
     settings = results["settings"]
     try:
-        raw = ripple.scan_file(settings["data"], settings.get("smooth_window", 5))
+        raw = ripple.scan_file(
+            settings["data"], settings.get("smooth_window", 5), settings["speeds"]
+        )
     except (ValueError, OSError) as e:
         print(f"error: the run's data file {settings['data']}: {e}", file=sys.stderr)
         return 2

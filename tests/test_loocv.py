@@ -1,5 +1,6 @@
 """Leave-one-out folds, the batched fitness, and the resumable run with its outputs."""
 
+import importlib.util
 import json
 import warnings
 
@@ -135,6 +136,18 @@ def test_a_run_writes_results_tensorboard_and_figures_and_refuses_to_overwrite(t
     assert names == {"fitness_120.png", "predictions_120.png", "mean_curves_120.png"}
     with pytest.raises(ValueError, match="already holds a run.*--resume.*--force"):
         runner.run(_settings(), tmp_path, log=_quiet)
+    # experiments/residuals.py on the finished run: the held-out residuals and the raw
+    # records' ripple (the real 120 µm/s one: 2.41 Hz, locked to contact).
+    spec = importlib.util.spec_from_file_location("residuals", "experiments/residuals.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    out = tmp_path / "residuals"
+    assert script.main(["--loocv", str(tmp_path), "--out", str(out)]) == 0
+    text = (out / "residuals.md").read_text()
+    assert "120 µm/s, raw force: strongest ripple at 2.41 Hz" in text and "locked" in text
+    (raw,) = json.loads((out / "residuals.json").read_text())["raw_ripple"]
+    assert raw["speed_um_s"] == 120.0 and raw["rayleigh_p"] < 0.01
+    assert (out / "raw_ripple.png").stat().st_size > 0
 
 
 def test_an_interrupted_run_resumes_to_exactly_the_uninterrupted_result(tmp_path, monkeypatch):

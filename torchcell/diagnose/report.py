@@ -111,7 +111,7 @@ def diagnose(
     log("where the gap lies: held-out residuals ...")
     report = analyze_residuals(held_out_residuals(problem, results["folds"]))
     figures.residual_figures(report, out / "residuals")
-    raw_ripple = ripple.scan_file(data, folds[0].smooth_window)
+    raw_ripple = ripple.scan_file(data, folds[0].smooth_window, sorted({f.speed for f in folds}))
     figures.ripple_figure(raw_ripple, out / "residuals" / "raw_ripple.png")
     clock.lap("residuals")
 

@@ -163,12 +163,17 @@ def scan_ripple(
     return out
 
 
-def scan_file(path: str | os.PathLike, smooth_window: int = 5) -> list[RippleScan]:
-    """:func:`scan_ripple` of the raw records of the CSV ``path``, touch-trimmed and cut at
-    penetration as the fits' curves are, but not smoothed."""
+def scan_file(
+    path: str | os.PathLike, smooth_window: int = 5, speeds: Sequence[float] | None = None
+) -> list[RippleScan]:
+    """:func:`scan_ripple` of the raw records of the CSV ``path`` (at ``speeds``, default
+    all), touch-trimmed and cut at penetration as the fits' curves are, but not smoothed."""
+    series = load_indentation_series(path)
+    if speeds is not None:
+        series = [s for s in series if s.speed_um_s in set(speeds)]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the data summary reports what preprocessing removed
-        items = preprocess(load_indentation_series(path), smooth_window=smooth_window)
+        items = preprocess(series, smooth_window=smooth_window)
     return scan_ripple([p.cut for p in items], smooth_window=smooth_window)
 
 
