@@ -73,8 +73,8 @@ STRENGTHS = {
 STRENGTHS["offset"]["clear"] = {"d0": 0.0, "F0": 0.1}
 STRENGTHS["relaxation"]["clear"] = {"k_r": 0.6, "tau_r": 1.0}
 COHORTS_ADDED_LATER = (("offset", "clear"), ("relaxation", "clear"))
-# "masked": a ripple the pre-processing's 5-sample moving average all but removes (it keeps
-# 12 % at 2.4 Hz, samples 75 ms apart), modelled on the real 120 µm/s records' (the
+# "masked": a ripple near the zero of the pre-processing's 5-sample moving average (it keeps
+# 12 % at 2.4 Hz of these samples 75 ms apart, 4-7 % of the real records' 77.5-80 ms), modelled on the real 120 µm/s records' (the
 # diagnosis's raw-ripple scan, torchcell/diagnose/ripple.py: 2.41 Hz, 0.10 mN, the same
 # phase at contact in every embryo, cos phase −2.36 rad, i.e. sin phase 5.49 rad). To be
 # diagnosed with --smooth-window 1 (the raw force) and 5, to show what the smoothing hides.
