@@ -215,9 +215,9 @@ def detectability(
 ) -> list[dict]:
     """Could data like ``folds`` show each effect of ``names`` at all? Each is probed at the
     strongest strength of :data:`~torchcell.diagnose.synthetic.LADDER` (at or near the edge
-    of its bounds), on clean cohorts made from ``base_genes`` with the penetration depths of
-    ``folds`` (and their smoothing), and the baseline refitted to them (:func:`absorption`). It is *visible* at a
-    speed where what the baseline leaves of it, removed, would gain criterion (a)'s floor
+    of its bounds), on clean cohorts made from ``base_genes`` with the penetration depths
+    and the smoothing of ``folds``, and the baseline refitted to them (:func:`absorption`).
+    It is *visible* at a speed where what the baseline leaves of it, removed, would gain criterion (a)'s floor
     (``min_reduction_pct``) of that speed's held-out RMSE ``heldout_mN`` (a bias
     ``≥ VISIBLE_RATIO ×`` the held-out RMSE, the two added in quadrature: an estimate, and
     necessary only); the effect is ``visible`` if it is at some speed (``visible_at``)."""
