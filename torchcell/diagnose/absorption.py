@@ -217,8 +217,9 @@ def detectability(
     strongest strength of :data:`~torchcell.diagnose.synthetic.LADDER` (at or near the edge
     of its bounds), on clean cohorts made from ``base_genes`` with the penetration depths
     and the smoothing of ``folds``, and the baseline refitted to them (:func:`absorption`).
-    It is *visible* at a speed where what the baseline leaves of it, removed, would gain criterion (a)'s floor
-    (``min_reduction_pct``) of that speed's held-out RMSE ``heldout_mN`` (a bias
+    It is *visible* at a speed where what the baseline leaves of it, removed, would gain
+    criterion (a)'s floor (``min_reduction_pct``) of that speed's held-out RMSE
+    ``heldout_mN`` (a bias
     ``≥ VISIBLE_RATIO ×`` the held-out RMSE, the two added in quadrature: an estimate, and
     necessary only); the effect is ``visible`` if it is at some speed (``visible_at``)."""
     cases = [(n, LADDER[n][-1]) for n in names if n in LADDER]
