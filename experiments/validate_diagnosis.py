@@ -73,6 +73,12 @@ def parse_args(argv=None):
     p.add_argument("--joint-generations", type=int, default=4)
     p.add_argument("--noise-mN", type=float, default=0.02)
     p.add_argument("--scatter", type=float, default=0.15)
+    p.add_argument(
+        "--inject-speeds",
+        default="",
+        help="comma-separated speeds whose embryos carry the hidden effect (default: every "
+        "speed); such cohorts are named NAME_atSPEEDS and scored apart",
+    )
     add_smooth_window(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
@@ -84,6 +90,10 @@ def parse_args(argv=None):
     unknown = [n for n in args.inject_list if n not in STRENGTHS]
     if unknown:
         p.error(f"--inject: unknown {unknown}; choose from {', '.join(STRENGTHS)}")
+    try:
+        args.inject_speeds_list = [float(s) for s in args.inject_speeds.split(",") if s.strip()]
+    except ValueError:
+        p.error(f"--inject-speeds: expected comma-separated speeds, got {args.inject_speeds!r}")
     check_mesh(p, "--mesh", args.mesh)
     check_smooth_window(p, args.smooth_window)
     check_minimums(
@@ -112,8 +122,14 @@ def _datasets(args):
     for name, strength in [p for p in pairs if p not in later] + later:
         values = STRENGTHS[name].get(strength)
         if values is not None:
-            out.append((f"{name}_{strength}", name, strength, values))
+            out.append((f"{name}_{strength}{_at(args)}", name, strength, values))
     return [(k, *d) for k, d in enumerate(out) if d[1] is None or d[1] in args.inject_list]
+
+
+def _at(args) -> str:
+    """A cohort name's suffix where only some speeds carry the effect (--inject-speeds)."""
+    speeds = getattr(args, "inject_speeds_list", [])
+    return "_at" + "+".join(f"{s:g}" for s in speeds) if speeds else ""
 
 
 def _convergence(loocv: Path, base: dict[float, torch.Tensor], device: str):
@@ -152,6 +168,7 @@ def main(argv=None) -> int:
                 seed=args.seed * 1000 + k,
                 scatter=args.scatter,
                 noise_mN=args.noise_mN,
+                effect_speeds=(args.inject_speeds_list or None) if effect else None,
             )
             frame.to_csv(csv, index=False)
         diag = out / "diag" / name
@@ -188,7 +205,9 @@ def main(argv=None) -> int:
                 "injected": effect or "none",
                 "strength": strength,
                 "true": values,
+                "injected_speeds": (args.inject_speeds_list or None) if effect else None,
                 "diagnosed": found,
+                "speed_specific": bool(row and row.get("speed_specific")),
                 "smooth_window": report.get("smooth_window", 5),  # older reports: the default
                 "recovered": recovered,
                 "train_mse_blind_fit_mN2": fit_mse,
@@ -214,8 +233,14 @@ def _score(cases) -> dict:
     for c in cases:
         matrix[c["injected"]][c["diagnosed"] if c["diagnosed"] in columns else "none"] += 1
     acc = {}
-    for strength in STRENGTH_NAMES:
-        sel = [c for c in cases if c["strength"] == strength and c["injected"] in labels]
+    for strength in STRENGTH_NAMES:  # cohorts whose every speed carries the effect
+        sel = [
+            c
+            for c in cases
+            if c["strength"] == strength
+            and c["injected"] in labels
+            and not c.get("injected_speeds")
+        ]
         if sel:
             acc[strength] = sum(c["diagnosed"] == c["injected"] for c in sel) / len(sel)
     nulls = [c for c in cases if c["injected"] == "none"]
@@ -249,7 +274,7 @@ def _markdown(cases, s) -> str:
         lines.append(f"| {r} | " + " | ".join(str(counts[c]) for c in columns) + " |")
     lines += [
         "",
-        f"Top-1 accuracy: {s['top1_accuracy']}",
+        f"Top-1 accuracy (cohorts whose every speed carries the effect): {s['top1_accuracy']}",
         f"False positives on nulls: {s['false_positive_rate_nulls']}",
         f"Forced attributions on the out-of-catalogue effect: {s['forced_attribution_rate_out_of_catalogue']}",
         "",
@@ -268,6 +293,16 @@ def _markdown(cases, s) -> str:
             f"{c['train_mse_blind_fit_mN2']:.3g} / {c['train_mse_generating_genes_mN2']:.3g} | "
             f"{refit} |"
         )
+    partial = [c for c in cases if c.get("injected_speeds")]
+    if partial:
+        lines += ["", "Cohorts whose effect only some speeds carry (not in the top-1 above):", ""]
+        lines += [
+            f"- {c['dataset']}: {c['injected']} at "
+            + ", ".join(f"{v:g}" for v in c["injected_speeds"])
+            + f" µm/s only -> diagnosed {c['diagnosed']}"
+            + ("; named speed-specific" if c["speed_specific"] else "")
+            for c in partial
+        ]
     return "\n".join(lines) + "\n"
 
 

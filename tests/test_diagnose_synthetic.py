@@ -79,6 +79,20 @@ def test_without_noise_or_scatter_the_hidden_offset_is_exactly_the_catalogue_eff
     assert np.allclose(diff, 0.05, atol=1e-9)
 
 
+def test_an_effect_carried_by_one_speed_only_leaves_the_other_as_the_null():
+    clean = dict(scatter=0.0, noise_mN=0.0)
+    null = _make(None, None, **clean)
+    for effect, values in (("offset", {"d0": 0.0, "F0": 0.05}), ("stiffening", {"beta": 50.0})):
+        every = _make(effect, values, **clean)
+        at120 = _make(effect, values, effect_speeds=[120.0], **clean)
+        slow, fast = (at120["speed_um_s"] == s for s in (100, 120))
+        assert np.array_equal(at120["force_mN"][slow], null["force_mN"][slow])
+        assert np.array_equal(at120["force_mN"][fast], every["force_mN"][fast])
+        assert not np.allclose(at120["force_mN"][fast], null["force_mN"][fast])
+    with pytest.raises(ValueError, match=r"effect_speeds \[150.0\] not among the speeds"):
+        _make("offset", {"d0": 0.0, "F0": 0.05}, effect_speeds=[150.0])
+
+
 def test_validation_scoring_counts_hits_false_positives_and_forced_attributions():
     spec = importlib.util.spec_from_file_location(
         "validate_diagnosis",
@@ -92,9 +106,17 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
         {"injected": "offset", "strength": "strong", "diagnosed": "offset"},
         {"injected": "sensor_filter", "strength": "strong", "diagnosed": "ambiguous"},
         {"injected": "softening", "strength": "strong", "diagnosed": "periodic_disturbance"},
+        # carried by one speed only: in the confusion matrix, not in the top-1
+        {
+            "injected": "offset",
+            "strength": "strong",
+            "diagnosed": "none",
+            "injected_speeds": [120.0],
+        },
     ]
     s = v._score(cases)
     assert s["false_positive_rate_nulls"] == pytest.approx(0.5)
     assert s["top1_accuracy"]["strong"] == pytest.approx(0.5)
     assert s["forced_attribution_rate_out_of_catalogue"] == 1.0
     assert s["confusion"]["sensor_filter"]["ambiguous"] == 1
+    assert s["confusion"]["offset"] == {**s["confusion"]["offset"], "offset": 1, "none": 1}

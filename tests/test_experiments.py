@@ -129,6 +129,16 @@ def test_validate_cohorts_keep_their_seeds_whichever_subset_is_injected(capsys):
         (4, "stiffening_clear"), (5, "offset_clear"), (6, "relaxation_clear"),
     ]  # fmt: skip
     assert validate.parse_args(["--smooth-window", "1"]).smooth_window == 1
+    # An effect at some speeds only: its cohorts are named apart, keeping their seeds.
+    at120 = validate._datasets(
+        validate.parse_args(["--strengths", "clear", "--inject-speeds", "120"])
+    )
+    assert [(k, name) for k, name, *_ in at120][:3] == [
+        (0, "null0"), (1, "null1"), (2, "periodic_disturbance_clear_at120"),
+    ]  # fmt: skip
+    with pytest.raises(SystemExit):
+        validate.parse_args(["--inject-speeds", "fast"])
+    assert "--inject-speeds" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         validate.parse_args(["--smooth-window", "2"])
     assert "--smooth-window" in capsys.readouterr().err

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -131,13 +132,20 @@ def make_dataset(
     phi: float = 0.7,
     dt: float = 2.5e-3,
     depth_um: dict[float, tuple[float, float]] | None = None,
+    effect_speeds: Sequence[float] | None = None,
 ) -> pd.DataFrame:
     """A cohort of ``n_embryos`` per speed of ``base_genes`` (``{speed: [7]}``) with the
     hidden ``effect`` at ``values`` (module docstring); penetration depths per speed drawn
     from ``depth_um`` (``{speed: (mean, sd)}`` in µm; default the real data's,
-    :data:`DEPTH_UM`)."""
+    :data:`DEPTH_UM`). ``effect_speeds``: the speeds whose embryos carry the effect
+    (default every speed; the others are made at its null, with the same random draws)."""
     rng = np.random.default_rng(seed)
     speeds = sorted(base_genes)
+    if effect_speeds is not None and not set(effect_speeds) <= set(speeds):
+        raise ValueError(
+            f"make_dataset: effect_speeds {sorted(effect_speeds)} not among the speeds {speeds}"
+        )
+    carries = set(speeds if effect_speeds is None else effect_speeds)
     rows, genes, speed_of, depth_of = [], [], [], []
     for speed in speeds:
         mean, sd = (depth_um or DEPTH_UM).get(speed, DEPTH_UM[100.0])
@@ -153,7 +161,9 @@ def make_dataset(
     if hidden is not None:
         hidden_values = torch.tensor([[values[g.name] for g in hidden.genes]], dtype=torch.float64)
         if hidden.kind == "mechanical":
-            params = torch.cat([params, hidden.mechanics(hidden_values).expand(len(params), -1)], 1)
+            at = torch.tensor([s in carries for s in speed_of])[:, None]
+            own = torch.where(at, hidden_values, hidden.null())
+            params = torch.cat([params, hidden.mechanics(own)], 1)
     t_end = max(d / s for d, s in zip(depth_of, speed_of, strict=True)) * 1.1
     t = torch.arange(0, math.ceil(t_end / dt) + 1, dtype=torch.float64) * dt
     speed_t = torch.tensor(speed_of, dtype=torch.float64)
@@ -169,7 +179,7 @@ def make_dataset(
         for k in range(1, len(d)):
             noise[k] = phi * noise[k - 1] + math.sqrt(1 - phi**2) * rng.standard_normal()
         curve = Curve(speed, t, force_all[i], torch.tensor(d))  # NaN after a failure
-        if hidden is not None and hidden.kind == "output":
+        if hidden is not None and hidden.kind == "output" and speed in carries:
             f = hidden.apply(curve, hidden_values)[0].numpy()
         else:  # no effect, a mechanical one (already in the simulation) or the softening
             f = np.interp(d, speed * t.numpy(), curve.force_mN.numpy())
@@ -183,7 +193,7 @@ def make_dataset(
                 )
             depth = float(d[n_in - 1])
             times, d, f, noise = times[: n_in + 6], d[: n_in + 6], f[: n_in + 6], noise[: n_in + 6]
-        if effect in OUT_OF_CATALOGUE:
+        if effect in OUT_OF_CATALOGUE and speed in carries:
             f = _softening(d, f, depth, values["s"])
         f = f + noise_mN * noise
         f[0] = 0.0
