@@ -14,6 +14,8 @@ import matplotlib
 import numpy as np
 from matplotlib.figure import Figure
 
+from torchcell.data import moving_average_gain
+
 
 def subplots(*args, figsize=None, **kwargs):
     """``(figure, axes)`` like ``pyplot.subplots``, without pyplot."""
@@ -164,8 +166,6 @@ def ripple_figure(scans, path) -> None:
     """The raw records' ripple (:func:`torchcell.diagnose.ripple.scan_ripple`'s scans) into
     ``path``: per speed, the pooled spectrum with the moving average's gain beside it, and
     each embryo's amplitude and phase at the peak (locked phases point one way)."""
-    from torchcell.data import moving_average_gain
-
     fig = Figure(figsize=(11, 4.2))
     a = fig.add_subplot(1, 2, 1)
     b = fig.add_subplot(1, 2, 2, projection="polar")

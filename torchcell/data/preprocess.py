@@ -80,6 +80,12 @@ def moving_average_gain(freq_hz: float, interval_s: float, window: int) -> float
     return math.sin(window * x) / (window * math.sin(x))
 
 
+def median_interval_s(series: Sequence[IndentationSeries]) -> float:
+    """The median sample interval (s) of ``series`` pooled: the interval the moving
+    average's gain (:func:`moving_average_gain`) is taken at for unevenly sampled data."""
+    return float(np.median(np.concatenate([np.diff(s.time_ms) for s in series]))) / 1e3
+
+
 def moving_median(x, window: int) -> np.ndarray:
     """Centred running median of ``x`` over ``window`` samples, with :func:`moving_average`'s
     edges. Removes single-sample spikes (``window=3``) without rounding off a ramp's kink."""

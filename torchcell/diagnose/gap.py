@@ -98,7 +98,7 @@ import numpy as np
 import torch
 
 from torchcell import ga
-from torchcell.data import moving_average_gain
+from torchcell.data import median_interval_s, moving_average_gain
 from torchcell.diagnose.effects import Curve, Effect, _interp, evaluate, tabulate
 from torchcell.diagnose.residuals import _binned
 from torchcell.loocv import Problem, fitted_params
@@ -661,7 +661,7 @@ def _unsmoothed_amplitude(fit: EffectFit, genes, folds, at) -> float | None:
     (:func:`torchcell.data.moving_average_gain`). Folds whose frequency the average all
     but removes (gain under 0.1) are left out; ``None`` if that is every fold."""
     names = [g.name for g in genes]
-    interval = float(np.median(np.concatenate([np.diff(f.test.time_ms) for f in folds]))) / 1e3
+    interval = median_interval_s([f.test for f in folds])
     window = folds[0].smooth_window
     amp, freq = fit.params[at, names.index("A")], fit.params[at, names.index("f")]
     gains = np.abs([moving_average_gain(float(f), interval, window) for f in freq])

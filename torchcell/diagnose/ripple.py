@@ -33,6 +33,7 @@ import numpy as np
 from torchcell.data import (
     IndentationSeries,
     load_indentation_series,
+    median_interval_s,
     moving_average_gain,
     preprocess,
 )
@@ -134,7 +135,7 @@ def scan_ripple(
         if any(s.n_samples < 8 for s in group):
             short = [s.embryo for s in group if s.n_samples < 8]
             raise ValueError(f"scan_ripple: {speed:g} µm/s embryos {short} have < 8 samples")
-        interval = float(np.median(np.concatenate([np.diff(s.time_ms) for s in group]))) / 1e3
+        interval = median_interval_s(group)
         grid = np.arange(0.5, 0.5 / interval, 0.01) if freq_hz is None else np.asarray(freq_hz)
         detrended = [
             (s.time_ms / 1e3, running_linear_detrend(s.time_ms / 1e3, s.force_mN, detrend_s))
