@@ -34,6 +34,7 @@ from torchcell.diagnose import effects, gap
 from torchcell.diagnose.report import REFITS, diagnose
 from torchcell.diagnose.synthetic import (
     COHORTS_ADDED_LATER,
+    SAMPLINGS,
     STRENGTHS,
     generating_genes,
     make_dataset,
@@ -79,6 +80,14 @@ def parse_args(argv=None):
         help="comma-separated speeds whose embryos carry the hidden effect (default: every "
         "speed); such cohorts are named NAME_atSPEEDS and scored apart",
     )
+    p.add_argument(
+        "--sampling",
+        choices=SAMPLINGS,
+        default="uniform",
+        help="the cohorts' sample clock: uniform (every 75 ms ± 8) or recorded (the real "
+        "records': four 80 ms intervals and one 70 ms in each cycle of five); recorded cohorts "
+        "are named NAME_recorded",
+    )
     add_smooth_window(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
@@ -123,7 +132,12 @@ def _datasets(args):
         values = STRENGTHS[name].get(strength)
         if values is not None:
             out.append((f"{name}_{strength}{_at(args)}", name, strength, values))
-    return [(k, *d) for k, d in enumerate(out) if d[1] is None or d[1] in args.inject_list]
+    clock = "_recorded" if getattr(args, "sampling", "uniform") == "recorded" else ""
+    return [
+        (k, name + clock, *rest)
+        for k, (name, *rest) in enumerate(out)
+        if rest[0] is None or rest[0] in args.inject_list
+    ]
 
 
 def _at(args) -> str:
@@ -169,6 +183,7 @@ def main(argv=None) -> int:
                 scatter=args.scatter,
                 noise_mN=args.noise_mN,
                 effect_speeds=(args.inject_speeds_list or None) if effect else None,
+                sampling=args.sampling,
             )
             frame.to_csv(csv, index=False)
         diag = out / "diag" / name
@@ -207,8 +222,11 @@ def main(argv=None) -> int:
                 "true": values,
                 "injected_speeds": (args.inject_speeds_list or None) if effect else None,
                 "diagnosed": found,
+                # the speeds it was accepted at, where not every speed (a speed-specific rule)
+                "diagnosed_at_speeds": report.get("top_effect_at_speeds"),
                 "speed_specific": bool(row and row.get("speed_specific")),
                 "smooth_window": report.get("smooth_window", 5),  # older reports: the default
+                "sampling": args.sampling,
                 "recovered": recovered,
                 "train_mse_blind_fit_mN2": fit_mse,
                 "train_mse_generating_genes_mN2": truth_mse,
@@ -259,6 +277,12 @@ def _score(cases) -> dict:
     }
 
 
+def _where(case) -> str:
+    """`` at SPEEDS µm/s only`` where the diagnosis accepted its effect at some speeds only."""
+    at = case.get("diagnosed_at_speeds")
+    return f" at {', '.join(f'{v:g}' for v in at)} µm/s only" if at else ""
+
+
 def _markdown(cases, s) -> str:
     columns = list(next(iter(s["confusion"].values())))
     lines = [
@@ -266,6 +290,8 @@ def _markdown(cases, s) -> str:
         "",
         "Moving average of the force the fits saw (samples; 1: the raw force): "
         + ", ".join(sorted({f"{c['smooth_window']}" for c in cases})),
+        "Sample clock of the cohorts: "
+        + ", ".join(sorted({c.get("sampling", "uniform") for c in cases})),
         "",
         "| injected \\ diagnosed | " + " | ".join(columns) + " |",
         "|---" * (len(columns) + 1) + "|",
@@ -277,6 +303,16 @@ def _markdown(cases, s) -> str:
         f"Top-1 accuracy (cohorts whose every speed carries the effect): {s['top1_accuracy']}",
         f"False positives on nulls: {s['false_positive_rate_nulls']}",
         f"Forced attributions on the out-of-catalogue effect: {s['forced_attribution_rate_out_of_catalogue']}",
+    ]
+    at_some = [c for c in cases if c.get("diagnosed_at_speeds") and not c.get("injected_speeds")]
+    if at_some:
+        lines += [
+            "",
+            "Diagnosed at some speeds only (counted above by the effect's name):",
+            "",
+            *[f"- {c['dataset']}: {c['diagnosed']}{_where(c)}" for c in at_some],
+        ]
+    lines += [
         "",
         "| dataset | true | recovered (median over folds) | training MSE (mN²): blind fit / generating genes | joint refits' training MSE (mN²): baseline / with the injected effect |",
         "|---|---|---|---|---|",
@@ -300,6 +336,7 @@ def _markdown(cases, s) -> str:
             f"- {c['dataset']}: {c['injected']} at "
             + ", ".join(f"{v:g}" for v in c["injected_speeds"])
             + f" µm/s only -> diagnosed {c['diagnosed']}"
+            + _where(c)
             + ("; named speed-specific" if c["speed_specific"] else "")
             for c in partial
         ]

@@ -437,15 +437,50 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     (line,) = report._ranking_table([takes_it])[2:]
     assert "accepted (shown at 100 µm/s only)" in line and "not asked" in line
     refutes = judged([0.103] * 6)  # a 3 % loss on every embryo: the data speak against it
-    assert refutes["verdict"] == "rejected" and "rises by more than 1 %" in refutes["failed"]
+    assert "rises by more than 1 %" in refutes["shared_failed"]
     assert refutes["per_speed"]["120"]["carried_loss_p_value"] == pytest.approx(1 / 64)
     # ... and is named speed-specific: (b) and (c) pass where it is shown. Taken at 100 µm/s
-    # alone, the mean held-out RMSE would go from 0.1 to (0.05 + 0.1) / 2: 25 %.
+    # alone, the mean held-out RMSE goes from 0.1 to (0.05 + 0.1) / 2: 25 %.
     assert refutes["speed_specific"] and refutes["refuted_at_speeds"] == [120.0]
     assert refutes["speed_specific_reduction_pct"] == pytest.approx(25.0)
+    # An offset is of the setup, which the sessions recording each speed need not share: it
+    # is accepted at 100 µm/s only, with the gain of the effect there and not at 120 µm/s.
+    assert refutes["verdict"] == "accepted" and refutes["failed"] is None
+    assert refutes["accepted_at_speeds"] == [100.0]
+    assert refutes["heldout_rmse_after_mN"] == pytest.approx(0.075)
+    assert refutes["reduction_pct"] == pytest.approx(25.0)
+    # The shared model's own 120 µm/s prediction (0.5 % better there, too little to show)
+    # is kept apart; the speed-specific gain takes the before model there.
+    slight = dataclasses.replace(
+        shown_at_100,
+        test_rmse_after=np.array([0.05] * 6 + [0.0995] * 6),
+        test_carried=np.array([np.nan] * 6 + [0.103] * 6),
+    )
+    slight = gap.judge([slight], folds, effects.REGISTRY)[0]
+    assert slight["accepted_at_speeds"] == [100.0]
+    assert slight["reduction_pct"] == pytest.approx(25.0)
+    assert slight["shared_reduction_pct"] == pytest.approx(25.25)
+    assert slight["shared_heldout_rmse_after_mN"] == pytest.approx(0.07475)
     (words,) = [x for x in report._speed_specific_lines([refutes], gap.THRESHOLDS) if x]
     assert "**Speed-specific: offset** is shown at 100 µm/s" in words
-    assert "refuted at 120 µm/s" in words and "remove 25.0 % of the held-out gap" in words
+    assert "refuted at 120 µm/s" in words and "**accepted at 100 µm/s only**" in words
+    assert "removes 25.0 % of the whole held-out gap" in words
+    (line,) = report._ranking_table([refutes])[2:]
+    assert "accepted (taken at 100 µm/s only: speed-specific" in line
+    # The same numbers for an effect of the embryo: its mechanics do not change with the
+    # session, so the speeds' disagreement rejects it.
+    stiff = dataclasses.replace(
+        shown_at_100,
+        effect="stiffening",
+        params=np.zeros((12, 1)),
+        test_carried=np.array([np.nan] * 6 + [0.103] * 6),
+    )
+    stiff = gap.judge([stiff], folds, effects.REGISTRY)[0]
+    assert stiff["verdict"] == "rejected" and "rises by more than 1 %" in stiff["failed"]
+    assert stiff["speed_specific"] and stiff["accepted_at_speeds"] is None
+    assert stiff["reduction_pct"] == pytest.approx(stiff["shared_reduction_pct"])
+    (words,) = [x for x in report._speed_specific_lines([stiff], gap.THRESHOLDS) if x]
+    assert "remove 25.0 % of the held-out gap" in words and "effect of the embryo" in words
     assert not takes_it["speed_specific"] and takes_it["refuted_at_speeds"] == []
     assert report._speed_specific_lines([takes_it], gap.THRESHOLDS) == []
     # A 2.7 % loss of the mean, all of it one embryo's, the other five a little better: the
@@ -466,7 +501,7 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     }
     few = gap.judge([gap.EffectFit(**few)], folds[:10], effects.REGISTRY)[0]
     assert few["per_speed"]["120"]["carried_loss_p_value"] == pytest.approx(1 / 16)
-    assert few["verdict"] == "rejected" and "rises by more than 1 %" in few["failed"]
+    assert few["accepted_at_speeds"] == [100.0] and "rises by more than 1 %" in few["shared_failed"]
     assert few["speed_specific"] and few["refuted_at_speeds"] == [120.0]
     # A refit whose simulation failed under those genes (a prestress that folds the mesh)
     # is rejected for that, not reported as a loss.

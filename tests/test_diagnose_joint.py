@@ -240,6 +240,36 @@ def test_after_an_accepted_effect_the_next_round_finds_the_second_one(tmp_path):
     assert (tmp_path / "joint_checkpoint_round2.pt").exists()
 
 
+def test_no_later_round_is_run_on_top_of_an_effect_accepted_at_some_speeds_only(
+    tmp_path, monkeypatch
+):
+    from torchcell.diagnose import report
+
+    judge = gap.judge
+
+    def at_one_speed(*args, **kwargs):  # the accepted effect as if refuted at another speed
+        ranking = judge(*args, **kwargs)
+        for r in ranking:
+            if r["verdict"] == "accepted":
+                r["accepted_at_speeds"] = [SPEED]
+        return ranking
+
+    monkeypatch.setattr(report.gap, "judge", at_one_speed)
+    folds = _rippled_folds(6)
+    chosen = [effects.get("offset"), effects.get("periodic_disturbance")]
+    outer = ga.GAConfig(population=8, max_generations=4, tolerance=0.0)
+    inner = ga.GAConfig(population=16, max_generations=10, tolerance=0.0)
+    cfg = ga.GAConfig(population=16, max_generations=8, tolerance=0.0)
+    said = []
+    rounds = report._joint_rounds(
+        _absorbed_baseline(folds), chosen, outer, inner, cfg, 10, 0, tmp_path, log=said.append
+    )
+    assert len(rounds) == 1
+    assert any(r["verdict"] == "accepted" for r in rounds[0]["ranking"])
+    assert any("no later round" in line for line in said)
+    assert not (tmp_path / "joint_checkpoint_round2.pt").exists()
+
+
 def test_the_refit_simulates_as_far_as_any_arms_offset_reads():
     folds = _folds(2)  # grids end at 300 µm, 100 µm/s; the left-out curves go on to 400 µm
     d = np.linspace(0.0, 400.0, 80)

@@ -120,3 +120,64 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
     assert s["forced_attribution_rate_out_of_catalogue"] == 1.0
     assert s["confusion"]["sensor_filter"]["ambiguous"] == 1
     assert s["confusion"]["offset"] == {**s["confusion"]["offset"], "offset": 1, "none": 1}
+
+
+def _kept_by_the_moving_average(times_ms: np.ndarray, freq_hz: float) -> float:
+    """The fraction of a sine's amplitude at ``freq_hz`` on the samples ``times_ms`` that
+    the pre-processing's 5-sample moving average keeps (least-squares phasors, edges off)."""
+    from torchcell.data.preprocess import moving_average
+
+    w = 2 * np.pi * freq_hz * times_ms / 1e3
+    basis = np.c_[np.sin(w), np.cos(w)][5:-5]
+    x = np.sin(w + 0.3)
+    before, after = (
+        np.linalg.lstsq(basis, y[5:-5], rcond=None)[0] for y in (x, moving_average(x, 5))
+    )
+    return float(np.hypot(*after) / np.hypot(*before))
+
+
+def test_the_recorded_clock_is_the_real_records_and_the_uniform_one_is_unchanged():
+    from torchcell.diagnose.synthetic import sample_times
+
+    rng = np.random.default_rng(4)
+    times, n_in = sample_times(3000.0, rng, "recorded")
+    steps = np.diff(times)
+    assert 20.0 <= steps[0] <= 85.0
+    assert set(np.round(steps[1:])) <= {69.0, 70.0, 71.0, 79.0, 80.0, 81.0}
+    short = np.flatnonzero(steps[1:] < 75)
+    assert np.all(np.diff(short) == 5)  # one 70 ms interval in every five
+    assert times[n_in - 1] <= 3000.0 < times[n_in] and len(times) == n_in + 6
+    # The uniform clock draws as every earlier cohort did.
+    again, old = np.random.default_rng(4), np.random.default_rng(4)
+    times, n_in = sample_times(3000.0, again, "uniform")
+    expected = np.arange(41 + 6) * 75.0
+    expected[1:] += old.uniform(-8, 8, len(expected) - 1)
+    assert n_in == 41 and np.array_equal(times, expected)
+    with pytest.raises(ValueError, match="sampling"):
+        sample_times(3000.0, rng, "hourly")
+
+
+def test_the_moving_average_keeps_of_a_2_4_hz_ripple_on_the_recorded_clock_what_it_keeps_on_the_real_records():
+    # The real records keep 7.3 % (median over the 20; 7.2-8.5 %), the uniform clock 12 %.
+    real = load_indentation_csv(
+        Path(__file__).resolve().parents[1] / "data/zebrafish_indentation.csv"
+    )
+    kept_real = np.median(
+        [
+            _kept_by_the_moving_average(g.time_ms.to_numpy(float), 2.4)
+            for _, g in real.groupby(["speed_um_s", "embryo"])
+        ]
+    )
+    cohort = _make(None, None, sampling="recorded")
+    kept = [
+        _kept_by_the_moving_average(g.time_ms.to_numpy(float), 2.4)
+        for _, g in cohort.groupby(["speed_um_s", "embryo"])
+    ]
+    uniform = [
+        _kept_by_the_moving_average(g.time_ms.to_numpy(float), 2.4)
+        for _, g in _make(None, None).groupby(["speed_um_s", "embryo"])
+    ]
+    assert abs(np.median(kept) - kept_real) < 0.01
+    assert np.median(uniform) > kept_real + 0.03
+    with pytest.raises(ValueError, match="sampling"):
+        _make(None, None, sampling="hourly")

@@ -136,6 +136,16 @@ def test_validate_cohorts_keep_their_seeds_whichever_subset_is_injected(capsys):
     assert [(k, name) for k, name, *_ in at120][:3] == [
         (0, "null0"), (1, "null1"), (2, "periodic_disturbance_clear_at120"),
     ]  # fmt: skip
+    # The recorded clock: the same cohorts and seeds, named apart.
+    recorded = validate._datasets(
+        validate.parse_args(["--strengths", "clear", "--sampling", "recorded"])
+    )
+    assert [(k, name) for k, name, *_ in recorded] == [
+        (k, name + "_recorded") for k, name, *_ in clear
+    ]
+    with pytest.raises(SystemExit):
+        validate.parse_args(["--sampling", "hourly"])
+    assert "--sampling" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         validate.parse_args(["--inject-speeds", "fast"])
     assert "--inject-speeds" in capsys.readouterr().err

@@ -187,7 +187,11 @@ def _read(curve: Curve, values: torch.Tensor) -> torch.Tensor:
 class Effect:
     """A candidate effect: ``kind`` "output" (``post`` transforms the simulated curve) or
     "mechanical" (``columns``: the :data:`torchcell.params.MECHANICS` columns its genes set
-    in the simulation, in gene order; a composed effect may also have a ``post``)."""
+    in the simulation, in gene order; a composed effect may also have a ``post``).
+    ``origin``: "setup" (the instrument, the pipettes, the recording: it may differ from one
+    recording session to another, so between speeds recorded apart) or "embryo" (its
+    mechanics, which do not depend on the session); a composed effect is "setup" where
+    both its parts are."""
 
     name: str
     kind: str
@@ -198,6 +202,7 @@ class Effect:
     # "binned" along deformation, or "spectral" at the effect's frequency gene "f".
     signature: str = "binned"
     columns: tuple = field(default=())  # per gene: its MECHANICS column, or None
+    origin: str = "embryo"
 
     @property
     def implemented(self) -> bool:
@@ -247,6 +252,7 @@ REGISTRY: dict[str, Effect] = {
             ),
             _offset,
             columns=(None, None),
+            origin="setup",
         ),
         Effect(
             "sensor_filter",
@@ -256,6 +262,7 @@ REGISTRY: dict[str, Effect] = {
             (Gene("tau", 0.0, 0.5, 0.0, False, "s"),),
             _sensor_filter,
             columns=(None,),
+            origin="setup",
         ),
         Effect(
             "periodic_disturbance",
@@ -269,6 +276,7 @@ REGISTRY: dict[str, Effect] = {
             _periodic,
             signature="spectral",
             columns=(None, None, None),
+            origin="setup",
         ),
         Effect(
             "stiffening",
@@ -310,6 +318,7 @@ REGISTRY: dict[str, Effect] = {
             # 0 (rigid) up to 0.1 µm/µN, a holder that gives 100 µm at 1 mN (10 N/m).
             (Gene("c_h", 0.0, 0.1, 0.0, False, "µm/µN"),),
             columns=("c_h",),
+            origin="setup",
         ),
         Effect(
             "tip_contact",
@@ -319,6 +328,7 @@ REGISTRY: dict[str, Effect] = {
             # 15 µm for the 30 µm tip; up to 60 µm for a tapered shank, 300 µm up.
             (Gene("r_tip", 0.0, 60.0, 0.0, False, "µm"),),
             columns=("r_tip",),
+            origin="setup",
         ),
     ]
 }
@@ -356,6 +366,7 @@ def compose(first: Effect, second: Effect) -> Effect:
         post if posts else None,
         signature=second.signature,
         columns=first.columns + second.columns,
+        origin="setup" if first.origin == second.origin == "setup" else "embryo",
     )
 
 

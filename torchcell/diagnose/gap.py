@@ -81,7 +81,19 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
 
 Verdict: ``accepted`` for the effect with the largest held-out gain among those where (a),
 (b) and (c) hold; ``rejected`` naming the first failed criterion, or (d) when an effect
-passes but explains clearly less than the top one. An effect whose gain is within
+passes but explains clearly less than the top one. *Speed-specific* (``speed_specific``):
+shown at some speeds, passing (b) and (c) there, and refuted at others (a carried loss
+over ``max_consistency_loss_pct`` that their left-out embryos bear out, :func:`_refuted_at`).
+Such an effect of the setup (``Effect.origin``: the instrument, the pipettes, the
+recording), refuted at every speed that does not show it, is ``accepted`` at the showing
+speeds (``accepted_at_speeds``): the speeds were recorded in separate sessions (the
+thesis's two cohorts of ten), which need not share an instrument's faults. Its held-out
+RMSE after and its gain are then those of the effect at those speeds and the before model
+at the others; ``shared_*`` keep the one model for every speed, and ``shared_failed`` the
+criterion it fails. An effect of the embryo cannot differ by session, so it stays
+rejected. (Rule set after the real 120 µm/s ripple and one cohort carrying it at
+120 µm/s only were found speed-specific, before the cohorts that checked it; see the
+README.) An effect whose gain is within
 ``ambiguity_ratio`` (relative) of the top one's makes both ``ambiguous``, each naming the
 other and the experiment that would separate them. :func:`judge` is one round; the
 report re-judges what remains on top of an accepted effect
@@ -685,13 +697,11 @@ def _refuted_at(per_speed: dict, thresholds) -> list[float]:
     ]
 
 
-def _reduction_where_shown(fit: EffectFit, folds, shown) -> float:
-    """The held-out gain (%) over every fold with the effect taken at the speeds in
+def _after_where_shown(fit: EffectFit, folds, shown) -> float:
+    """The mean held-out RMSE over every fold with the effect taken at the speeds in
     ``shown`` only (the others keep their before prediction)."""
     there = np.array([f.speed in shown for f in folds])
-    after = np.where(there, fit.test_rmse_after, fit.test_rmse_before)
-    before = fit.test_rmse_before.mean()
-    return float(100 * (before - after.mean()) / before)
+    return float(np.where(there, fit.test_rmse_after, fit.test_rmse_before).mean())
 
 
 def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str]:
@@ -843,14 +853,30 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
         failed = [msg for ok, msg in checks if not ok]
         refuted = _refuted_at(per_speed, thresholds)
         specific = bool(shown) and bool(refuted) and all(ok for ok, _ in checks[1:])
+        # Accepted at the showing speeds only: an effect of the setup, which may differ
+        # between the sessions that recorded the speeds, refuted at every other speed.
+        at_speeds = (
+            specific
+            and effects[fit.effect].origin == "setup"
+            and set(shown) | set(refuted) == set(speeds)
+        )
+        shared_after = float(after)
+        if at_speeds:
+            after = _after_where_shown(fit, folds, shown)
         rows.append(
             {
                 "effect": fit.effect,
-                "verdict": "accepted" if not failed else "rejected",
-                "failed": failed[0] if failed else None,
+                "origin": effects[fit.effect].origin,
+                "verdict": "accepted" if not failed or at_speeds else "rejected",
+                "failed": failed[0] if failed and not at_speeds else None,
+                "accepted_at_speeds": shown if at_speeds else None,
                 "heldout_rmse_before_mN": float(before),
                 "heldout_rmse_after_mN": float(after),
                 "reduction_pct": float(100 * (before - after) / before),
+                # The one model for every speed (as the other rows): what the rule asks of it.
+                "shared_heldout_rmse_after_mN": shared_after,
+                "shared_reduction_pct": float(100 * (before - shared_after) / before),
+                "shared_failed": failed[0] if failed else None,
                 "per_speed": per_speed,
                 "shown_at_speeds": shown,
                 "lr_wins": lr_wins,
@@ -864,7 +890,9 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "refuted_at_speeds": refuted,
                 # shown at some speeds, passing (b) and (c) there, refuted at the others
                 "speed_specific": specific,
-                "speed_specific_reduction_pct": _reduction_where_shown(fit, folds, shown)
+                "speed_specific_reduction_pct": float(
+                    100 * (before - _after_where_shown(fit, folds, shown)) / before
+                )
                 if specific
                 else None,
             }

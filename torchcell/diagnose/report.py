@@ -180,6 +180,8 @@ def diagnose(
         "baseline_fit": str(loocv_dir),
         "smooth_window": folds[0].smooth_window,
         "top_effect": accepted[0]["effect"] if accepted else None,
+        # the speeds it is accepted at, where not every speed (gap.judge's speed-specific rule)
+        "top_effect_at_speeds": accepted[0].get("accepted_at_speeds") if accepted else None,
         "ranking": ranking,
         "accepted_in_turn": ([accepted[0]["effect"]] if accepted else []) + added,
         "later_rounds": later_rounds,
@@ -275,6 +277,9 @@ def _joint_rounds(
         top = next((x for x in ranking if x["verdict"] == "accepted"), None)
         if top is None:
             break
+        if top.get("accepted_at_speeds"):  # composing an effect at some speeds only: not built
+            log(f"{top['effect']} accepted at some speeds only: no later round on top of it")
+            break
         given, base = arms[top["effect"]], jf.after[top["effect"]]
         given_values = jf.values[top["effect"]]
         remaining = [e for n, e in zip(arms, remaining, strict=True) if n != top["effect"]]
@@ -345,7 +350,13 @@ def _ranking_table(ranking) -> list[str]:
         if r.get("amplitude_before_smoothing_mN") is not None:
             params += f"; A before the moving average {r['amplitude_before_smoothing_mN']:.3g} mN"
         verdict = r["verdict"] + (f" — {r['failed']}" if r.get("failed") else "")
-        if partial:
+        if r.get("accepted_at_speeds"):
+            verdict += (
+                f" (taken at {', '.join(f'{s:g}' for s in r['accepted_at_speeds'])} µm/s "
+                f"only: speed-specific; shared by every speed it is rejected, "
+                f"{r['shared_failed']}, {r['shared_reduction_pct']:.1f} %)"
+            )
+        elif partial:
             verdict += f" (shown at {', '.join(f'{s:g}' for s in r['shown_at_speeds'])} µm/s only)"
         if r["verdict"] == "ambiguous":
             verdict += f" — cannot be told from {r['confused_with']}; {r['separating_experiment']}"
@@ -428,11 +439,11 @@ def _visible_cell(row: dict) -> str:
 
 
 def _speed_specific_lines(ranking, thresholds) -> list[str]:
-    """Words for each rejected effect that is shown at some speeds and refuted at the
-    others (``speed_specific``): a finding of those recordings, not of the setup."""
+    """Words for each effect that is shown at some speeds and refuted at the others
+    (``speed_specific``): accepted there if of the setup, rejected if of the embryo."""
     lines = []
     for r in ranking:
-        if not r.get("speed_specific") or r["verdict"] == "accepted":
+        if not r.get("speed_specific"):
             continue
         shown = ", ".join(f"{s:g}" for s in r["shown_at_speeds"])
         refuted = ", ".join(f"{s:g}" for s in r["refuted_at_speeds"])
@@ -453,12 +464,27 @@ def _speed_specific_lines(ranking, thresholds) -> list[str]:
             f"**Speed-specific: {r['effect']}** is shown at {shown} µm/s ({gains}; bootstrap "
             f"p ≤ {thresholds['alpha']:g} in {r['lr_wins']} of {r['lr_folds']} folds) and refuted at {refuted} µm/s "
             f"(its genes carried there, the baseline genes refitted: {losses}). So the "
-            f"{shown} µm/s records carry it and the {refuted} µm/s records do not: as an effect "
-            "of the setup, shared by every speed, it is rejected. Taken at "
-            f"{shown} µm/s alone it would remove {r['speed_specific_reduction_pct']:.1f} % of "
-            "the held-out gap. Something of that speed (a drive resonance) or of those "
-            "recordings (their session) would do it; recording the speeds interleaved in one "
-            "session, and the instrument unloaded at each speed, would tell them apart.",
+            f"{shown} µm/s records carry it and the {refuted} µm/s records do not: shared by "
+            "every speed, it is rejected. "
+            + (
+                f"As an effect of the setup it is **accepted at {shown} µm/s only**: there it "
+                f"removes {r['speed_specific_reduction_pct']:.1f} % of the whole held-out gap. "
+                "Something of that speed (a drive resonance) or of those recordings (their "
+                "session) would do it; recording the speeds interleaved in one session, and "
+                "the instrument unloaded at each speed, would tell them apart. No later round "
+                "is run on top of it (composing an effect at some speeds only is not built)."
+                if r["verdict"] == "accepted" and r.get("accepted_at_speeds")
+                else f"Taken at {shown} µm/s alone it would remove "
+                f"{r['speed_specific_reduction_pct']:.1f} % of the held-out gap, "
+                + (
+                    "but it is an effect of the embryo, whose mechanics do not change with "
+                    "the recording session: the speeds disagree on it, so it stays rejected."
+                    if r.get("origin", "embryo") == "embryo"
+                    else f"but it is {r['verdict']} there: "
+                    + (r.get("failed") or f"it cannot be told from {r.get('confused_with')}")
+                    + "."
+                )
+            ),
         ]
     return lines
 
@@ -505,7 +531,12 @@ def _markdown(payload, report, raw_ripple) -> str:
     top = payload["top_effect"]
     lines += [
         "",
-        f"**Top effect: {top}.**"
+        f"**Top effect: {top}**"
+        + (
+            f" (at {', '.join(f'{s:g}' for s in payload['top_effect_at_speeds'])} µm/s only)."
+            if payload.get("top_effect_at_speeds")
+            else "."
+        )
         if top
         else "**No candidate is accepted**: none explains the held-out gap.",
         "",

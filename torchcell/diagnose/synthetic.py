@@ -13,6 +13,12 @@ deformation_um, force_mN``) from baseline genes per speed, with
   model has no force beyond it;
 - correlated noise like the real residuals': AR(1) with lag-1 correlation ``phi`` and
   marginal sd ``noise_mN`` at the samples (~13 Hz, as in the data);
+- samples on one of two clocks (:data:`SAMPLINGS`): ``"uniform"``, every 75 ms with
+  ±8 ms jitter (every cohort before the real clock was added), or ``"recorded"``, the real
+  records' clock: a cycle of four 80 ms intervals and one of 70 ms at a random place in the
+  cycle, ±1 ms, the first interval 20-85 ms (``data/zebrafish_indentation.csv``: median
+  80 ms, mean 77.1-78.1 ms per embryo). The pre-processing's 5-sample moving average has
+  its zero at 2.67 Hz on the first and near 2.5 Hz on the second;
 - one hidden effect: a catalogue effect (:mod:`torchcell.diagnose.effects`) with given
   gene values — an output effect applied to the simulated force, a mechanical one
   simulated (the same values in every embryo) — ``"softening"`` (outside the
@@ -37,7 +43,9 @@ from torchcell.params import B1, B2, GENES, K1, K2, KAPPA
 from torchcell.simulate import simulate
 
 DEPTH_UM = {100.0: (444.0, 67.0), 120.0: (380.0, 26.0)}  # the real data's mean ± sd
-SAMPLE_MS = 75.0
+SAMPLE_MS = 75.0  # the uniform clock
+RECORDED_CYCLE_MS = (80.0, 80.0, 80.0, 80.0, 70.0)  # the real records' sample intervals
+SAMPLINGS = ("uniform", "recorded")
 OUT_OF_CATALOGUE = ("softening",)
 
 # The validation's hidden effects and their strengths (experiments/validate_diagnosis.py).
@@ -74,8 +82,9 @@ STRENGTHS = {
 STRENGTHS["offset"]["clear"] = {"d0": 0.0, "F0": 0.1}
 STRENGTHS["relaxation"]["clear"] = {"k_r": 0.6, "tau_r": 1.0}
 COHORTS_ADDED_LATER = (("offset", "clear"), ("relaxation", "clear"))
-# "masked": a ripple near the zero of the pre-processing's 5-sample moving average (it keeps
-# 12 % at 2.4 Hz of these samples 75 ms apart, 4-7 % of the real records' 77.5-80 ms), modelled on the real 120 µm/s records' (the
+# "masked": a ripple near the zero of the pre-processing's 5-sample moving average, which
+# keeps of a 2.4 Hz sine 12 % on the uniform clock and 7 % on the recorded one, as on the
+# real records (tests/test_diagnose_synthetic.py). Modelled on the real 120 µm/s records' (the
 # diagnosis's raw-ripple scan, torchcell/diagnose/ripple.py: 2.41 Hz, 0.10 mN, the same
 # phase at contact in every embryo, cos phase −2.36 rad, i.e. sin phase 5.49 rad). To be
 # diagnosed with --smooth-window 1 (the raw force) and 5, to show what the smoothing hides.
@@ -115,6 +124,25 @@ def generating_genes(loocv: Path) -> dict[float, torch.Tensor]:
     return base
 
 
+def sample_times(duration_ms: float, rng: np.random.Generator, sampling: str):
+    """Sample times (ms from contact) on the clock ``sampling`` (module docstring): every
+    sample up to ``duration_ms``, their number ``n_in``, and 6 more after it."""
+    if sampling == "uniform":
+        n_in = int(duration_ms / SAMPLE_MS) + 1
+        times = np.arange(n_in + 6) * SAMPLE_MS
+        times[1:] += rng.uniform(-8, 8, len(times) - 1)
+        return times, n_in
+    if sampling != "recorded":
+        raise ValueError(f"sampling: expected one of {SAMPLINGS}, got {sampling!r}")
+    n = int(duration_ms / min(RECORDED_CYCLE_MS)) + 8
+    cycle = np.roll(RECORDED_CYCLE_MS, -int(rng.integers(len(RECORDED_CYCLE_MS))))
+    steps = np.resize(cycle, n - 1) + rng.integers(-1, 2, n - 1)
+    steps[0] = rng.uniform(20.0, 85.0)
+    times = np.concatenate([[0.0], np.cumsum(steps)])
+    n_in = int(np.searchsorted(times, duration_ms, side="right"))
+    return times[: n_in + 6], n_in
+
+
 def _softening(d: np.ndarray, force: np.ndarray, depth: float, s: float) -> np.ndarray:
     ease = 1.0 / (1.0 + np.exp(-(d - 0.75 * depth) / (0.05 * depth)))
     return force * (1.0 - s * ease)
@@ -133,12 +161,16 @@ def make_dataset(
     dt: float = 2.5e-3,
     depth_um: dict[float, tuple[float, float]] | None = None,
     effect_speeds: Sequence[float] | None = None,
+    sampling: str = "uniform",
 ) -> pd.DataFrame:
     """A cohort of ``n_embryos`` per speed of ``base_genes`` (``{speed: [7]}``) with the
     hidden ``effect`` at ``values`` (module docstring); penetration depths per speed drawn
     from ``depth_um`` (``{speed: (mean, sd)}`` in µm; default the real data's,
     :data:`DEPTH_UM`). ``effect_speeds``: the speeds whose embryos carry the effect
-    (default every speed; the others are made at its null, with the same random draws)."""
+    (default every speed; the others are made at its null, with the same random draws).
+    ``sampling``: the clock of the samples, one of :data:`SAMPLINGS`."""
+    if sampling not in SAMPLINGS:
+        raise ValueError(f"make_dataset: sampling {sampling!r}; expected one of {SAMPLINGS}")
     rng = np.random.default_rng(seed)
     speeds = sorted(base_genes)
     if effect_speeds is not None and not set(effect_speeds) <= set(speeds):
@@ -170,9 +202,7 @@ def make_dataset(
     result = simulate(params, speed_t, speed_t[:, None] * t[None, :], mesh, dt=dt)
     force_all = result.force.double().cpu() / 1000.0
     for i, (speed, depth) in enumerate(zip(speed_of, depth_of, strict=True)):
-        n_in = int(depth / speed * 1000 / SAMPLE_MS) + 1
-        times = np.arange(n_in + 6) * SAMPLE_MS
-        times[1:] += rng.uniform(-8, 8, len(times) - 1)
+        times, n_in = sample_times(depth / speed * 1000, rng, sampling)
         d = speed * times / 1000.0
         noise = np.empty(len(d))  # drawn in full, whatever is cut below
         noise[0] = rng.standard_normal()
