@@ -133,7 +133,9 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    log(f"top effect: {payload['top_effect']}; report in {args.out}/report.md")
+    at = payload.get("top_effect_at_speeds")
+    where = f" (at {', '.join(f'{v:g}' for v in at)} µm/s only)" if at else ""
+    log(f"top effect: {payload['top_effect']}{where}; report in {args.out}/report.md")
     return 0
 
 
