@@ -10,7 +10,7 @@ finished one); its held-out residuals located (OUT/residuals/); each candidate e
 refitted on every fold, jointly with the baseline genes and polished (--refit joint,
 torchcell/diagnose/joint.py; checkpointed in OUT/joint_checkpoint.pt, resumed on a rerun)
 or on top of the fold's fit (--refit profile), and judged on the left-out embryos
-(torchcell/diagnose/gap.py); after an accepted effect, the rest again on top of it
+(torchcell/diagnose/gap.py); after an effect accepted at every speed, the rest again on top of it
 (OUT/joint_checkpoint_round2.pt, ...); then, unless --no-detect, which candidates data
 like these could show at all (torchcell/diagnose/absorption.py: the baseline refitted to
 clean curves of each at a strong probe strength). Writes OUT/report.md and OUT/report.json.

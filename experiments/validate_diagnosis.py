@@ -250,7 +250,7 @@ def _score(cases) -> dict:
     matrix = {r: {c: 0 for c in columns} for r in rows}
     for c in cases:
         matrix[c["injected"]][c["diagnosed"] if c["diagnosed"] in columns else "none"] += 1
-    acc = {}
+    acc, at_some = {}, {}
     for strength in STRENGTH_NAMES:  # cohorts whose every speed carries the effect
         sel = [
             c
@@ -261,11 +261,28 @@ def _score(cases) -> dict:
         ]
         if sel:
             acc[strength] = sum(c["diagnosed"] == c["injected"] for c in sel) / len(sel)
+            # of those hits, how many only at some speeds (the effect is at every speed)
+            at_some[strength] = sum(
+                c["diagnosed"] == c["injected"] and bool(c.get("diagnosed_at_speeds")) for c in sel
+            )
+    partial = [c for c in cases if c.get("injected_speeds")]
     nulls = [c for c in cases if c["injected"] == "none"]
     ooc = [c for c in cases if c["injected"] == "softening"]
     return {
         "confusion": matrix,
         "top1_accuracy": acc,
+        "top1_hits_at_some_speeds_only": at_some,
+        # cohorts whose effect only some speeds carry: found, at exactly those speeds
+        "found_at_their_speeds": (
+            sum(
+                c["diagnosed"] == c["injected"]
+                and sorted(c.get("diagnosed_at_speeds") or []) == sorted(c["injected_speeds"])
+                for c in partial
+            )
+            / len(partial)
+        )
+        if partial
+        else None,
         "false_positive_rate_nulls": (sum(c["diagnosed"] != "none" for c in nulls) / len(nulls))
         if nulls
         else None,
@@ -300,7 +317,10 @@ def _markdown(cases, s) -> str:
         lines.append(f"| {r} | " + " | ".join(str(counts[c]) for c in columns) + " |")
     lines += [
         "",
-        f"Top-1 accuracy (cohorts whose every speed carries the effect): {s['top1_accuracy']}",
+        f"Top-1 accuracy (cohorts whose every speed carries the effect): {s['top1_accuracy']}"
+        f" (of the hits, diagnosed at some speeds only: {s['top1_hits_at_some_speeds_only']})",
+        "Cohorts whose effect only some speeds carry, found at exactly those speeds: "
+        f"{s['found_at_their_speeds']}",
         f"False positives on nulls: {s['false_positive_rate_nulls']}",
         f"Forced attributions on the out-of-catalogue effect: {s['forced_attribution_rate_out_of_catalogue']}",
     ]

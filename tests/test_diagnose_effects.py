@@ -466,7 +466,7 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     assert "refuted at 120 µm/s" in words and "**accepted at 100 µm/s only**" in words
     assert "removes 25.0 % of the whole held-out gap" in words
     (line,) = report._ranking_table([refutes])[2:]
-    assert "accepted (taken at 100 µm/s only: speed-specific" in line
+    assert "accepted (its gain here with the effect at 100 µm/s only: speed-specific" in line
     # The same numbers for an effect of the embryo: its mechanics do not change with the
     # session, so the speeds' disagreement rejects it.
     stiff = dataclasses.replace(
@@ -514,6 +514,47 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     failed = dataclasses.replace(shown_at_100, test_rmse_after=after, test_carried=np.full(12, 0.1))
     failed = gap.judge([failed], folds, effects.REGISTRY)[0]
     assert failed["verdict"] == "rejected" and "prediction failed" in failed["failed"]
+
+
+def test_an_effect_accepted_at_every_speed_comes_before_one_accepted_at_some_speeds():
+    # A filter shown at 100 µm/s only (25 % of the whole gap there) and refuted at 120; an
+    # offset that gains 10 % at both speeds and carries: the offset is accepted, the filter
+    # is left for a later round, its gain still named at 100 µm/s.
+    folds, one_speed = _two_speed_offset_fit(
+        test_rmse_after=np.array([0.05] * 6 + [0.1] * 6),
+        test_transfer=np.full(12, 0.2),
+        p_value=np.array([0.025] * 6 + [0.5] * 6),
+    )
+    one_speed = dataclasses.replace(
+        one_speed,
+        effect="sensor_filter",
+        params=np.zeros((12, 1)),
+        residual_after=one_speed.residual_after[:6] + one_speed.residual_before[6:],
+        test_carried=np.array([np.nan] * 6 + [0.103] * 6),
+    )
+    _, every = _two_speed_offset_fit(
+        test_rmse_after=np.full(12, 0.09), test_transfer=np.full(12, 0.09)
+    )
+    alone = gap.judge([one_speed], folds, effects.REGISTRY)[0]
+    assert alone["verdict"] == "accepted" and alone["accepted_at_speeds"] == [100.0]
+    ranking = gap.judge([one_speed, every], folds, effects.REGISTRY)
+    by = {r["effect"]: r for r in ranking}
+    assert by["offset"]["verdict"] == "accepted" and by["offset"]["accepted_at_speeds"] is None
+    assert [r["effect"] for r in ranking] == ["sensor_filter", "offset"]  # ranked by gain
+    filt = by["sensor_filter"]
+    assert (
+        filt["verdict"] == "rejected" and "(d) offset is accepted at every speed" in filt["failed"]
+    )
+    assert filt["gain_at_speeds"] == [100.0] and filt["accepted_at_speeds"] is None
+    assert filt["reduction_pct"] == pytest.approx(25.0)
+    (words,) = [x for x in report._speed_specific_lines([filt], gap.THRESHOLDS) if x]
+    assert "but it is rejected there: (d) offset is accepted at every speed" in words
+    (line,) = report._ranking_table([filt])[2:]
+    assert "rejected — (d)" in line and "its gain here with the effect at 100 µm/s only" in line
+    # In a later round the arm is the accepted effect plus one more: its origin is the
+    # one it adds, the first being already in the before model at every speed.
+    assert effects.compose(effects.get("stiffening"), effects.get("offset")).origin == "setup"
+    assert effects.compose(effects.get("offset"), effects.get("relaxation")).origin == "embryo"
 
 
 def test_the_paired_sign_flip_test_has_its_exact_null_distribution():

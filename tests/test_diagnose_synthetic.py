@@ -117,9 +117,26 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
     s = v._score(cases)
     assert s["false_positive_rate_nulls"] == pytest.approx(0.5)
     assert s["top1_accuracy"]["strong"] == pytest.approx(0.5)
+    assert s["top1_hits_at_some_speeds_only"]["strong"] == 0
+    assert s["found_at_their_speeds"] == 0.0
     assert s["forced_attribution_rate_out_of_catalogue"] == 1.0
     assert s["confusion"]["sensor_filter"]["ambiguous"] == 1
     assert s["confusion"]["offset"] == {**s["confusion"]["offset"], "offset": 1, "none": 1}
+    # Accepted at some speeds only: a hit by name, counted apart; a one-speed cohort is
+    # found only where the diagnosis names its effect at exactly its speeds.
+    cases[2]["diagnosed_at_speeds"] = [120.0]
+    cases[5] = {**cases[5], "diagnosed": "offset", "diagnosed_at_speeds": [120.0]}
+    cases.append({**cases[5], "diagnosed_at_speeds": None})  # found, but at every speed
+    s = v._score(cases)
+    assert s["top1_accuracy"]["strong"] == pytest.approx(0.5)
+    assert s["top1_hits_at_some_speeds_only"]["strong"] == 1
+    assert s["found_at_their_speeds"] == pytest.approx(0.5)
+    for c in cases:
+        c.update(dataset=c["injected"], true=None, recovered=None, speed_specific=False)
+        c.update(smooth_window=5, train_mse_blind_fit_mN2=1.0, train_mse_generating_genes_mN2=1.0)
+    words = v._markdown(cases, s)
+    assert "- offset: offset at 120 µm/s only" in words  # the all-speeds cohort, at 120 only
+    assert "offset at 120 µm/s only -> diagnosed offset at 120 µm/s only" in words
 
 
 def _kept_by_the_moving_average(times_ms: np.ndarray, freq_hz: float) -> float:

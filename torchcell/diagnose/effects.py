@@ -190,8 +190,8 @@ class Effect:
     in the simulation, in gene order; a composed effect may also have a ``post``).
     ``origin``: "setup" (the instrument, the pipettes, the recording: it may differ from one
     recording session to another, so between speeds recorded apart) or "embryo" (its
-    mechanics, which do not depend on the session); a composed effect is "setup" where
-    both its parts are."""
+    mechanics, which do not depend on the session); a composed effect's is its second
+    part's, the one it adds to the model its first part has already made at every speed."""
 
     name: str
     kind: str
@@ -366,7 +366,7 @@ def compose(first: Effect, second: Effect) -> Effect:
         post if posts else None,
         signature=second.signature,
         columns=first.columns + second.columns,
-        origin="setup" if first.origin == second.origin == "setup" else "embryo",
+        origin=second.origin,
     )
 
 

@@ -89,15 +89,17 @@ recording), refuted at every speed that does not show it, is ``accepted`` at the
 speeds (``accepted_at_speeds``): the speeds were recorded in separate sessions (the
 thesis's two cohorts of ten), which need not share an instrument's faults. Its held-out
 RMSE after and its gain are then those of the effect at those speeds and the before model
-at the others; ``shared_*`` keep the one model for every speed, and ``shared_failed`` the
-criterion it fails. An effect of the embryo cannot differ by session, so it stays
-rejected. (Rule set after the real 120 µm/s ripple and one cohort carrying it at
-120 µm/s only were found speed-specific, before the cohorts that checked it; see the
-README.) An effect whose gain is within
-``ambiguity_ratio`` (relative) of the top one's makes both ``ambiguous``, each naming the
-other and the experiment that would separate them. :func:`judge` is one round; the
-report re-judges what remains on top of an accepted effect
-(:func:`torchcell.diagnose.report._joint_rounds`).
+at the others (``gain_at_speeds`` names them, whatever the final verdict); ``shared_*``
+keep the one model for every speed, and ``shared_failed`` the criterion it fails. An
+effect accepted at every speed comes first: where one is, the speed-specific ones are
+rejected by (d) (a later round may take one on top of it); among the speed-specific ones
+(d) and the ambiguity margin go by their gain. An effect of the embryo cannot differ by
+session, so it stays rejected. (Rule set after the real 120 µm/s ripple and one cohort
+carrying it at 120 µm/s only were found speed-specific, before the cohorts that checked
+it; see the README.) An effect whose gain is within ``ambiguity_ratio`` (relative) of the
+top one's makes both ``ambiguous``, each naming the other and the experiment that would
+separate them. :func:`judge` is one round; the report re-judges what remains on top of an
+effect accepted at every speed (:func:`torchcell.diagnose.report._joint_rounds`).
 """
 
 from __future__ import annotations
@@ -869,7 +871,10 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "origin": effects[fit.effect].origin,
                 "verdict": "accepted" if not failed or at_speeds else "rejected",
                 "failed": failed[0] if failed and not at_speeds else None,
-                "accepted_at_speeds": shown if at_speeds else None,
+                # the speeds its held-out gain below is taken at (a speed-specific effect of
+                # the setup; None: every speed), and those it is accepted at (set below)
+                "gain_at_speeds": shown if at_speeds else None,
+                "accepted_at_speeds": None,
                 "heldout_rmse_before_mN": float(before),
                 "heldout_rmse_after_mN": float(after),
                 "reduction_pct": float(100 * (before - after) / before),
@@ -901,6 +906,16 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
             rows[-1]["amplitude_before_smoothing_mN"] = _unsmoothed_amplitude(fit, genes, folds, at)
     rows.sort(key=lambda r: -r["reduction_pct"])
     passing = [r for r in rows if r["verdict"] == "accepted"]
+    whole = [r for r in passing if r["gain_at_speeds"] is None]
+    if whole:  # one model for every speed comes first; an effect at some speeds only is
+        for r in passing:  # judged where none passes (and may be, on top of it, in a later round)
+            if r["gain_at_speeds"] is not None:
+                r["verdict"] = "rejected"
+                r["failed"] = (
+                    f"(d) {whole[0]['effect']} is accepted at every speed, which comes before "
+                    "an effect at some speeds only"
+                )
+        passing = whole
     if passing:
         top = passing[0]
         margin = thresholds["ambiguity_ratio"] * top["reduction_pct"]
@@ -918,4 +933,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
             r["separating_experiment"] = SEPARATING_EXPERIMENT.get(
                 frozenset({r["effect"], other["effect"]}), "a targeted experiment"
             )
+    for r in rows:
+        if r["verdict"] == "accepted":
+            r["accepted_at_speeds"] = r["gain_at_speeds"]
     return rows

@@ -165,10 +165,7 @@ def diagnose(
         clock.lap("detectability")
     accepted = [r for r in ranking if r["verdict"] == "accepted"]
     added = [  # the candidate a later round accepted: the last part of its composed name
-        r["effect"].split("+")[-1]
-        for rnd in later_rounds
-        for r in rnd["ranking"]
-        if r["verdict"] == "accepted"
+        r for rnd in later_rounds for r in rnd["ranking"] if r["verdict"] == "accepted"
     ]
     not_tested = [
         {"effect": e.name, "kind": e.kind, "why": "not implemented in the simulator"}
@@ -183,7 +180,9 @@ def diagnose(
         # the speeds it is accepted at, where not every speed (gap.judge's speed-specific rule)
         "top_effect_at_speeds": accepted[0].get("accepted_at_speeds") if accepted else None,
         "ranking": ranking,
-        "accepted_in_turn": ([accepted[0]["effect"]] if accepted else []) + added,
+        "accepted_in_turn": [r["effect"].split("+")[-1] for r in accepted[:1] + added],
+        # per entry, the speeds it is accepted at where not every speed
+        "accepted_in_turn_at_speeds": [r.get("accepted_at_speeds") for r in accepted[:1] + added],
         "later_rounds": later_rounds,
         "not_tested": not_tested,
         "detectability": visibility,
@@ -224,9 +223,10 @@ class _Clock:
 def _joint_rounds(
     base, chosen, outer, inner, cfg, polish, seed, out: Path, log, clock=None
 ) -> list[dict]:
-    """Joint refits and verdicts of the candidates, then, while one is accepted, of the
-    rest on top of it (each round's before is the model with the effects accepted so far,
-    composed in the order accepted). Returns per round the given effect's name, the
+    """Joint refits and verdicts of the candidates, then, while one is accepted at every
+    speed, of the rest on top of it (each round's before is the model with the effects
+    accepted so far, composed in the order accepted; an acceptance at some speeds only ends
+    the rounds). Returns per round the given effect's name, the
     :class:`~torchcell.diagnose.joint.JointFit` and the ranking; ``clock`` (a
     :class:`_Clock`) times each round's refit and verdicts."""
     clock = clock or _Clock()
@@ -350,11 +350,12 @@ def _ranking_table(ranking) -> list[str]:
         if r.get("amplitude_before_smoothing_mN") is not None:
             params += f"; A before the moving average {r['amplitude_before_smoothing_mN']:.3g} mN"
         verdict = r["verdict"] + (f" — {r['failed']}" if r.get("failed") else "")
-        if r.get("accepted_at_speeds"):
+        if r.get("gain_at_speeds"):
             verdict += (
-                f" (taken at {', '.join(f'{s:g}' for s in r['accepted_at_speeds'])} µm/s "
-                f"only: speed-specific; shared by every speed it is rejected, "
-                f"{r['shared_failed']}, {r['shared_reduction_pct']:.1f} %)"
+                f" (its gain here with the effect at "
+                f"{', '.join(f'{s:g}' for s in r['gain_at_speeds'])} µm/s only: speed-specific; "
+                f"shared by every speed it is rejected, {r['shared_failed']}, "
+                f"{r['shared_reduction_pct']:.1f} %)"
             )
         elif partial:
             verdict += f" (shown at {', '.join(f'{s:g}' for s in r['shown_at_speeds'])} µm/s only)"
@@ -438,6 +439,45 @@ def _visible_cell(row: dict) -> str:
     return "at " + ", ".join(f"{s:g}" for s in at) + " µm/s" if at else "yes"
 
 
+def _origin(row: dict) -> str:
+    """A ranking row's ``origin`` (older reports: the registry's, of its last part)."""
+    return row.get("origin") or effects.get(row["effect"].split("+")[-1]).origin
+
+
+def _where(speeds) -> str:
+    """`` (at SPEEDS µm/s only)`` for an acceptance at some speeds only, else ``""``."""
+    return f" (at {', '.join(f'{s:g}' for s in speeds)} µm/s only)" if speeds else ""
+
+
+def _speed_specific_verdict(r: dict, shown: str) -> str:
+    """What became of a speed-specific effect (``r``, a ranking row) at the speeds
+    ``shown`` that show it, in words."""
+    gain = r["speed_specific_reduction_pct"]
+    if r["verdict"] == "accepted" and r.get("accepted_at_speeds"):
+        return (
+            f"As an effect of the setup it is **accepted at {shown} µm/s only**: there it "
+            f"removes {gain:.1f} % of the whole held-out gap. Something of that speed (a drive "
+            "resonance) or of those recordings (their session) would do it; recording the "
+            "speeds interleaved in one session, and the instrument unloaded at each speed, "
+            "would tell them apart. No later round is run on top of it (composing an effect "
+            "at some speeds only is not built)."
+        )
+    if _origin(r) == "embryo":
+        why = (
+            "it is an effect of the embryo, whose mechanics do not change with the recording "
+            "session: the speeds disagree on it, so it stays rejected"
+        )
+    elif not r.get("gain_at_speeds"):
+        why = "some speed neither shows nor refutes it, so it is not accepted at the others alone"
+    else:
+        why = f"it is {r['verdict']} there: " + (
+            r.get("failed") or f"it cannot be told from {r.get('confused_with')}"
+        )
+    return (
+        f"Taken at {shown} µm/s alone it would remove {gain:.1f} % of the held-out gap, but {why}."
+    )
+
+
 def _speed_specific_lines(ranking, thresholds) -> list[str]:
     """Words for each effect that is shown at some speeds and refuted at the others
     (``speed_specific``): accepted there if of the setup, rejected if of the embryo."""
@@ -465,26 +505,7 @@ def _speed_specific_lines(ranking, thresholds) -> list[str]:
             f"p ≤ {thresholds['alpha']:g} in {r['lr_wins']} of {r['lr_folds']} folds) and refuted at {refuted} µm/s "
             f"(its genes carried there, the baseline genes refitted: {losses}). So the "
             f"{shown} µm/s records carry it and the {refuted} µm/s records do not: shared by "
-            "every speed, it is rejected. "
-            + (
-                f"As an effect of the setup it is **accepted at {shown} µm/s only**: there it "
-                f"removes {r['speed_specific_reduction_pct']:.1f} % of the whole held-out gap. "
-                "Something of that speed (a drive resonance) or of those recordings (their "
-                "session) would do it; recording the speeds interleaved in one session, and "
-                "the instrument unloaded at each speed, would tell them apart. No later round "
-                "is run on top of it (composing an effect at some speeds only is not built)."
-                if r["verdict"] == "accepted" and r.get("accepted_at_speeds")
-                else f"Taken at {shown} µm/s alone it would remove "
-                f"{r['speed_specific_reduction_pct']:.1f} % of the held-out gap, "
-                + (
-                    "but it is an effect of the embryo, whose mechanics do not change with "
-                    "the recording session: the speeds disagree on it, so it stays rejected."
-                    if r.get("origin", "embryo") == "embryo"
-                    else f"but it is {r['verdict']} there: "
-                    + (r.get("failed") or f"it cannot be told from {r.get('confused_with')}")
-                    + "."
-                )
-            ),
+            "every speed, it is rejected. " + _speed_specific_verdict(r, shown),
         ]
     return lines
 
@@ -531,12 +552,7 @@ def _markdown(payload, report, raw_ripple) -> str:
     top = payload["top_effect"]
     lines += [
         "",
-        f"**Top effect: {top}**"
-        + (
-            f" (at {', '.join(f'{s:g}' for s in payload['top_effect_at_speeds'])} µm/s only)."
-            if payload.get("top_effect_at_speeds")
-            else "."
-        )
+        f"**Top effect: {top}{_where(payload.get('top_effect_at_speeds'))}.**"
         if top
         else "**No candidate is accepted**: none explains the held-out gap.",
         "",
@@ -552,7 +568,9 @@ def _markdown(payload, report, raw_ripple) -> str:
             "",
         ]
     if payload["later_rounds"]:
-        lines += [f"Accepted in turn: {', '.join(payload['accepted_in_turn'])}.", ""]
+        at = payload.get("accepted_in_turn_at_speeds") or [None] * len(payload["accepted_in_turn"])
+        turns = [n + _where(s) for n, s in zip(payload["accepted_in_turn"], at, strict=True)]
+        lines += [f"Accepted in turn: {', '.join(turns)}.", ""]
     if payload["not_tested"]:
         lines += [
             "Not tested: "

@@ -18,7 +18,7 @@ deformation_um, force_mN``) from baseline genes per speed, with
   records' clock: a cycle of four 80 ms intervals and one of 70 ms at a random place in the
   cycle, ±1 ms, the first interval 20-85 ms (``data/zebrafish_indentation.csv``: median
   80 ms, mean 77.1-78.1 ms per embryo). The pre-processing's 5-sample moving average has
-  its zero at 2.67 Hz on the first and near 2.5 Hz on the second;
+  its zero at 2.67 Hz on the first and at 2.56 Hz on the second (five samples span 390 ms);
 - one hidden effect: a catalogue effect (:mod:`torchcell.diagnose.effects`) with given
   gene values — an output effect applied to the simulated force, a mechanical one
   simulated (the same values in every embryo) — ``"softening"`` (outside the
