@@ -172,6 +172,10 @@ def test_the_recorded_clock_is_the_real_records_and_the_uniform_one_is_unchanged
     assert n_in == 41 and np.array_equal(times, expected)
     with pytest.raises(ValueError, match="sampling"):
         sample_times(3000.0, rng, "hourly")
+    # And a whole cohort's clock as the code before the recorded clock made it (commit
+    # 08c3a51, same seed: the same CSV to the byte; pinned on numpy's PCG64 streams).
+    times = _make("offset", {"d0": 10.0, "F0": 0.02})["time_ms"]
+    assert (len(times), int(times.sum())) == (341, 724950)
 
 
 def test_the_moving_average_keeps_of_a_2_4_hz_ripple_on_the_recorded_clock_what_it_keeps_on_the_real_records():
