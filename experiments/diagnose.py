@@ -28,7 +28,7 @@ import time
 
 from torchcell.cli import add_smooth_window, check_mesh, check_minimums, check_smooth_window
 from torchcell.diagnose import effects
-from torchcell.diagnose.report import REFITS, diagnose
+from torchcell.diagnose.report import REFITS, diagnose, where_accepted
 
 
 def parse_args(argv=None):
@@ -133,8 +133,7 @@ def main(argv=None) -> int:
     except (ValueError, OSError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
-    at = payload.get("top_effect_at_speeds")
-    where = f" (at {', '.join(f'{v:g}' for v in at)} µm/s only)" if at else ""
+    where = where_accepted(payload["top_effect_at_speeds"])
     log(f"top effect: {payload['top_effect']}{where}; report in {args.out}/report.md")
     return 0
 

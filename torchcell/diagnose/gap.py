@@ -863,8 +863,9 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
             and set(shown) | set(refuted) == set(speeds)
         )
         shared_after = float(after)
+        where_shown = _after_where_shown(fit, folds, shown) if specific else None
         if at_speeds:
-            after = _after_where_shown(fit, folds, shown)
+            after = where_shown
         rows.append(
             {
                 "effect": fit.effect,
@@ -895,9 +896,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "refuted_at_speeds": refuted,
                 # shown at some speeds, passing (b) and (c) there, refuted at the others
                 "speed_specific": specific,
-                "speed_specific_reduction_pct": float(
-                    100 * (before - _after_where_shown(fit, folds, shown)) / before
-                )
+                "speed_specific_reduction_pct": float(100 * (before - where_shown) / before)
                 if specific
                 else None,
             }

@@ -439,12 +439,7 @@ def _visible_cell(row: dict) -> str:
     return "at " + ", ".join(f"{s:g}" for s in at) + " µm/s" if at else "yes"
 
 
-def _origin(row: dict) -> str:
-    """A ranking row's ``origin`` (older reports: the registry's, of its last part)."""
-    return row.get("origin") or effects.get(row["effect"].split("+")[-1]).origin
-
-
-def _where(speeds) -> str:
+def where_accepted(speeds) -> str:
     """`` (at SPEEDS µm/s only)`` for an acceptance at some speeds only, else ``""``."""
     return f" (at {', '.join(f'{s:g}' for s in speeds)} µm/s only)" if speeds else ""
 
@@ -462,7 +457,7 @@ def _speed_specific_verdict(r: dict, shown: str) -> str:
             "would tell them apart. No later round is run on top of it (composing an effect "
             "at some speeds only is not built)."
         )
-    if _origin(r) == "embryo":
+    if r["origin"] == "embryo":
         why = (
             "it is an effect of the embryo, whose mechanics do not change with the recording "
             "session: the speeds disagree on it, so it stays rejected"
@@ -552,7 +547,7 @@ def _markdown(payload, report, raw_ripple) -> str:
     top = payload["top_effect"]
     lines += [
         "",
-        f"**Top effect: {top}{_where(payload.get('top_effect_at_speeds'))}.**"
+        f"**Top effect: {top}{where_accepted(payload['top_effect_at_speeds'])}.**"
         if top
         else "**No candidate is accepted**: none explains the held-out gap.",
         "",
@@ -568,8 +563,12 @@ def _markdown(payload, report, raw_ripple) -> str:
             "",
         ]
     if payload["later_rounds"]:
-        at = payload.get("accepted_in_turn_at_speeds") or [None] * len(payload["accepted_in_turn"])
-        turns = [n + _where(s) for n, s in zip(payload["accepted_in_turn"], at, strict=True)]
+        turns = [
+            n + where_accepted(s)
+            for n, s in zip(
+                payload["accepted_in_turn"], payload["accepted_in_turn_at_speeds"], strict=True
+            )
+        ]
         lines += [f"Accepted in turn: {', '.join(turns)}.", ""]
     if payload["not_tested"]:
         lines += [
