@@ -351,6 +351,38 @@ def test_the_rows_of_a_composed_effect_are_transformed_at_once_as_each_alone():
     assert (together[0, 5:] < shifted[5:]).all()
 
 
+def test_an_effect_at_some_speeds_only_is_the_baseline_at_the_others():
+    ripple = effects.get("periodic_disturbance")
+    at_120 = effects.at_speeds(ripple, [120.0])
+    assert at_120.name == "periodic_disturbance@120" and at_120.origin == "setup"
+    assert all(g.speeds == (120.0,) for g in at_120.genes)
+    t = torch.linspace(0, 4, 401, dtype=torch.float64)
+    force = 0.002 * (100 * t) ** 1.5 / 100
+    query = torch.linspace(0, 350, 30).double()
+    values = torch.tensor([[0.02, 1.5, 0.3], [0.05, 3.0, 1.0]], dtype=torch.float64)
+    at, other = (effects.Curve(s, t, force, query) for s in (120.0, 100.0))
+    assert torch.equal(at_120.apply(at, values), ripple.apply(at, values))
+    baseline = gap.grid_curve(other).expand(2, -1)
+    assert torch.allclose(at_120.apply(other, values), baseline, atol=1e-12)
+    # Composed with an effect at every speed, only its own part is idle where it does not act.
+    offset = effects.get("offset")
+    both = effects.compose(at_120, offset)
+    shift = torch.tensor([[12.0, 0.01]] * 2, dtype=torch.float64)
+    assert torch.allclose(
+        both.apply(other, torch.cat([values, shift], 1)), offset.apply(other, shift), atol=1e-12
+    )
+    assert both.genes[-1].speeds is None
+    with pytest.raises(ValueError, match="stiffening.*only an output effect"):
+        effects.at_speeds(effects.get("stiffening"), [120.0])
+
+
+def test_a_gene_acting_at_some_speeds_only_is_summarised_over_their_folds():
+    at_120 = effects.at_speeds(effects.get("offset"), [120.0])
+    folds = [SimpleNamespace(speed=s) for s in (100.0, 100.0, 120.0, 120.0)]
+    assert gap._acting(at_120.genes[0], folds, [0, 1, 2, 3]) == [2, 3]
+    assert gap._acting(effects.get("offset").genes[0], folds, [0, 2]) == [0, 2]
+
+
 def test_the_spectral_signature_measures_a_ripple_that_bin_means_smear_out():
     speed, freq, amp = 100.0, 1.5, 0.05
     d = np.linspace(0.0, 300.0, 600)

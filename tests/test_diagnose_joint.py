@@ -240,22 +240,44 @@ def test_after_an_accepted_effect_the_next_round_finds_the_second_one(tmp_path):
     assert (tmp_path / "joint_checkpoint_round2.pt").exists()
 
 
-def test_no_later_round_is_run_on_top_of_an_effect_accepted_at_some_speeds_only(
+def _rippled_at_100_folds(n=6):
+    """``n`` folds at 100 µm/s carrying the ripple and ``n`` at 120 µm/s without it (both
+    with the shifted power law): a disturbance of one recording session."""
+    amp, freq, phase = RIPPLE
+    grid, d = np.linspace(0.0, 300.0, 40), np.linspace(0.0, 320.0, 60)
+    out = []
+    for speed, a in ((SPEED, amp), (120.0, 0.0)):
+
+        def truth(x, a=a, speed=speed):
+            return _truth(x) + a * np.sin(2 * np.pi * freq * x / speed + phase)
+
+        out += [
+            Fold(speed, k, (), grid, truth(grid), np.zeros_like(grid),
+                 IndentationSeries(speed, k, d / speed * 1000, d, truth(d)))
+            for k in range(1, n + 1)
+        ]  # fmt: skip
+    return out
+
+
+def test_a_later_round_builds_on_an_effect_accepted_at_some_speeds_only_there(
     tmp_path, monkeypatch
 ):
     from torchcell.diagnose import report
 
     judge = gap.judge
 
-    def at_one_speed(*args, **kwargs):  # the accepted effect as if refuted at another speed
+    def at_100(*args, **kwargs):  # the first round: the ripple accepted at 100 µm/s only
         ranking = judge(*args, **kwargs)
         for r in ranking:
-            if r["verdict"] == "accepted":
-                r["accepted_at_speeds"] = [SPEED]
+            if "+" not in r["effect"]:
+                ripple = r["effect"] == "periodic_disturbance"
+                r["verdict"] = "accepted" if ripple else "rejected"
+                r["accepted_at_speeds"] = [SPEED] if ripple else None
+        ranking.sort(key=lambda r: r["verdict"] != "accepted")
         return ranking
 
-    monkeypatch.setattr(report.gap, "judge", at_one_speed)
-    folds = _rippled_folds(6)
+    monkeypatch.setattr(report.gap, "judge", at_100)
+    folds = _rippled_at_100_folds()
     chosen = [effects.get("offset"), effects.get("periodic_disturbance")]
     outer = ga.GAConfig(population=8, max_generations=4, tolerance=0.0)
     inner = ga.GAConfig(population=16, max_generations=10, tolerance=0.0)
@@ -264,9 +286,49 @@ def test_no_later_round_is_run_on_top_of_an_effect_accepted_at_some_speeds_only(
     rounds = report._joint_rounds(
         _absorbed_baseline(folds), chosen, outer, inner, cfg, 10, 0, tmp_path, log=said.append
     )
-    assert len(rounds) == 1
-    assert any(r["verdict"] == "accepted" for r in rounds[0]["ranking"])
-    assert any("no later round" in line for line in said)
+    first = {r["effect"]: r["verdict"] for r in rounds[0]["ranking"]}
+    assert first["periodic_disturbance"] == "accepted"
+    assert any("the later rounds build on it there" in line for line in said)
+    assert rounds[1]["given"] == "periodic_disturbance@100"
+    (second,) = rounds[1]["ranking"]
+    assert second["effect"] == "periodic_disturbance@100+offset"
+    # The offset, at both speeds, is found on top of the ripple at 100 µm/s only.
+    assert second["verdict"] == "accepted" and second["accepted_at_speeds"] is None
+    assert second["params"]["d0"] > 0 and second["params"]["F0"] > 0
+    # The ripple's genes are summarised over the 100 µm/s folds, where it acts.
+    assert second["params"]["f"] == pytest.approx(RIPPLE[1], rel=0.03)
+    assert second["params"]["A"] == pytest.approx(RIPPLE[0], rel=0.15)
+    # At 120 µm/s the second round's before model is the baseline, started from the first
+    # round's baseline arm there: it fits no worse than that arm (the ripple arm's genes
+    # there had fitted the ripple, which is off at 120 µm/s now).
+    at_120 = [k for k, f in enumerate(folds) if f.speed == 120.0]
+    before_1, before_2 = rounds[0]["fit"].mse[None], rounds[1]["fit"].mse[None]
+    assert (before_2[at_120] <= before_1[at_120] * (1 + 1e-9)).all()
+    assert (tmp_path / "joint_checkpoint_round2.pt").exists()
+
+
+def test_no_later_round_is_run_on_top_of_a_mechanical_effect_accepted_at_some_speeds_only(
+    tmp_path, monkeypatch
+):
+    from torchcell.diagnose import report
+
+    def accept_first(fits, folds, arms, *args, **kwargs):  # the first row, as if at 100 µm/s
+        ranking = [{"effect": f.effect, "verdict": "rejected"} for f in fits]
+        ranking[0].update(verdict="accepted", accepted_at_speeds=[SPEED])
+        return ranking
+
+    monkeypatch.setattr(report.gap, "judge", accept_first)
+    monkeypatch.setattr(report, "_carried", lambda jf, fit, *a: fit)
+    folds = _rippled_at_100_folds(3)
+    chosen = [effects.get("holder_compliance"), effects.get("offset")]
+    outer = ga.GAConfig(population=4, max_generations=1, tolerance=0.0)
+    inner = ga.GAConfig(population=4, max_generations=1, tolerance=0.0)
+    said = []
+    rounds = report._joint_rounds(
+        _absorbed_baseline(folds), chosen, outer, inner, outer, 0, 0, tmp_path, log=said.append
+    )
+    assert len(rounds) == 1 and rounds[0]["ranking"][0]["effect"] == "holder_compliance"
+    assert any("mechanical: no later round" in line for line in said)
     assert not (tmp_path / "joint_checkpoint_round2.pt").exists()
 
 

@@ -4,6 +4,7 @@ import json
 
 import pytest
 
+from torchcell.diagnose import report
 from torchcell.diagnose.report import diagnose
 from torchcell.diagnose.synthetic import make_dataset
 from torchcell.mesh import build_mesh
@@ -92,3 +93,17 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
 def test_an_unknown_refit_mode_is_refused(cohort, tmp_path):
     with pytest.raises(ValueError, match="refit must be one of"):
         diagnose(cohort, tmp_path, ["offset"], refit="both", **TINY)
+
+
+def test_the_words_for_an_effect_accepted_at_some_speeds_say_whether_a_later_round_builds_on_it():
+    row = {
+        "verdict": "accepted",
+        "accepted_at_speeds": [120.0],
+        "speed_specific_reduction_pct": 25.0,
+    }
+    output = report._speed_specific_verdict({**row, "kind": "output", "origin": "setup"}, "120")
+    assert "accepted at 120 µm/s only" in output and "A later round tries" in output
+    mechanical = report._speed_specific_verdict(
+        {**row, "kind": "mechanical", "origin": "setup"}, "120"
+    )
+    assert "No later round" in mechanical and "25.0 %" in mechanical

@@ -46,6 +46,9 @@ class Gene:
     log: bool
     unit: str
     circular: bool = False
+    # the speeds (µm/s) it acts at, where not every speed (:func:`at_speeds`); elsewhere
+    # it is idle and its fitted values mean nothing
+    speeds: tuple[float, ...] | None = None
 
     def decode(self, u: torch.Tensor) -> torch.Tensor:
         if self.log:
@@ -367,6 +370,37 @@ def compose(first: Effect, second: Effect) -> Effect:
         signature=second.signature,
         columns=first.columns + second.columns,
         origin=second.origin,
+    )
+
+
+def at_speeds(effect: Effect, speeds) -> Effect:
+    """``effect`` acting at pipette ``speeds`` (µm/s) only, the baseline at the others: an
+    effect of the setup accepted at some speeds only (:func:`torchcell.diagnose.gap.judge`),
+    as the model a later round builds on. Its name is ``"name@120"`` (speeds joined by
+    ``/``); its genes record the speeds (:attr:`Gene.speeds`), so that their fitted values
+    are summarised over those speeds' folds only. An output effect only: a mechanical one
+    would need the simulator's extension columns switched off per fold."""
+    speeds = tuple(sorted(float(s) for s in speeds))
+    if effect.kind != "output" or effect.post is None:
+        raise ValueError(
+            f"at_speeds: {effect.name!r} is {effect.kind}; only an output effect can act at "
+            "some speeds only"
+        )
+    if not speeds:
+        raise ValueError(f"at_speeds: no speeds given for {effect.name!r}")
+    post = effect.post
+
+    def acting(curve: Curve, values: torch.Tensor) -> torch.Tensor:
+        if any(math.isclose(curve.speed, s) for s in speeds):
+            return post(curve, values)
+        return _read(curve, values)
+
+    return replace(
+        effect,
+        name=f"{effect.name}@{'/'.join(f'{s:g}' for s in speeds)}",
+        description=f"{effect.description}, at {', '.join(f'{s:g}' for s in speeds)} µm/s only",
+        genes=tuple(replace(g, speeds=speeds) for g in effect.genes),
+        post=acting,
     )
 
 

@@ -675,6 +675,7 @@ def _unsmoothed_amplitude(fit: EffectFit, genes, folds, at) -> float | None:
     (:func:`torchcell.data.moving_average_gain`). Folds whose frequency the average all
     but removes (gain under 0.1) are left out; ``None`` if that is every fold."""
     names = [g.name for g in genes]
+    at = _acting(genes[names.index("A")], folds, at)
     interval = median_interval_s([f.test for f in folds])
     window = folds[0].smooth_window
     amp, freq = fit.params[at, names.index("A")], fit.params[at, names.index("f")]
@@ -766,6 +767,14 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
     return True, ""
 
 
+def _acting(gene, folds, at: list[int]) -> list[int]:
+    """The folds of ``at`` whose speed ``gene`` acts at (a given effect's, accepted at some
+    speeds only, :func:`torchcell.diagnose.effects.at_speeds`, is idle at the others)."""
+    if gene.speeds is None:
+        return at
+    return [k for k in at if any(math.isclose(folds[k].speed, s) for s in gene.speeds)]
+
+
 def _at_bound(genes, medians, tol: float = 0.01) -> dict[str, str]:
     """``{name: "lower" | "upper"}`` of the genes whose median lies within ``tol`` of their
     range (unit coordinates) from a bound that is not their null: there the bound, not the
@@ -835,7 +844,10 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
         genes = effects[fit.effect].genes
         showing = [v for v in per_speed.values() if v["shows_effect"] or not partial]
         at = [k for k, f in enumerate(folds) if f.speed in shown or not partial]
-        summaries = [g.summary(torch.from_numpy(fit.params[at, i])) for i, g in enumerate(genes)]
+        summaries = [
+            g.summary(torch.from_numpy(fit.params[_acting(g, folds, at), i]))
+            for i, g in enumerate(genes)
+        ]
         lr_wins = int((fit.p_value[at] <= thresholds["alpha"]).sum())
         checks = [
             _criterion_a(per_speed, refitted, thresholds),
@@ -870,6 +882,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
             {
                 "effect": fit.effect,
                 "origin": effects[fit.effect].origin,
+                "kind": effects[fit.effect].kind,
                 "verdict": "accepted" if not failed or at_speeds else "rejected",
                 "failed": failed[0] if failed and not at_speeds else None,
                 # the speeds its held-out gain below is taken at (a speed-specific effect of

@@ -406,13 +406,13 @@ def polish_from_starts(
     targets,
     iterations: int,
     log=print,
-    hold_effect=False,
+    hold_from: int | None = None,
     later="another speed's fits",
     race: int = RACE_ITERATIONS,
 ):
     """:func:`polish_arms` of every arm from each of ``starts`` (per start, per arm its
     baseline unit genes ``[F, 7]``, or one ``[F, 7]`` for every arm; the effect genes start
-    at ``u_eff``, and stay there with ``hold_effect``), all in one batched polish; per arm
+    at ``u_eff``, and those from ``hold_from`` on stay there), all in one batched polish; per arm
     and fold the start that ends with the lower training MSE is kept (``"start"``: its
     index, 0 the first; the log names the arms and folds where a ``later`` start won).
 
@@ -434,7 +434,7 @@ def polish_from_starts(
         targets,
         first,
         log,
-        hold_effect,
+        hold_from,
     )
 
     def of_arm(key: str, a: int):  # arm a's result from every start, [S, F, ...]
@@ -457,7 +457,7 @@ def polish_from_starts(
     if first < iterations:  # the leaders go on alone, each where its polish stopped
         rest = polish_arms(
             problem, arms, out["u"], out["u_eff"], t, targets, iterations - first, log,
-            hold_effect, resume=out,
+            hold_from, resume=out,
         )  # fmt: skip
         out.update({key: rest[key] for key in ("u", "u_eff", "mse", "damping", "reason")})
     moved = [(a, p.nonzero()[:, 0].tolist()) for a, p in enumerate(out["start"]) if p.any()]
@@ -476,11 +476,12 @@ def polish_arms(
     targets,
     iterations: int,
     log=print,
-    hold_effect=False,
+    hold_from: int | None = None,
     resume: dict | None = None,
 ) -> dict:
-    """Levenberg–Marquardt over each arm's baseline and effect genes together (over the
-    baseline genes alone, the effect genes held, with ``hold_effect``), every arm and fold
+    """Levenberg–Marquardt over each arm's baseline and effect genes together (with
+    ``hold_from``, the effect genes from that index on held where they start: 0 for the
+    baseline genes alone), every arm and fold
     one problem of one batched polish (:func:`torchcell.polish.levenberg_marquardt`).
 
     ``u_base``: per arm the baseline unit genes ``[F, 7]``; ``u_eff``: per arm the effect's
@@ -545,15 +546,14 @@ def polish_arms(
             "damping": torch.cat(list(resume["damping"])),
             "stopped": [x for reasons in resume["reason"] for x in reasons],
         }
-    if hold_effect:
+    if hold_from is not None:
+        free = n_base + hold_from
 
-        def held(x, row):  # the baseline genes x [n, 7]; the effect's as they started
-            return residual(torch.cat([x, x0[row, n_base:]], 1), row)
+        def held(x, row):  # the baseline genes and the free effect genes x [n, free]
+            return residual(torch.cat([x, x0[row, free:]], 1), row)
 
-        result = levenberg_marquardt(
-            held, x0[:, :n_base], iterations=iterations, log=log, **going_on
-        )
-        u = torch.cat([result.u, x0[:, n_base:]], 1).reshape(n_arms, n_folds, -1)
+        result = levenberg_marquardt(held, x0[:, :free], iterations=iterations, log=log, **going_on)
+        u = torch.cat([result.u, x0[:, free:]], 1).reshape(n_arms, n_folds, -1)
     else:
         result = levenberg_marquardt(residual, x0, iterations=iterations, log=log, **going_on)
         u = result.u.reshape(n_arms, n_folds, -1)
@@ -570,13 +570,16 @@ def polish_arms(
 
 
 def carried_refit(
-    jf: JointFit, name: str, held: torch.Tensor, iterations: int, log=print
-) -> Baseline:
+    jf: JointFit, name: str, held: torch.Tensor, iterations: int, log=print, free: int = 0
+) -> tuple[Baseline, torch.Tensor]:
     """Every fold's baseline genes refitted with effect ``name``'s genes held at ``held
     [F, g]`` (:func:`torchcell.diagnose.gap.carried_genes`: those of the other speeds that
-    show the effect): Levenberg–Marquardt, ``iterations`` of it, from the fold's before arm
-    and from its ``name`` arm, the better end kept. Asks whether a speed can take the
-    effect at the strength the others found (:func:`gap.with_carried`)."""
+    show the effect), its first ``free`` genes refitted with them (a given effect's, in a
+    later round: part of the model the candidate is added to): Levenberg–Marquardt,
+    ``iterations`` of it, from the fold's before arm and from its ``name`` arm, the better
+    end kept. Returns the refitted baseline and the effect's genes ``[F, g]`` it ended
+    with. Asks whether a speed can take the effect at the strength the others found
+    (:func:`gap.with_carried`)."""
     before, arm = jf.before, jf.effects[name]
     problem = before.problem
     unit = [
@@ -587,11 +590,12 @@ def carried_refit(
     targets = fold_targets(problem.folds)
     polished = polish_from_starts(
         problem, [arm], [[u] for u in unit], [arm.encode(held).clamp(0.0, 1.0)], t, targets,
-        iterations, log, hold_effect=True, later="its arm's baseline genes",
+        iterations, log, hold_from=free, later="its arm's baseline genes",
     )  # fmt: skip
     params = problem.params(polished["u"][0])
     force = simulate_folds(problem, params, torch.arange(len(problem.folds)), before.t_s)
-    return Baseline(problem, params, before.t_s, force)
+    values = torch.cat([arm.decode(polished["u_eff"][0])[:, :free], held[:, free:]], 1)
+    return Baseline(problem, params, before.t_s, force), values
 
 
 def _key(u: torch.Tensor) -> bytes:

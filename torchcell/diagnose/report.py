@@ -7,6 +7,8 @@ import math
 import time
 from pathlib import Path
 
+import torch
+
 from torchcell import figures, ga
 from torchcell.diagnose import absorption, effects, gap, joint, ripple
 from torchcell.diagnose.residuals import analyze_residuals, gap_budget, held_out_residuals
@@ -223,10 +225,12 @@ class _Clock:
 def _joint_rounds(
     base, chosen, outer, inner, cfg, polish, seed, out: Path, log, clock=None
 ) -> list[dict]:
-    """Joint refits and verdicts of the candidates, then, while one is accepted at every
-    speed, of the rest on top of it (each round's before is the model with the effects
-    accepted so far, composed in the order accepted; an acceptance at some speeds only ends
-    the rounds). Returns per round the given effect's name, the
+    """Joint refits and verdicts of the candidates, then, while one is accepted, of the rest
+    on top of it (each round's before is the model with the effects accepted so far,
+    composed in the order accepted; one accepted at some speeds only acts at those speeds
+    only, :func:`~torchcell.diagnose.effects.at_speeds`, its genes at the other speeds'
+    folds set to their null, idle; a mechanical one accepted so ends the rounds: not
+    built). Returns per round the given effect's name, the
     :class:`~torchcell.diagnose.joint.JointFit` and the ranking; ``clock`` (a
     :class:`_Clock`) times each round's refit and verdicts."""
     clock = clock or _Clock()
@@ -277,11 +281,29 @@ def _joint_rounds(
         top = next((x for x in ranking if x["verdict"] == "accepted"), None)
         if top is None:
             break
-        if top.get("accepted_at_speeds"):  # composing an effect at some speeds only: not built
-            log(f"{top['effect']} accepted at some speeds only: no later round on top of it")
+        part = dict(zip(arms, remaining, strict=True))[top["effect"]]  # the candidate itself
+        speeds = top.get("accepted_at_speeds")
+        if speeds and part.kind == "mechanical":  # per-fold extension columns: not built
+            log(f"{top['effect']} accepted at some speeds only, and mechanical: no later round")
             break
-        given, base = arms[top["effect"]], jf.after[top["effect"]]
-        given_values = jf.values[top["effect"]]
+        given_values = jf.values[top["effect"]].clone()
+        if speeds:
+            part = effects.at_speeds(part, speeds)
+            idle = torch.tensor([f.speed not in speeds for f in base.problem.folds])
+            n_prev = given_values.shape[1] - len(part.genes)
+            given_values[idle, n_prev:] = part.null(int(idle.sum())).to(given_values)
+            log(f"{top['effect']} accepted at {', '.join(f'{s:g}' for s in speeds)} µm/s only: "
+                "the later rounds build on it there, the baseline at the other speeds")  # fmt: skip
+        given = part if given is None else effects.compose(given, part)
+        base = jf.after[top["effect"]]
+        if speeds:  # the other speeds' folds start from the model without it: the before arm
+            keep = idle[:, None]
+            base = gap.Baseline(
+                base.problem,
+                torch.where(keep, jf.before.params, base.params),
+                base.t_s,
+                torch.where(keep, jf.before.force_mN, base.force_mN),
+            )
         remaining = [e for n, e in zip(arms, remaining, strict=True) if n != top["effect"]]
         if given.kind == "mechanical":  # two mechanical effects at once: not supported yet
             skipped = [e.name for e in remaining if e.kind == "mechanical"]
@@ -297,8 +319,10 @@ def _carried(jf, fit, given, iterations: int, log):
     genes of the other speeds that show it, for criterion (a)'s transfer (every speed
     shows it) or consistency refit (some do); as it is otherwise. The refit runs
     ``iterations`` of Levenberg–Marquardt (the polish's; with 0 it only picks the better of
-    its two starts). A later round starts from each fold's own joint-refit genes, not from
-    this refit's (its GA and polish refit them anyway)."""
+    its two starts). In a later round the given effect's genes are refitted with the
+    baseline genes (the model the candidate is added to), the candidate's held. A later
+    round starts from each fold's own joint-refit genes, not from this refit's (its GA and
+    polish refit them anyway)."""
     folds = jf.before.problem.folds
     speeds = [f.speed for f in folds]
     shown = gap.shown_at(fit, folds)
@@ -310,7 +334,8 @@ def _carried(jf, fit, given, iterations: int, log):
     log(f"{fit.effect}: shown at {', '.join(f'{s:g}' for s in shown)} µm/s; refitting the "
         f"baseline genes at {to} µm/s under its genes from the other speeds ...")  # fmt: skip
     held = gap.carried_genes(arm, jf.values[fit.effect], speeds, shown, given)
-    refit = joint.carried_refit(jf, fit.effect, held, iterations, log)
+    free = 0 if given is None else len(given.genes)  # the model it is added to: refitted
+    refit, held = joint.carried_refit(jf, fit.effect, held, iterations, log, free)
     return gap.with_carried(fit, arm, refit, held)
 
 
@@ -449,13 +474,18 @@ def _speed_specific_verdict(r: dict, shown: str) -> str:
     ``shown`` that show it, in words."""
     gain = r["speed_specific_reduction_pct"]
     if r["verdict"] == "accepted" and r.get("accepted_at_speeds"):
+        later = (
+            f"A later round tries the other candidates on top of it, at {shown} µm/s only."
+            if r["kind"] != "mechanical"
+            else "No later round is run on top of it (a mechanical effect at some speeds only "
+            "is not built)."
+        )
         return (
             f"As an effect of the setup it is **accepted at {shown} µm/s only**: there it "
             f"removes {gain:.1f} % of the whole held-out gap. Something of that speed (a drive "
             "resonance) or of those recordings (their session) would do it; recording the "
             "speeds interleaved in one session, and the instrument unloaded at each speed, "
-            "would tell them apart. No later round is run on top of it (composing an effect "
-            "at some speeds only is not built)."
+            f"would tell them apart. {later}"
         )
     if r["origin"] == "embryo":
         why = (
