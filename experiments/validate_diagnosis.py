@@ -8,7 +8,9 @@ per-embryo scatter and AR(1) noise like the real residuals, and one hidden effec
 implemented catalogue effect at a weak and a strong strength, and a clear one where
 experiments/absorption.py finds a strength inside the effect's bounds that the baseline
 cannot mimic; null datasets (no effect); and an effect outside the catalogue (softening
-before penetration). Each CSV then goes through experiments/diagnose.py as a user's file
+before penetration); with --beside EFFECT:STRENGTH, a second output effect at every speed
+beside each hidden one (scored apart: both must be accepted in turn, each at its own
+speeds). Each CSV then goes through experiments/diagnose.py as a user's file
 would (baseline LOOCV fit, residuals, effect refits — joint by default, --refit profile
 for the cheaper ones — and verdicts), reading nothing but the CSV. Writes
 OUT/validation.json and OUT/validation.md: the confusion matrix (injected × diagnosed,
@@ -88,6 +90,14 @@ def parse_args(argv=None):
         "records': four 80 ms intervals and one 70 ms in each cycle of five); recorded cohorts "
         "are named NAME_recorded",
     )
+    p.add_argument(
+        "--beside",
+        default="",
+        help="EFFECT:STRENGTH, an output effect (offset, sensor_filter, periodic_disturbance) "
+        "that every speed's embryos carry beside the hidden one, e.g. offset:clear; such "
+        "cohorts are named NAME_beside_EFFECT_STRENGTH and scored apart, by the effects "
+        "accepted in turn",
+    )
     add_smooth_window(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
@@ -103,6 +113,19 @@ def parse_args(argv=None):
         args.inject_speeds_list = [float(s) for s in args.inject_speeds.split(",") if s.strip()]
     except ValueError:
         p.error(f"--inject-speeds: expected comma-separated speeds, got {args.inject_speeds!r}")
+    args.beside_effect, _, args.beside_strength = args.beside.partition(":")
+    if args.beside:
+        outputs = [n for n in effects.implemented() if effects.get(n).kind == "output"]
+        if args.beside_effect not in outputs:
+            p.error(f"--beside: expected EFFECT:STRENGTH, EFFECT one of {', '.join(outputs)}; "
+                    f"got {args.beside!r}")  # fmt: skip
+        # a cohort carries it once: no cohort of it beside itself
+        args.inject_list = [n for n in args.inject_list if n != args.beside_effect]
+        if args.beside_strength not in STRENGTHS[args.beside_effect]:
+            p.error(
+                f"--beside {args.beside}: expected EFFECT:STRENGTH, STRENGTH one of "
+                f"{', '.join(STRENGTHS[args.beside_effect])}"
+            )
     check_mesh(p, "--mesh", args.mesh)
     check_smooth_window(p, args.smooth_window)
     check_minimums(
@@ -131,7 +154,8 @@ def _datasets(args):
     for name, strength in [p for p in pairs if p not in later] + later:
         values = STRENGTHS[name].get(strength)
         if values is not None:
-            out.append((f"{name}_{strength}{_at(args)}", name, strength, values))
+            beside = "_beside_" + args.beside.replace(":", "_") if args.beside else ""
+            out.append((f"{name}_{strength}{_at(args)}{beside}", name, strength, values))
     clock = "_recorded" if getattr(args, "sampling", "uniform") == "recorded" else ""
     return [
         (k, name + clock, *rest)
@@ -144,6 +168,13 @@ def _at(args) -> str:
     """A cohort name's suffix where only some speeds carry the effect (--inject-speeds)."""
     speeds = getattr(args, "inject_speeds_list", [])
     return "_at" + "+".join(f"{s:g}" for s in speeds) if speeds else ""
+
+
+def _beside(args):
+    """``(name, values)`` of the --beside effect, or None."""
+    if not args.beside:
+        return None
+    return args.beside_effect, STRENGTHS[args.beside_effect][args.beside_strength]
 
 
 def _convergence(loocv: Path, base: dict[float, torch.Tensor], device: str):
@@ -184,6 +215,7 @@ def main(argv=None) -> int:
                 noise_mN=args.noise_mN,
                 effect_speeds=(args.inject_speeds_list or None) if effect else None,
                 sampling=args.sampling,
+                beside=_beside(args) if effect else None,
             )
             frame.to_csv(csv, index=False)
         diag = out / "diag" / name
@@ -221,7 +253,12 @@ def main(argv=None) -> int:
                 "strength": strength,
                 "true": values,
                 "injected_speeds": (args.inject_speeds_list or None) if effect else None,
+                # the effect every speed carries beside it (--beside), and its genes
+                "beside": (args.beside_effect or None) if effect else None,
+                "beside_true": _beside(args)[1] if effect and args.beside else None,
                 "diagnosed": found,
+                "accepted_in_turn": report.get("accepted_in_turn", []),
+                "accepted_in_turn_at_speeds": report.get("accepted_in_turn_at_speeds", []),
                 # the speeds it was accepted at, where not every speed (a speed-specific rule)
                 "diagnosed_at_speeds": report.get("top_effect_at_speeds"),
                 "speed_specific": bool(row and row.get("speed_specific")),
@@ -248,6 +285,8 @@ def _score(cases) -> dict:
     columns = labels + ["ambiguous", "none"]
     rows = ["none"] + labels + ["softening"]
     matrix = {r: {c: 0 for c in columns} for r in rows}
+    beside = [c for c in cases if c.get("beside")]
+    cases = [c for c in cases if not c.get("beside")]  # scored apart, below
     for c in cases:
         matrix[c["injected"]][c["diagnosed"] if c["diagnosed"] in columns else "none"] += 1
     acc, at_some = {}, {}
@@ -283,6 +322,11 @@ def _score(cases) -> dict:
         )
         if partial
         else None,
+        # cohorts with a second effect at every speed (--beside): both accepted in turn,
+        # each at its own speeds
+        "found_with_beside": (sum(_found_both(c) for c in beside) / len(beside))
+        if beside
+        else None,
         "false_positive_rate_nulls": (sum(c["diagnosed"] != "none" for c in nulls) / len(nulls))
         if nulls
         else None,
@@ -292,6 +336,30 @@ def _score(cases) -> dict:
         if ooc
         else None,
     }
+
+
+def _found_both(case) -> bool:
+    """Whether a --beside cohort's report accepted, in some order, the beside effect at
+    every speed and the hidden one at exactly the speeds that carry it."""
+    turn = dict(zip(case["accepted_in_turn"], case["accepted_in_turn_at_speeds"], strict=True))
+    want = sorted(case["injected_speeds"]) if case.get("injected_speeds") else None
+    if case["beside"] not in turn or turn[case["beside"]] is not None:
+        return False
+    if case["injected"] not in turn:
+        return False
+    got = turn[case["injected"]]
+    return (sorted(got) if got else None) == want
+
+
+def _in_turn(case) -> str:
+    """The effects a report accepted in turn, each with where it was accepted."""
+    parts = [
+        name + (f" at {', '.join(f'{v:g}' for v in at)} µm/s only" if at else "")
+        for name, at in zip(
+            case["accepted_in_turn"], case["accepted_in_turn_at_speeds"], strict=True
+        )
+    ]
+    return ", then ".join(parts) or "none"
 
 
 def _where(case) -> str:
@@ -321,6 +389,8 @@ def _markdown(cases, s) -> str:
         f" (of the hits, diagnosed at some speeds only: {s['top1_hits_at_some_speeds_only']})",
         "Cohorts whose effect only some speeds carry, found at exactly those speeds: "
         f"{s['found_at_their_speeds']}",
+        "Cohorts with a second effect at every speed, both found, each at its speeds: "
+        f"{s['found_with_beside']}",
         f"False positives on nulls: {s['false_positive_rate_nulls']}",
         f"Forced attributions on the out-of-catalogue effect: {s['forced_attribution_rate_out_of_catalogue']}",
     ]
@@ -349,7 +419,20 @@ def _markdown(cases, s) -> str:
             f"{c['train_mse_blind_fit_mN2']:.3g} / {c['train_mse_generating_genes_mN2']:.3g} | "
             f"{refit} |"
         )
-    partial = [c for c in cases if c.get("injected_speeds")]
+    beside = [c for c in cases if c.get("beside")]
+    if beside:
+        lines += ["", "Cohorts with a second effect at every speed (not in the matrix above):", ""]
+        lines += [
+            f"- {c['dataset']}: {c['injected']}"
+            + (
+                " at " + ", ".join(f"{v:g}" for v in c["injected_speeds"]) + " µm/s only"
+                if c.get("injected_speeds")
+                else ""
+            )
+            + f", {c['beside']} at every speed -> accepted in turn: {_in_turn(c)}"
+            for c in beside
+        ]
+    partial = [c for c in cases if c.get("injected_speeds") and not c.get("beside")]
     if partial:
         lines += ["", "Cohorts whose effect only some speeds carry (not in the top-1 above):", ""]
         lines += [

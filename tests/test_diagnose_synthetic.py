@@ -93,6 +93,29 @@ def test_an_effect_carried_by_one_speed_only_leaves_the_other_as_the_null():
         _make("offset", {"d0": 0.0, "F0": 0.05}, effect_speeds=[150.0])
 
 
+def test_an_effect_beside_the_hidden_one_is_added_at_every_speed_before_it():
+    clean = dict(scatter=0.0, noise_mN=0.0)
+    offset = ("offset", {"d0": 0.0, "F0": 0.05})
+    ripple = {"A": 0.03, "f": 2.0, "phi": 0.5}
+    alone = _make("periodic_disturbance", ripple, effect_speeds=[120.0], **clean)
+    both = _make("periodic_disturbance", ripple, effect_speeds=[120.0], beside=offset, **clean)
+    inside = (
+        alone.groupby(["speed_um_s", "embryo"]).cumcount()
+        < alone.groupby(["speed_um_s", "embryo"])["time_ms"].transform("size") - 6
+    ) & (alone["time_ms"] > 0)
+    # A force offset at every speed, the ripple at 120 µm/s on top: the difference is the
+    # offset alone at both speeds.
+    assert np.allclose((both["force_mN"] - alone["force_mN"])[inside], 0.05, atol=1e-9)
+    # Its draws are the cohort's without it: with noise too, the difference is the offset.
+    noisy = _make("periodic_disturbance", ripple, effect_speeds=[120.0])
+    noisy_both = _make("periodic_disturbance", ripple, effect_speeds=[120.0], beside=offset)
+    assert np.allclose((noisy_both["force_mN"] - noisy["force_mN"])[inside], 0.05, atol=1e-9)
+    with pytest.raises(ValueError, match="beside 'stiffening' is mechanical"):
+        _make(None, None, beside=("stiffening", {"beta": 10.0}))
+    with pytest.raises(ValueError, match="beside 'offset' is the hidden effect itself"):
+        _make("offset", offset[1], beside=offset)
+
+
 def test_validation_scoring_counts_hits_false_positives_and_forced_attributions():
     spec = importlib.util.spec_from_file_location(
         "validate_diagnosis",
@@ -137,6 +160,25 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
     words = v._markdown(cases, s)
     assert "- offset: offset at 120 µm/s only" in words  # the all-speeds cohort, at 120 only
     assert "offset at 120 µm/s only -> diagnosed offset at 120 µm/s only" in words
+    # A cohort with an effect at every speed beside the hidden one: scored apart, found
+    # where both are accepted in turn, each at its own speeds.
+    pair = {
+        **cases[5],
+        "injected": "periodic_disturbance",
+        "beside": "offset",
+        "accepted_in_turn": ["offset", "periodic_disturbance"],
+        "accepted_in_turn_at_speeds": [None, [120.0]],
+    }
+    wrong = {**pair, "accepted_in_turn_at_speeds": [None, None]}  # the ripple at both speeds
+    alone = {**pair, "accepted_in_turn": ["offset"], "accepted_in_turn_at_speeds": [None]}
+    s2 = v._score(cases + [pair, wrong, alone])
+    assert s2["found_with_beside"] == pytest.approx(1 / 3)
+    assert s2["confusion"] == s["confusion"] and s2["top1_accuracy"] == s["top1_accuracy"]
+    words = v._markdown(cases + [pair], s2)
+    assert (
+        "periodic_disturbance at 120 µm/s only, offset at every speed -> accepted in turn: "
+        "offset, then periodic_disturbance at 120 µm/s only" in words
+    )
 
 
 def _kept_by_the_moving_average(times_ms: np.ndarray, freq_hz: float) -> float:

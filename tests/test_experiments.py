@@ -143,6 +143,32 @@ def test_validate_cohorts_keep_their_seeds_whichever_subset_is_injected(capsys):
     assert [(k, name) for k, name, *_ in recorded] == [
         (k, name + "_recorded") for k, name, *_ in clear
     ]
+    # A second effect at every speed beside the hidden one: the same seeds, named apart.
+    beside = validate._datasets(
+        validate.parse_args(
+            [
+                "--strengths",
+                "masked",
+                "--inject",
+                "periodic_disturbance",
+                "--beside",
+                "offset:clear",
+            ]
+        )
+    )
+    assert [(k, name) for k, name, *_ in beside] == [
+        (0, "null0"), (1, "null1"), (2, "periodic_disturbance_masked_beside_offset_clear"),
+    ]  # fmt: skip
+    every_beside = validate.parse_args(["--beside", "offset:clear"]).inject_list
+    assert "offset" not in every_beside and "periodic_disturbance" in every_beside
+    for bad, says in (
+        (["--beside", "stiffening:strong"], "EFFECT one of offset"),
+        (["--beside", "offset"], "STRENGTH one of weak, strong, clear"),
+        (["--beside", "offset:masked"], "STRENGTH one of weak, strong, clear"),
+    ):
+        with pytest.raises(SystemExit):
+            validate.parse_args(bad)
+        assert says in capsys.readouterr().err
     with pytest.raises(SystemExit):
         validate.parse_args(["--sampling", "hourly"])
     assert "--sampling" in capsys.readouterr().err

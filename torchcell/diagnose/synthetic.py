@@ -23,7 +23,11 @@ deformation_um, force_mN``) from baseline genes per speed, with
   gene values — an output effect applied to the simulated force, a mechanical one
   simulated (the same values in every embryo) — ``"softening"`` (outside the
   catalogue: the force eased by a fraction ``s`` over the last quarter before
-  penetration), or none.
+  penetration), or none;
+- optionally a second, output effect ``beside`` that every speed's embryos carry, applied
+  to the curve before the hidden one's transform (a touch-point error at every speed with
+  a ripple of one speed's recordings on top): the precedence of an effect at every speed
+  over one at some speeds, and the later rounds that build on either.
 """
 
 from __future__ import annotations
@@ -37,7 +41,7 @@ import numpy as np
 import pandas as pd
 import torch
 
-from torchcell.diagnose.effects import Curve, get
+from torchcell.diagnose.effects import Curve, compose, get
 from torchcell.mesh import Mesh
 from torchcell.params import B1, B2, GENES, K1, K2, KAPPA
 from torchcell.simulate import simulate
@@ -162,15 +166,25 @@ def make_dataset(
     depth_um: dict[float, tuple[float, float]] | None = None,
     effect_speeds: Sequence[float] | None = None,
     sampling: str = "uniform",
+    beside: tuple[str, dict[str, float]] | None = None,
 ) -> pd.DataFrame:
     """A cohort of ``n_embryos`` per speed of ``base_genes`` (``{speed: [7]}``) with the
     hidden ``effect`` at ``values`` (module docstring); penetration depths per speed drawn
     from ``depth_um`` (``{speed: (mean, sd)}`` in µm; default the real data's,
     :data:`DEPTH_UM`). ``effect_speeds``: the speeds whose embryos carry the effect
     (default every speed; the others are made at its null, with the same random draws).
-    ``sampling``: the clock of the samples, one of :data:`SAMPLINGS`."""
+    ``sampling``: the clock of the samples, one of :data:`SAMPLINGS`. ``beside``: ``(name,
+    values)`` of an output effect that every speed's embryos carry as well (module
+    docstring); it draws nothing, so the cohort's random draws are those without it."""
     if sampling not in SAMPLINGS:
         raise ValueError(f"make_dataset: sampling {sampling!r}; expected one of {SAMPLINGS}")
+    second = None if beside is None else get(beside[0])
+    if second is not None and second.kind != "output":
+        raise ValueError(
+            f"make_dataset: beside {second.name!r} is {second.kind}; expected an output effect"
+        )
+    if second is not None and effect == second.name:
+        raise ValueError(f"make_dataset: beside {second.name!r} is the hidden effect itself")
     rng = np.random.default_rng(seed)
     speeds = sorted(base_genes)
     if effect_speeds is not None and not set(effect_speeds) <= set(speeds):
@@ -196,6 +210,10 @@ def make_dataset(
             at = torch.tensor([s in carries for s in speed_of])[:, None]
             own = torch.where(at, hidden_values, hidden.null())
             params = torch.cat([params, hidden.mechanics(own)], 1)
+    if second is not None:
+        beside_values = torch.tensor(
+            [[beside[1][g.name] for g in second.genes]], dtype=torch.float64
+        )
     t_end = max(d / s for d, s in zip(depth_of, speed_of, strict=True)) * 1.1
     t = torch.arange(0, math.ceil(t_end / dt) + 1, dtype=torch.float64) * dt
     speed_t = torch.tensor(speed_of, dtype=torch.float64)
@@ -209,8 +227,12 @@ def make_dataset(
         for k in range(1, len(d)):
             noise[k] = phi * noise[k - 1] + math.sqrt(1 - phi**2) * rng.standard_normal()
         curve = Curve(speed, t, force_all[i], torch.tensor(d))  # NaN after a failure
+        parts = [] if second is None else [(second, beside_values)]
         if hidden is not None and hidden.kind == "output" and speed in carries:
-            f = hidden.apply(curve, hidden_values)[0].numpy()
+            parts.append((hidden, hidden_values))
+        if parts:  # an output effect, or the beside one and then it
+            made = parts[0][0] if len(parts) == 1 else compose(parts[0][0], parts[1][0])
+            f = made.apply(curve, torch.cat([v for _, v in parts], 1))[0].numpy()
         else:  # no effect, a mechanical one (already in the simulation) or the softening
             f = np.interp(d, speed * t.numpy(), curve.force_mN.numpy())
         failed = ~np.isfinite(f[:n_in])
