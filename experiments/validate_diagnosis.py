@@ -261,6 +261,8 @@ def main(argv=None) -> int:
                 "accepted_in_turn_at_speeds": report.get("accepted_in_turn_at_speeds", []),
                 # the speeds it was accepted at, where not every speed (a speed-specific rule)
                 "diagnosed_at_speeds": report.get("top_effect_at_speeds"),
+                # every speed, some speeds, or undetermined (older reports: not given)
+                "diagnosed_scope": report.get("top_effect_scope"),
                 "speed_specific": bool(row and row.get("speed_specific")),
                 "smooth_window": report.get("smooth_window", 5),  # older reports: the default
                 "sampling": args.sampling,
@@ -319,6 +321,13 @@ def _score(cases) -> dict:
                 for c in partial
             )
             / len(partial)
+        )
+        if partial
+        else None,
+        # of those, found but with where it acts left undetermined by the data (a count)
+        "found_scope_undetermined": sum(
+            c["diagnosed"] == c["injected"] and c.get("diagnosed_scope") == "undetermined"
+            for c in partial
         )
         if partial
         else None,
@@ -388,7 +397,8 @@ def _markdown(cases, s) -> str:
         f"Top-1 accuracy (cohorts whose every speed carries the effect): {s['top1_accuracy']}"
         f" (of the hits, diagnosed at some speeds only: {s['top1_hits_at_some_speeds_only']})",
         "Cohorts whose effect only some speeds carry, found at exactly those speeds: "
-        f"{s['found_at_their_speeds']}",
+        f"{s['found_at_their_speeds']} (found, where it acts undetermined: "
+        f"{s['found_scope_undetermined']})",
         "Cohorts with a second effect at every speed, both found, each at its speeds: "
         f"{s['found_with_beside']}",
         f"False positives on nulls: {s['false_positive_rate_nulls']}",
@@ -441,6 +451,7 @@ def _markdown(cases, s) -> str:
             + f" µm/s only -> diagnosed {c['diagnosed']}"
             + _where(c)
             + ("; named speed-specific" if c["speed_specific"] else "")
+            + ("; where it acts undetermined" if c.get("diagnosed_scope") == "undetermined" else "")
             for c in partial
         ]
     return "\n".join(lines) + "\n"

@@ -468,6 +468,12 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     assert "carried_reduction_pct" not in takes_it["per_speed"]["100"]
     (line,) = report._ranking_table([takes_it])[2:]
     assert "accepted (shown at 100 µm/s only)" in line and "not asked" in line
+    # An offset (of the setup) shown at 100 µm/s, neither shown nor refuted at 120: where it
+    # acts the data leave open, and the report says so; the verdict stands.
+    assert takes_it["scope"] == "undetermined"
+    (words,) = [x for x in report._undetermined_lines([takes_it]) if x]
+    assert "**Where offset acts is undetermined**: it is shown at 100 µm/s only" in words
+    assert "at 120 µm/s its genes neither gain nor lose" in words
     refutes = judged([0.103] * 6)  # a 3 % loss on every embryo: the data speak against it
     assert "rises by more than 1 %" in refutes["shared_failed"]
     assert refutes["per_speed"]["120"]["carried_loss_p_value"] == pytest.approx(1 / 64)
@@ -478,7 +484,8 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     # An offset is of the setup, which the sessions recording each speed need not share: it
     # is accepted at 100 µm/s only, with the gain of the effect there and not at 120 µm/s.
     assert refutes["verdict"] == "accepted" and refutes["failed"] is None
-    assert refutes["accepted_at_speeds"] == [100.0]
+    assert refutes["accepted_at_speeds"] == [100.0] and refutes["scope"] == "some speeds"
+    assert report._undetermined_lines([refutes]) == []
     assert refutes["heldout_rmse_after_mN"] == pytest.approx(0.075)
     assert refutes["reduction_pct"] == pytest.approx(25.0)
     # The shared model's own 120 µm/s prediction (0.5 % better there, too little to show)
@@ -523,6 +530,16 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     )
     assert one_embryo["per_speed"]["120"]["carried_loss_p_value"] == pytest.approx(0.5)
     assert one_embryo["verdict"] == "accepted"
+    # The same acceptance for an effect of the embryo acts at every speed: its mechanics do
+    # not change with the session.
+    embryo = dataclasses.replace(
+        shown_at_100,
+        effect="stiffening",
+        params=np.zeros((12, 1)),
+        test_carried=np.array([np.nan] * 6 + [0.1005] * 6),
+    )
+    embryo = gap.judge([embryo], folds, effects.REGISTRY)[0]
+    assert embryo["verdict"] == "accepted" and embryo["scope"] == "every speed"
     # With four embryos at 120 µm/s the test can never reach p 0.05 (1/16 at best): there a
     # loss over 1 % refutes as it did before the test, even a uniform 3 % one (p 1/16).
     fit = dataclasses.replace(shown_at_100, test_carried=np.array([np.nan] * 6 + [0.103] * 6))
@@ -572,6 +589,7 @@ def test_an_effect_accepted_at_every_speed_comes_before_one_accepted_at_some_spe
     ranking = gap.judge([one_speed, every], folds, effects.REGISTRY)
     by = {r["effect"]: r for r in ranking}
     assert by["offset"]["verdict"] == "accepted" and by["offset"]["accepted_at_speeds"] is None
+    assert by["offset"]["scope"] == "every speed" and by["sensor_filter"]["scope"] is None
     assert [r["effect"] for r in ranking] == ["sensor_filter", "offset"]  # ranked by gain
     filt = by["sensor_filter"]
     assert (

@@ -154,6 +154,9 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
     assert s["top1_accuracy"]["strong"] == pytest.approx(0.5)
     assert s["top1_hits_at_some_speeds_only"]["strong"] == 1
     assert s["found_at_their_speeds"] == pytest.approx(0.5)
+    assert s["found_scope_undetermined"] == 0
+    cases[-1]["diagnosed_scope"] = "undetermined"  # found at every speed, as the data allow
+    assert v._score(cases)["found_scope_undetermined"] == 1
     for c in cases:
         c.update(dataset=c["injected"], true=None, recovered=None, speed_specific=False)
         c.update(smooth_window=5, train_mse_blind_fit_mN2=1.0, train_mse_generating_genes_mN2=1.0)

@@ -98,8 +98,14 @@ session, so it stays rejected. (Rule set after the real 120 µm/s ripple and one
 carrying it at 120 µm/s only were found speed-specific, before the cohorts that checked
 it; see the README.) An effect whose gain is within ``ambiguity_ratio`` (relative) of the
 top one's makes both ``ambiguous``, each naming the other and the experiment that would
-separate them. :func:`judge` is one round; the report re-judges what remains on top of an
-effect accepted at every speed (:func:`torchcell.diagnose.report._joint_rounds`).
+separate them. An accepted effect's ``scope`` says where it acts as far as the data say
+(:func:`_scope`): ``"every speed"``, ``"some speeds"`` (the speed-specific acceptance), or
+``"undetermined"`` for an effect of the setup shown at some speeds and neither shown nor
+refuted at the others, which one model for every speed and one for the showing speeds fit
+alike (the seed-17 one-speed offset cohort; words only, set before the cohorts that use
+it). :func:`judge` is one round; the report re-judges what remains on top of the accepted
+effect (one accepted at some speeds only acting at those speeds only,
+:func:`torchcell.diagnose.effects.at_speeds`; :func:`torchcell.diagnose.report._joint_rounds`).
 """
 
 from __future__ import annotations
@@ -946,6 +952,22 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 frozenset({r["effect"], other["effect"]}), "a targeted experiment"
             )
     for r in rows:
+        r["scope"] = _scope(r, speeds) if r["verdict"] == "accepted" else None
         if r["verdict"] == "accepted":
             r["accepted_at_speeds"] = r["gain_at_speeds"]
     return rows
+
+
+def _scope(row: dict, speeds) -> str:
+    """Where an accepted effect acts, as far as the data say: ``"every speed"`` (shown at
+    every speed, or an effect of the embryo, whose mechanics do not change with the
+    recording session), ``"some speeds"`` (an effect of the setup refuted at the others:
+    ``gain_at_speeds``), or ``"undetermined"``: of the setup, shown at some speeds, and at
+    the others neither shown nor refuted (their baseline genes take it up at the strength
+    the showing speeds found), so that one model for every speed and one for the showing
+    speeds alone fit these data alike. The verdict does not depend on it."""
+    if row["gain_at_speeds"]:
+        return "some speeds"
+    if len(row["shown_at_speeds"]) == len(speeds) or row["origin"] == "embryo":
+        return "every speed"
+    return "undetermined"

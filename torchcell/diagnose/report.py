@@ -181,10 +181,13 @@ def diagnose(
         "top_effect": accepted[0]["effect"] if accepted else None,
         # the speeds it is accepted at, where not every speed (gap.judge's speed-specific rule)
         "top_effect_at_speeds": accepted[0].get("accepted_at_speeds") if accepted else None,
+        # where it acts as far as the data say: every speed, some speeds, or undetermined
+        "top_effect_scope": accepted[0]["scope"] if accepted else None,
         "ranking": ranking,
         "accepted_in_turn": [r["effect"].split("+")[-1] for r in accepted[:1] + added],
         # per entry, the speeds it is accepted at where not every speed
         "accepted_in_turn_at_speeds": [r.get("accepted_at_speeds") for r in accepted[:1] + added],
+        "accepted_in_turn_scope": [r["scope"] for r in accepted[:1] + added],
         "later_rounds": later_rounds,
         "not_tested": not_tested,
         "detectability": visibility,
@@ -464,6 +467,27 @@ def _visible_cell(row: dict) -> str:
     return "at " + ", ".join(f"{s:g}" for s in at) + " µm/s" if at else "yes"
 
 
+def _undetermined_lines(ranking) -> list[str]:
+    """Words for an accepted effect whose scope the data leave open (``scope``
+    "undetermined", :func:`torchcell.diagnose.gap._scope`)."""
+    out = []
+    for r in ranking:
+        if r.get("scope") != "undetermined":
+            continue
+        shown = ", ".join(f"{s:g}" for s in r["shown_at_speeds"])
+        others = ", ".join(s for s, v in r["per_speed"].items() if not v["shows_effect"])
+        out += [
+            f"**Where {r['effect']} acts is undetermined**: it is shown at {shown} µm/s only; "
+            f"at {others} µm/s its genes neither gain nor lose beyond the limits, the baseline "
+            "genes there taking it up, so one model for every speed (accepted, as in the "
+            f"table) and one for {shown} µm/s alone fit these data alike. As an effect of the "
+            f"setup it may be of the {shown} µm/s recordings only; recording the speeds "
+            "interleaved in one session would tell.",
+            "",
+        ]
+    return ["", *out] if out else []
+
+
 def where_accepted(speeds) -> str:
     """`` (at SPEEDS µm/s only)`` for an acceptance at some speeds only, else ``""``."""
     return f" (at {', '.join(f'{s:g}' for s in speeds)} µm/s only)" if speeds else ""
@@ -582,14 +606,17 @@ def _markdown(payload, report, raw_ripple) -> str:
         else "**No candidate is accepted**: none explains the held-out gap.",
         "",
     ]
+    lines += _undetermined_lines(payload["ranking"])
     for k, rnd in enumerate(payload["later_rounds"], start=2):
+        at = " (NAME@SPEEDS: that effect at those speeds only)" if "@" in rnd["given"] else ""
         lines += [
             f"### Round {k}: the remaining candidates on top of {rnd['given']}",
             "",
-            f"The before model is the baseline with {rnd['given']}, refitted; each arm adds "
-            "one candidate on top (same criteria).",
+            f"The before model is the baseline with {rnd['given']}{at}, refitted; each arm "
+            "adds one candidate on top (same criteria).",
             "",
             *_ranking_table(rnd["ranking"]),
+            *_undetermined_lines(rnd["ranking"]),
             "",
         ]
     if payload["later_rounds"]:
