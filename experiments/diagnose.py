@@ -135,6 +135,12 @@ def main(argv=None) -> int:
         return 2
     where = where_accepted(payload["top_effect_at_speeds"])
     log(f"top effect: {payload['top_effect']}{where}; report in {args.out}/report.md")
+    turns = payload["accepted_in_turn"], payload["accepted_in_turn_at_speeds"]
+    if len(turns[0]) > 1:
+        log(
+            "accepted in turn: "
+            + ", then ".join(n + where_accepted(s) for n, s in zip(*turns, strict=True))
+        )
     return 0
 
 
