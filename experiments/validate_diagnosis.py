@@ -36,6 +36,7 @@ from torchcell.diagnose import effects, gap
 from torchcell.diagnose.report import REFITS, diagnose
 from torchcell.diagnose.synthetic import (
     COHORTS_ADDED_LATER,
+    OUT_OF_CATALOGUE,
     SAMPLINGS,
     STRENGTHS,
     generating_genes,
@@ -94,7 +95,8 @@ def parse_args(argv=None):
         "--beside",
         default="",
         help="EFFECT:STRENGTH, an output effect (offset, sensor_filter, periodic_disturbance) "
-        "that every speed's embryos carry beside the hidden one, e.g. offset:clear; such "
+        "that every speed's embryos carry beside the hidden catalogue effect, e.g. "
+        "offset:clear (no softening cohort is made with it); such "
         "cohorts are named NAME_beside_EFFECT_STRENGTH and scored apart, by the effects "
         "accepted in turn",
     )
@@ -119,8 +121,11 @@ def parse_args(argv=None):
         if args.beside_effect not in outputs:
             p.error(f"--beside: expected EFFECT:STRENGTH, EFFECT one of {', '.join(outputs)}; "
                     f"got {args.beside!r}")  # fmt: skip
-        # a cohort carries it once: no cohort of it beside itself
-        args.inject_list = [n for n in args.inject_list if n != args.beside_effect]
+        # a cohort carries it once: no cohort of it beside itself; and beside catalogue
+        # effects only (an out-of-catalogue one is scored by its forced attributions)
+        args.inject_list = [
+            n for n in args.inject_list if n != args.beside_effect and n not in OUT_OF_CATALOGUE
+        ]
         if args.beside_strength not in STRENGTHS[args.beside_effect]:
             p.error(
                 f"--beside {args.beside}: expected EFFECT:STRENGTH, STRENGTH one of "

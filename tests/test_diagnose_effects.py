@@ -380,6 +380,8 @@ def test_a_gene_acting_at_some_speeds_only_is_summarised_over_their_folds():
     at_120 = effects.at_speeds(effects.get("offset"), [120.0])
     folds = [SimpleNamespace(speed=s) for s in (100.0, 100.0, 120.0, 120.0)]
     assert gap._acting(at_120.genes[0], folds, [0, 1, 2, 3]) == [2, 3]
+    # Beside a candidate shown at 100 µm/s only: its own speeds' folds, not none.
+    assert gap._acting(at_120.genes[0], folds, [0, 1]) == [2, 3]
     assert gap._acting(effects.get("offset").genes[0], folds, [0, 2]) == [0, 2]
 
 
@@ -506,15 +508,19 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     assert "removes 25.0 % of the whole held-out gap" in words
     (line,) = report._ranking_table([refutes])[2:]
     assert "accepted (its gain here with the effect at 100 µm/s only: speed-specific" in line
+
     # The same numbers for an effect of the embryo: its mechanics do not change with the
     # session, so the speeds' disagreement rejects it.
-    stiff = dataclasses.replace(
-        shown_at_100,
-        effect="stiffening",
-        params=np.zeros((12, 1)),
-        test_carried=np.array([np.nan] * 6 + [0.103] * 6),
-    )
-    stiff = gap.judge([stiff], folds, effects.REGISTRY)[0]
+    def stiffening(carried):  # the same fit, as an effect of the embryo
+        fit = dataclasses.replace(
+            shown_at_100,
+            effect="stiffening",
+            params=np.zeros((12, 1)),
+            test_carried=np.array([np.nan] * 6 + carried),
+        )
+        return gap.judge([fit], folds, effects.REGISTRY)[0]
+
+    stiff = stiffening([0.103] * 6)
     assert stiff["verdict"] == "rejected" and "rises by more than 1 %" in stiff["failed"]
     assert stiff["speed_specific"] and stiff["accepted_at_speeds"] is None
     assert stiff["reduction_pct"] == pytest.approx(stiff["shared_reduction_pct"])
@@ -532,13 +538,7 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     assert one_embryo["verdict"] == "accepted"
     # The same acceptance for an effect of the embryo acts at every speed: its mechanics do
     # not change with the session.
-    embryo = dataclasses.replace(
-        shown_at_100,
-        effect="stiffening",
-        params=np.zeros((12, 1)),
-        test_carried=np.array([np.nan] * 6 + [0.1005] * 6),
-    )
-    embryo = gap.judge([embryo], folds, effects.REGISTRY)[0]
+    embryo = stiffening([0.1005] * 6)
     assert embryo["verdict"] == "accepted" and embryo["scope"] == "every speed"
     # With four embryos at 120 µm/s the test can never reach p 0.05 (1/16 at best): there a
     # loss over 1 % refutes as it did before the test, even a uniform 3 % one (p 1/16).

@@ -587,3 +587,25 @@ def test_a_composed_offset_at_its_bound_reads_no_further_than_the_simulation_wen
     curve = effects.Curve(SPEED, t, force[0], torch.as_tensor(folds[0].grid))
     values = torch.tensor([[-30.0, 0.0, 0.05]]).double()
     assert torch.isfinite(arm.apply(curve, values)).all()
+
+
+def test_a_later_rounds_carried_refit_refits_the_given_effect_and_holds_the_candidate():
+    folds = folds_of(_truth, 5) + folds_of(_truth, 5, 120.0)
+    base = _absorbed_baseline(folds)
+    arm = effects.compose(effects.get("offset"), effects.get("sensor_filter"))
+    # The given offset's genes half-way to the planted ones; the candidate's filter on
+    # (the truth has none), held.
+    held = torch.tensor([[10.0, 0.01, 0.05]] * 10, dtype=torch.float64)
+    ones = torch.ones(10, dtype=torch.float64)
+    jf = joint.JointFit(
+        base, {arm.name: base}, {arm.name: held}, {None: ones, arm.name: ones}, {},
+        {arm.name: arm},
+    )  # fmt: skip
+    refit, kept = joint.carried_refit(jf, arm.name, held, 15, _quiet, free=2)
+    assert torch.equal(kept[:, 2], held[:, 2])  # the candidate's gene as carried
+    # The given offset moves toward the planted one (short of it: its shift takes up some
+    # of the held filter's lag).
+    assert (kept[:, 0] > 14.0).all() and ((kept[:, 1] - F0).abs() < 0.005).all()
+    # Held with it (the first round's rule), the offset stays where it was carried.
+    _, stuck = joint.carried_refit(jf, arm.name, held, 15, _quiet)
+    assert torch.equal(stuck, held)

@@ -199,8 +199,7 @@ def test_the_carried_refit_moves_the_baseline_genes_under_the_held_effect():
     held = gap.carried_genes(stiff, values, speeds, [100.0])
     assert torch.equal(held, torch.full((10, 1), TRUE_BETA, dtype=torch.float64))
     quiet = lambda *_: None  # noqa: E731
-    refit, kept = joint.carried_refit(jf, "stiffening", held, iterations=15, log=quiet)
-    assert torch.equal(kept, held)  # no given effect: every effect gene stays held
+    refit, _ = joint.carried_refit(jf, "stiffening", held, iterations=15, log=quiet)
     # Under the true β the power law's genes go back to the truth's in every fold ...
     assert torch.allclose(refit.params[:, 0], torch.tensor(TRUE_A).double(), rtol=0.02)
     assert torch.allclose(refit.params[:, 1], torch.tensor(TRUE_P).double(), rtol=0.02)

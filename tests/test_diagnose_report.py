@@ -102,7 +102,10 @@ def test_the_words_for_an_effect_accepted_at_some_speeds_say_whether_a_later_rou
         "speed_specific_reduction_pct": 25.0,
     }
     output = report._speed_specific_verdict({**row, "kind": "output", "origin": "setup"}, "120")
-    assert "accepted at 120 µm/s only" in output and "A later round tries" in output
+    assert (
+        "accepted at 120 µm/s only" in output
+        and "Any later round tries the remaining candidates" in output
+    )
     mechanical = report._speed_specific_verdict(
         {**row, "kind": "mechanical", "origin": "setup"}, "120"
     )

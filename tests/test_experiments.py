@@ -161,6 +161,7 @@ def test_validate_cohorts_keep_their_seeds_whichever_subset_is_injected(capsys):
     ]  # fmt: skip
     every_beside = validate.parse_args(["--beside", "offset:clear"]).inject_list
     assert "offset" not in every_beside and "periodic_disturbance" in every_beside
+    assert "softening" not in every_beside
     for bad, says in (
         (["--beside", "stiffening:strong"], "EFFECT one of offset"),
         (["--beside", "offset"], "STRENGTH one of weak, strong, clear"),

@@ -775,10 +775,13 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
 
 def _acting(gene, folds, at: list[int]) -> list[int]:
     """The folds of ``at`` whose speed ``gene`` acts at (a given effect's, accepted at some
-    speeds only, :func:`torchcell.diagnose.effects.at_speeds`, is idle at the others)."""
+    speeds only, :func:`torchcell.diagnose.effects.at_speeds`, is idle at the others); all
+    the folds it acts at where none of ``at`` is one (the candidate beside it shown at other
+    speeds only)."""
     if gene.speeds is None:
         return at
-    return [k for k in at if any(math.isclose(folds[k].speed, s) for s in gene.speeds)]
+    acts = [k for k, f in enumerate(folds) if any(math.isclose(f.speed, s) for s in gene.speeds)]
+    return [k for k in at if k in acts] or acts
 
 
 def _at_bound(genes, medians, tol: float = 0.01) -> dict[str, str]:

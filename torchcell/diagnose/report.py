@@ -295,6 +295,8 @@ def _joint_rounds(
             idle = torch.tensor([f.speed not in speeds for f in base.problem.folds])
             n_prev = given_values.shape[1] - len(part.genes)
             given_values[idle, n_prev:] = part.null(int(idle.sum())).to(given_values)
+            if n_prev:  # the effects accepted before it: as the before arm has them there
+                given_values[idle, :n_prev] = jf.values[None][idle].to(given_values)
             log(f"{top['effect']} accepted at {', '.join(f'{s:g}' for s in speeds)} µm/s only: "
                 "the later rounds build on it there, the baseline at the other speeds")  # fmt: skip
         given = part if given is None else effects.compose(given, part)
@@ -499,7 +501,8 @@ def _speed_specific_verdict(r: dict, shown: str) -> str:
     gain = r["speed_specific_reduction_pct"]
     if r["verdict"] == "accepted" and r.get("accepted_at_speeds"):
         later = (
-            f"A later round tries the other candidates on top of it, at {shown} µm/s only."
+            "Any later round tries the remaining candidates on top of the model with it at "
+            f"{shown} µm/s only."
             if r["kind"] != "mechanical"
             else "No later round is run on top of it (a mechanical effect at some speeds only "
             "is not built)."
