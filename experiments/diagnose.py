@@ -28,7 +28,7 @@ import time
 
 from torchcell.cli import add_smooth_window, check_mesh, check_minimums, check_smooth_window
 from torchcell.diagnose import effects
-from torchcell.diagnose.report import REFITS, diagnose, where_accepted
+from torchcell.diagnose.report import REFITS, diagnose, in_turn, where_accepted
 
 
 def parse_args(argv=None):
@@ -135,12 +135,8 @@ def main(argv=None) -> int:
         return 2
     where = where_accepted(payload["top_effect_at_speeds"])
     log(f"top effect: {payload['top_effect']}{where}; report in {args.out}/report.md")
-    turns = payload["accepted_in_turn"], payload["accepted_in_turn_at_speeds"]
-    if len(turns[0]) > 1:
-        log(
-            "accepted in turn: "
-            + ", then ".join(n + where_accepted(s) for n, s in zip(*turns, strict=True))
-        )
+    if len(payload["accepted_in_turn"]) > 1:
+        log("accepted in turn: " + ", then ".join(in_turn(payload)))
     return 0
 
 

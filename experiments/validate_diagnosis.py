@@ -365,21 +365,20 @@ def _found_both(case) -> bool:
     return (sorted(got) if got else None) == want
 
 
+def _only_at(speeds) -> str:
+    """`` at SPEEDS µm/s only`` for some speeds, ``""`` for None (every speed)."""
+    return f" at {', '.join(f'{v:g}' for v in speeds)} µm/s only" if speeds else ""
+
+
 def _in_turn(case) -> str:
     """The effects a report accepted in turn, each with where it was accepted."""
-    parts = [
-        name + (f" at {', '.join(f'{v:g}' for v in at)} µm/s only" if at else "")
-        for name, at in zip(
-            case["accepted_in_turn"], case["accepted_in_turn_at_speeds"], strict=True
-        )
-    ]
-    return ", then ".join(parts) or "none"
+    turns = zip(case["accepted_in_turn"], case["accepted_in_turn_at_speeds"], strict=True)
+    return ", then ".join(name + _only_at(at) for name, at in turns) or "none"
 
 
 def _where(case) -> str:
     """`` at SPEEDS µm/s only`` where the diagnosis accepted its effect at some speeds only."""
-    at = case.get("diagnosed_at_speeds")
-    return f" at {', '.join(f'{v:g}' for v in at)} µm/s only" if at else ""
+    return _only_at(case.get("diagnosed_at_speeds"))
 
 
 def _markdown(cases, s) -> str:
@@ -438,22 +437,16 @@ def _markdown(cases, s) -> str:
     if beside:
         lines += ["", "Cohorts with a second effect at every speed (not in the matrix above):", ""]
         lines += [
-            f"- {c['dataset']}: {c['injected']}"
-            + (
-                " at " + ", ".join(f"{v:g}" for v in c["injected_speeds"]) + " µm/s only"
-                if c.get("injected_speeds")
-                else ""
-            )
-            + f", {c['beside']} at every speed -> accepted in turn: {_in_turn(c)}"
+            f"- {c['dataset']}: {c['injected']}{_only_at(c.get('injected_speeds'))}, "
+            f"{c['beside']} at every speed -> accepted in turn: {_in_turn(c)}"
             for c in beside
         ]
     partial = [c for c in cases if c.get("injected_speeds") and not c.get("beside")]
     if partial:
         lines += ["", "Cohorts whose effect only some speeds carry (not in the top-1 above):", ""]
         lines += [
-            f"- {c['dataset']}: {c['injected']} at "
-            + ", ".join(f"{v:g}" for v in c["injected_speeds"])
-            + f" µm/s only -> diagnosed {c['diagnosed']}"
+            f"- {c['dataset']}: {c['injected']}{_only_at(c['injected_speeds'])}"
+            + f" -> diagnosed {c['diagnosed']}"
             + _where(c)
             + ("; named speed-specific" if c["speed_specific"] else "")
             + ("; where it acts undetermined" if c.get("diagnosed_scope") == "undetermined" else "")

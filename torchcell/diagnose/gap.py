@@ -681,7 +681,6 @@ def _unsmoothed_amplitude(fit: EffectFit, genes, folds, at) -> float | None:
     (:func:`torchcell.data.moving_average_gain`). Folds whose frequency the average all
     but removes (gain under 0.1) are left out; ``None`` if that is every fold."""
     names = [g.name for g in genes]
-    at = _acting(genes[names.index("A")], folds, at)
     interval = median_interval_s([f.test for f in folds])
     window = folds[0].smooth_window
     amp, freq = fit.params[at, names.index("A")], fit.params[at, names.index("f")]

@@ -290,6 +290,7 @@ def _joint_rounds(
             log(f"{top['effect']} accepted at some speeds only, and mechanical: no later round")
             break
         given_values = jf.values[top["effect"]].clone()
+        base = jf.after[top["effect"]]
         if speeds:
             part = effects.at_speeds(part, speeds)
             idle = torch.tensor([f.speed not in speeds for f in base.problem.folds])
@@ -297,11 +298,7 @@ def _joint_rounds(
             given_values[idle, n_prev:] = part.null(int(idle.sum())).to(given_values)
             if n_prev:  # the effects accepted before it: as the before arm has them there
                 given_values[idle, :n_prev] = jf.values[None][idle].to(given_values)
-            log(f"{top['effect']} accepted at {', '.join(f'{s:g}' for s in speeds)} µm/s only: "
-                "the later rounds build on it there, the baseline at the other speeds")  # fmt: skip
-        given = part if given is None else effects.compose(given, part)
-        base = jf.after[top["effect"]]
-        if speeds:  # the other speeds' folds start from the model without it: the before arm
+            # the other speeds' folds start from the model without it: the before arm
             keep = idle[:, None]
             base = gap.Baseline(
                 base.problem,
@@ -309,6 +306,9 @@ def _joint_rounds(
                 base.t_s,
                 torch.where(keep, jf.before.force_mN, base.force_mN),
             )
+            log(f"{top['effect']} accepted at {', '.join(f'{s:g}' for s in speeds)} µm/s only: "
+                "the later rounds build on it there, the baseline at the other speeds")  # fmt: skip
+        given = part if given is None else effects.compose(given, part)
         remaining = [e for n, e in zip(arms, remaining, strict=True) if n != top["effect"]]
         if given.kind == "mechanical":  # two mechanical effects at once: not supported yet
             skipped = [e.name for e in remaining if e.kind == "mechanical"]
@@ -495,6 +495,12 @@ def where_accepted(speeds) -> str:
     return f" (at {', '.join(f'{s:g}' for s in speeds)} µm/s only)" if speeds else ""
 
 
+def in_turn(payload: dict) -> list[str]:
+    """The effects a report accepted in turn, each with :func:`where_accepted`."""
+    turns = zip(payload["accepted_in_turn"], payload["accepted_in_turn_at_speeds"], strict=True)
+    return [name + where_accepted(at) for name, at in turns]
+
+
 def _speed_specific_verdict(r: dict, shown: str) -> str:
     """What became of a speed-specific effect (``r``, a ranking row) at the speeds
     ``shown`` that show it, in words."""
@@ -623,13 +629,7 @@ def _markdown(payload, report, raw_ripple) -> str:
             "",
         ]
     if payload["later_rounds"]:
-        turns = [
-            n + where_accepted(s)
-            for n, s in zip(
-                payload["accepted_in_turn"], payload["accepted_in_turn_at_speeds"], strict=True
-            )
-        ]
-        lines += [f"Accepted in turn: {', '.join(turns)}.", ""]
+        lines += [f"Accepted in turn: {', '.join(in_turn(payload))}.", ""]
     if payload["not_tested"]:
         lines += [
             "Not tested: "
