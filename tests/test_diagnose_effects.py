@@ -230,6 +230,47 @@ def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected(
     assert folded["verdict"] == "rejected" and "went non-finite" in folded["failed"]
 
 
+def test_the_signature_is_not_asked_at_a_speed_the_effect_improves_only_weakly():
+    # Shown at both speeds and carried: 10 % at 100 µm/s, its residual flattened there, and
+    # a gain at 120 µm/s whose residual keeps its shape (the signature does not fall).
+    folds, fit = _two_speed_offset_fit()
+
+    def judged(after_120):
+        after = np.array([0.09] * 6 + [after_120] * 6)
+        kept = fit.residual_after[:6] + fit.residual_before[6:]
+        weak = dataclasses.replace(
+            fit,
+            test_rmse_after=after,
+            test_transfer=after,
+            test_carried=after,
+            residual_after=kept,
+        )
+        return gap.judge([weak], folds, effects.REGISTRY)[0]
+
+    weak = judged(0.0985)  # 1.5 %, under a quarter of the 10 %: (c) judged at 100 alone
+    assert weak["shown_at_speeds"] == [100.0, 120.0]
+    assert weak["per_speed"]["120"]["signature_drop_pct"] == pytest.approx(0.0)
+    assert [v["signature_asked"] for v in weak["per_speed"].values()] == [True, False]
+    assert weak["verdict"] == "accepted" and weak["scope"] == "every speed"
+    (line,) = report._ranking_table([weak])[2:]
+    assert "120: 1.5 %" in line and "0 % (not asked: the gain here is weak)" in line
+    strong = judged(0.097)  # 3 %, over a quarter: asked there, and it fails there
+    assert all(v["signature_asked"] for v in strong["per_speed"].values())
+    assert strong["verdict"] == "rejected"
+    assert strong["failed"] == "(c) residual signature fell by less than 20 % at 120 µm/s"
+    # A signature that does not fall where the gain is largest fails, whatever the others do.
+    flat_120 = fit.residual_before[:6] + fit.residual_after[6:]
+    inverted = dataclasses.replace(
+        fit,
+        test_rmse_after=np.array([0.09] * 6 + [0.0985] * 6),
+        test_transfer=np.full(12, 0.09),
+        test_carried=np.full(12, 0.09),
+        residual_after=flat_120,
+    )
+    inverted = gap.judge([inverted], folds, effects.REGISTRY)[0]
+    assert inverted["failed"] == "(c) residual signature fell by less than 20 % at 100 µm/s"
+
+
 def test_each_speed_is_given_the_median_genes_of_the_other_speeds_that_show_the_effect():
     ripple = effects.get("periodic_disturbance")
     speeds = [100.0] * 3 + [120.0] * 3

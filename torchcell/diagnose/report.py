@@ -413,8 +413,12 @@ def _speed_cell(speed: str, v: dict, refitted: bool) -> str:
         carried = raw + (", not asked" if refitted else "")
     p = v.get("heldout_p_value")  # (older reports: no paired test)
     paired = "" if p is None else f", paired p {p:.2g}"
+    # (c) is not asked where the effect shows too weakly (gap._signature_speeds); older
+    # reports do not say
+    weak = "" if v.get("signature_asked", True) else " (not asked: the gain here is weak)"
     return (
-        f"{speed}: {v['reduction_pct']:.1f} %{paired} ({carried}), {v['signature_drop_pct']:.0f} %"
+        f"{speed}: {v['reduction_pct']:.1f} %{paired} ({carried}), "
+        f"{v['signature_drop_pct']:.0f} %{weak}"
     )
 
 
