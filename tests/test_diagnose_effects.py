@@ -606,6 +606,32 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     assert failed["verdict"] == "rejected" and "prediction failed" in failed["failed"]
 
 
+def test_an_ambiguous_pair_shown_at_one_speed_and_taken_at_the_other_has_its_scope_open():
+    # Two effects of the setup, each shown at 100 µm/s only with close gains, whose genes
+    # the 120 µm/s folds take at a 0.5 % loss: ambiguous, and where they act undetermined.
+    folds, base = _two_speed_offset_fit(
+        test_rmse_after=np.array([0.05] * 6 + [0.1] * 6),
+        test_transfer=np.full(12, 0.2),
+        p_value=np.array([0.025] * 6 + [0.5] * 6),
+        test_carried=np.array([np.nan] * 6 + [0.1005] * 6),
+    )
+    base = dataclasses.replace(
+        base, residual_after=base.residual_after[:6] + base.residual_before[6:]
+    )
+    filt = dataclasses.replace(
+        base,
+        effect="sensor_filter",
+        params=np.zeros((12, 1)),
+        test_rmse_after=np.array([0.055] * 6 + [0.1] * 6),
+    )
+    ranking = gap.judge([base, filt], folds, effects.REGISTRY)
+    assert [r["verdict"] for r in ranking] == ["ambiguous", "ambiguous"]
+    assert [r["scope"] for r in ranking] == ["undetermined", "undetermined"]
+    words = [x for x in report._undetermined_lines(ranking) if x]
+    assert len(words) == 2 and "(ambiguous, as in the table)" in words[0]
+    assert words[1].startswith("**Where sensor_filter acts is undetermined**")
+
+
 def test_an_effect_accepted_at_every_speed_comes_before_one_accepted_at_some_speeds():
     # A filter shown at 100 µm/s only (25 % of the whole gap there) and refuted at 120; an
     # offset that gains 10 % at both speeds and carries: the offset is accepted, the filter

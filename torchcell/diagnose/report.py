@@ -474,8 +474,8 @@ def _visible_cell(row: dict) -> str:
 
 
 def _undetermined_lines(ranking) -> list[str]:
-    """Words for an accepted effect whose scope the data leave open (``scope``
-    "undetermined", :func:`torchcell.diagnose.gap._scope`)."""
+    """Words for an accepted or ambiguous effect whose scope the data leave open
+    (``scope`` "undetermined", :func:`torchcell.diagnose.gap._scope`)."""
     out = []
     for r in ranking:
         if r.get("scope") != "undetermined":
@@ -485,8 +485,8 @@ def _undetermined_lines(ranking) -> list[str]:
         out += [
             f"**Where {r['effect']} acts is undetermined**: it is shown at {shown} µm/s only; "
             f"at {others} µm/s its genes neither gain nor lose beyond the limits, the baseline "
-            "genes there taking it up, so one model for every speed (accepted, as in the "
-            f"table) and one for {shown} µm/s alone fit these data alike. As an effect of the "
+            f"genes there taking it up, so one model for every speed ({r['verdict']}, as in "
+            f"the table) and one for {shown} µm/s alone fit these data alike. As an effect of the "
             f"setup it may be of the {shown} µm/s recordings only; recording the speeds "
             "interleaved in one session would tell.",
             "",
