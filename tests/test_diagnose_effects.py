@@ -413,8 +413,8 @@ def test_an_effect_at_some_speeds_only_is_the_baseline_at_the_others():
         both.apply(other, torch.cat([values, shift], 1)), offset.apply(other, shift), atol=1e-12
     )
     assert both.genes[-1].speeds is None
-    with pytest.raises(ValueError, match="stiffening.*only an output effect"):
-        effects.at_speeds(effects.get("stiffening"), [120.0])
+    with pytest.raises(ValueError, match="no speeds given"):
+        effects.at_speeds(ripple, [])
 
 
 def test_a_gene_acting_at_some_speeds_only_is_summarised_over_their_folds():

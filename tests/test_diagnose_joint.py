@@ -307,7 +307,7 @@ def test_a_later_round_builds_on_an_effect_accepted_at_some_speeds_only_there(
     assert (tmp_path / "joint_checkpoint_round2.pt").exists()
 
 
-def test_no_later_round_is_run_on_top_of_a_mechanical_effect_accepted_at_some_speeds_only(
+def test_a_later_round_builds_on_a_mechanical_effect_accepted_at_some_speeds_only(
     tmp_path, monkeypatch
 ):
     from torchcell.diagnose import report
@@ -327,9 +327,15 @@ def test_no_later_round_is_run_on_top_of_a_mechanical_effect_accepted_at_some_sp
     rounds = report._joint_rounds(
         _absorbed_baseline(folds), chosen, outer, inner, outer, 0, 0, tmp_path, log=said.append
     )
-    assert len(rounds) == 1 and rounds[0]["ranking"][0]["effect"] == "holder_compliance"
-    assert any("mechanical: no later round" in line for line in said)
-    assert not (tmp_path / "joint_checkpoint_round2.pt").exists()
+    assert rounds[0]["ranking"][0]["effect"] == "holder_compliance"
+    assert any("the later rounds build on it there" in line for line in said)
+    assert [r["given"] for r in rounds[1:]] == ["holder_compliance@100"]
+    second = rounds[1]["fit"]
+    assert list(second.values) == [None, "holder_compliance@100+offset"]
+    # The compliance's genes at the 120 µm/s folds start at its null and stay idle there.
+    idle = [k for k, f in enumerate(folds) if f.speed == 120.0]
+    assert (second.values[None][idle, 0] == 0.0).all()
+    assert (tmp_path / "joint_checkpoint_round2.pt").exists()
 
 
 def test_the_refit_simulates_as_far_as_any_arms_offset_reads():

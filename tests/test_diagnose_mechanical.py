@@ -150,6 +150,33 @@ def test_composing_a_mechanical_and_an_output_effect_simulates_then_transforms()
     assert torch.allclose(out, stiff.apply(curve, beta) + 0.02, atol=1e-9)
 
 
+def test_a_mechanical_effect_at_some_speeds_only_sets_its_null_at_the_others():
+    folds = _folds(1) + folds_of(_truth, 1, speed=120.0)
+    base = _absorbed_baseline(folds)
+    stiff = effects.get("stiffening")
+    at_120 = effects.at_speeds(stiff, [120.0])
+    assert at_120.name == "stiffening@120" and at_120.kind == "mechanical" and at_120.post is None
+    at, other = (base.curve(k, torch.linspace(0, 300, 9).double()) for k in (1, 0))
+    beta = torch.tensor([[TRUE_BETA]], dtype=torch.float64)
+    assert torch.equal(at_120.apply(at, beta), stiff.apply(at, beta))
+    assert torch.equal(at_120.apply(other, beta), stiff.apply(other, stiff.null()))
+    assert not torch.allclose(stiff.apply(other, beta), stiff.apply(other, stiff.null()))
+    # In one batch, and read from a table as the bootstrap reads it: the same.
+    curves, values = [other, at], beta.expand(2, -1)
+    together = effects.evaluate(at_120, curves, values)
+    assert torch.equal(together, torch.cat([at_120.apply(c, beta) for c in curves]))
+    table = effects.tabulate(at_120, curves, nodes=5)
+    assert torch.allclose(effects.evaluate(at_120, table, values), together, atol=1e-12)
+    # Composed with an output effect at every speed, the offset acts at both.
+    both = effects.compose(at_120, effects.get("offset"))
+    shift = torch.tensor([[0.0, 0.02]], dtype=torch.float64)
+    out = both.apply(other, torch.cat([beta, shift], 1))
+    assert torch.allclose(out, stiff.apply(other, stiff.null()) + 0.02, atol=1e-9)
+    # Its extension columns need each row's speed.
+    with pytest.raises(ValueError, match="'beta' acts at 120 µm/s only"):
+        at_120.mechanics(beta)
+
+
 @pytest.mark.parametrize(
     "name, values",
     [

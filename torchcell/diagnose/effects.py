@@ -211,13 +211,26 @@ class Effect:
     def implemented(self) -> bool:
         return self.post is not None or any(c is not None for c in self.columns)
 
-    def mechanics(self, values: torch.Tensor) -> torch.Tensor:
+    def mechanics(self, values: torch.Tensor, speeds=None) -> torch.Tensor:
         """The simulator's extension columns ``[n, len(MECHANICS)]`` of gene values
-        ``values [n, g]`` (zero, the null, where no gene sets them)."""
+        ``values [n, g]`` (zero, the null, where no gene sets them); ``speeds [n]``: each
+        row's pipette speed (µm/s), where a gene acts at some speeds only
+        (:func:`at_speeds`): at the others it sets its null."""
         out = torch.zeros(len(values), len(MECHANICS), dtype=torch.float64)
-        for i, column in enumerate(self.columns):
-            if column is not None:
-                out[:, MECHANICS.index(column)] += values[:, i].double()
+        for i, (gene, column) in enumerate(zip(self.genes, self.columns, strict=True)):
+            if column is None:
+                continue
+            value = values[:, i].double()
+            if gene.speeds is not None:
+                if speeds is None:
+                    raise ValueError(
+                        f"{self.name!r}: gene {gene.name!r} acts at "
+                        f"{', '.join(f'{s:g}' for s in gene.speeds)} µm/s only; its rows' "
+                        "speeds are needed"
+                    )
+                acts = torch.tensor([acts_at(s, gene.speeds) for s in speeds])
+                value = torch.where(acts, value, gene.null)
+            out[:, MECHANICS.index(column)] += value
         return out
 
     def apply(self, curve: Curve, values: torch.Tensor) -> torch.Tensor:
@@ -378,20 +391,17 @@ def at_speeds(effect: Effect, speeds) -> Effect:
     effect of the setup accepted at some speeds only (:func:`torchcell.diagnose.gap.judge`),
     as the model a later round builds on. Its name is ``"name@120"`` (speeds joined by
     ``/``); its genes record the speeds (:attr:`Gene.speeds`), so that their fitted values
-    are summarised over those speeds' folds only. An output effect only: a mechanical one
-    would need the simulator's extension columns switched off per fold."""
+    are summarised over those speeds' folds only. A mechanical one sets its extension
+    columns at its null in the other speeds' rows (:meth:`Effect.mechanics`)."""
     speeds = tuple(sorted(float(s) for s in speeds))
-    if effect.kind != "output" or effect.post is None:
-        raise ValueError(
-            f"at_speeds: {effect.name!r} is {effect.kind}; only an output effect can act at "
-            "some speeds only"
-        )
+    if not effect.implemented:
+        raise ValueError(f"at_speeds: {effect.name!r} is not implemented")
     if not speeds:
         raise ValueError(f"at_speeds: no speeds given for {effect.name!r}")
     post = effect.post
 
     def acting(curve: Curve, values: torch.Tensor) -> torch.Tensor:
-        if any(math.isclose(curve.speed, s) for s in speeds):
+        if acts_at(curve.speed, speeds):
             return post(curve, values)
         return _read(curve, values)
 
@@ -400,8 +410,13 @@ def at_speeds(effect: Effect, speeds) -> Effect:
         name=f"{effect.name}@{'/'.join(f'{s:g}' for s in speeds)}",
         description=f"{effect.description}, at {', '.join(f'{s:g}' for s in speeds)} µm/s only",
         genes=tuple(replace(g, speeds=speeds) for g in effect.genes),
-        post=acting,
+        post=None if post is None else acting,
     )
+
+
+def acts_at(speed: float, speeds) -> bool:
+    """Whether a gene or effect acting at ``speeds`` (µm/s) acts at ``speed``."""
+    return any(math.isclose(speed, s) for s in speeds)
 
 
 def evaluate(effect: Effect, curves: list[Curve], values: torch.Tensor) -> torch.Tensor:
@@ -411,7 +426,7 @@ def evaluate(effect: Effect, curves: list[Curve], values: torch.Tensor) -> torch
     the output transform, if any, acts on the rows of each curve at once."""
     if effect.kind == "mechanical":
         if effect.post is None and all(c.table is not None for c in curves):
-            return _read_tables(curves, effect.mechanics(values))
+            return _read_tables(curves, effect.mechanics(values, [c.speed for c in curves]))
         force = _mechanical_forces(effect, curves, values)  # [n, T]
     else:
         force = None
@@ -441,7 +456,7 @@ def _rows_by_curve(curves: list[Curve]) -> list[list[int]]:
 def _mechanical_forces(effect: Effect, curves: list[Curve], values: torch.Tensor) -> torch.Tensor:
     """``[n, T]``: each row's curve simulated with its mechanical genes (module docstring),
     or read from its curve's table (:func:`tabulate`)."""
-    ext = effect.mechanics(values)
+    ext = effect.mechanics(values, [c.speed for c in curves])
     if all(c.table is not None for c in curves):
         force = torch.empty(len(curves), len(curves[0].t_s), dtype=torch.float64)
         for rows in _rows_by_curve(curves):

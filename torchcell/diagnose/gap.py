@@ -127,7 +127,7 @@ import torch
 
 from torchcell import ga
 from torchcell.data import median_interval_s, moving_average_gain
-from torchcell.diagnose.effects import Curve, Effect, _interp, evaluate, tabulate
+from torchcell.diagnose.effects import Curve, Effect, _interp, acts_at, evaluate, tabulate
 from torchcell.diagnose.residuals import _binned
 from torchcell.loocv import Problem, fitted_params
 from torchcell.polish import forward_jacobian
@@ -812,7 +812,7 @@ def _acting(gene, folds, at: list[int]) -> list[int]:
     speeds only)."""
     if gene.speeds is None:
         return at
-    acts = [k for k, f in enumerate(folds) if any(math.isclose(f.speed, s) for s in gene.speeds)]
+    acts = [k for k, f in enumerate(folds) if acts_at(f.speed, gene.speeds)]
     return [k for k in at if k in acts] or acts
 
 

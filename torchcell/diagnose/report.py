@@ -232,8 +232,8 @@ def _joint_rounds(
     on top of it (each round's before is the model with the effects accepted so far,
     composed in the order accepted; one accepted at some speeds only acts at those speeds
     only, :func:`~torchcell.diagnose.effects.at_speeds`, its genes at the other speeds'
-    folds set to their null, idle; a mechanical one accepted so ends the rounds: not
-    built). Returns per round the given effect's name, the
+    folds set to their null, idle, a mechanical one's extension columns there too).
+    Returns per round the given effect's name, the
     :class:`~torchcell.diagnose.joint.JointFit` and the ranking; ``clock`` (a
     :class:`_Clock`) times each round's refit and verdicts."""
     clock = clock or _Clock()
@@ -286,14 +286,11 @@ def _joint_rounds(
             break
         part = dict(zip(arms, remaining, strict=True))[top["effect"]]  # the candidate itself
         speeds = top.get("accepted_at_speeds")
-        if speeds and part.kind == "mechanical":  # per-fold extension columns: not built
-            log(f"{top['effect']} accepted at some speeds only, and mechanical: no later round")
-            break
         given_values = jf.values[top["effect"]].clone()
         base = jf.after[top["effect"]]
         if speeds:
             part = effects.at_speeds(part, speeds)
-            idle = torch.tensor([f.speed not in speeds for f in base.problem.folds])
+            idle = torch.tensor([not effects.acts_at(f.speed, speeds) for f in base.problem.folds])
             n_prev = given_values.shape[1] - len(part.genes)
             given_values[idle, n_prev:] = part.null(int(idle.sum())).to(given_values)
             if n_prev:  # the effects accepted before it: as the before arm has them there
@@ -512,10 +509,12 @@ def _speed_specific_verdict(r: dict, shown: str) -> str:
     if r["verdict"] == "accepted" and r.get("accepted_at_speeds"):
         later = (
             "Any later round tries the remaining candidates on top of the model with it at "
-            f"{shown} µm/s only."
-            if r["kind"] != "mechanical"
-            else "No later round is run on top of it (a mechanical effect at some speeds only "
-            "is not built)."
+            f"{shown} µm/s only"
+            + (
+                " (the output ones: two mechanical effects at once are not built)."
+                if r["kind"] == "mechanical"
+                else "."
+            )
         )
         return (
             f"As an effect of the setup it is **accepted at {shown} µm/s only**: there it "
