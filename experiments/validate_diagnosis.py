@@ -43,6 +43,7 @@ from torchcell.diagnose.synthetic import (
     make_dataset,
 )
 from torchcell.mesh import build_mesh, parse_mesh_spec
+from torchcell.provenance import code_version
 from torchcell.runner import load_run
 
 STRENGTH_NAMES = ("weak", "strong", "clear", "masked")
@@ -277,11 +278,14 @@ def main(argv=None) -> int:
                 # The joint refits' arms: does the baseline alone fit as well as with the
                 # injected effect (then the effect is absorbed, not detectable by fit)?
                 "train_mse_refit_mN2": report["refit"].get("train_mse_mN2", {}),
+                # the code that diagnosed it (a resumed validation keeps earlier reports)
+                "code": report.get("code"),
             }
         )
         print(f"[{k + 1}] {name}: injected {effect or 'none'} -> diagnosed {found}", flush=True)
     summary = _score(cases)
-    (out / "validation.json").write_text(json.dumps({"cases": cases, **summary}, indent=2))
+    payload = {"cases": cases, **summary, "code": code_version()}
+    (out / "validation.json").write_text(json.dumps(payload, indent=2))
     (out / "validation.md").write_text(_markdown(cases, summary))
     print((out / "validation.md").read_text())
     return 0

@@ -9,6 +9,7 @@ from torchcell.diagnose.report import diagnose
 from torchcell.diagnose.synthetic import make_dataset
 from torchcell.mesh import build_mesh
 from torchcell.params import make_params
+from torchcell.provenance import code_version
 
 BASE = make_params(m=1e-7, m_c=1e-7, k1=1.0, k2=0.5, b1=1e-3, b2=1e-2, kappa=1.0)
 TINY = dict(
@@ -39,6 +40,7 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
     refit = saved["refit"]
     assert refit["mode"] == "joint" and set(refit["train_mse_mN2"]) == {"baseline", "offset"}
     assert refit["polish_iterations"] == 2
+    assert saved["code"] == code_version()  # which code judged it
     # The refitted baseline starts from the LOOCV fit, so it cannot be worse on training.
     assert refit["train_mse_mN2"]["baseline"] <= refit["train_mse_loocv_fit_mN2"] * (1 + 1e-6)
     assert "joint refits" in (out / "report.md").read_text()

@@ -13,6 +13,7 @@ from torchcell import figures, ga
 from torchcell.diagnose import absorption, effects, gap, joint, ripple
 from torchcell.diagnose.residuals import analyze_residuals, gap_budget, held_out_residuals
 from torchcell.diagnose.synthetic import generating_genes
+from torchcell.provenance import code_version
 from torchcell.runner import RunSettings, file_sha256, load_run, run
 
 
@@ -199,6 +200,7 @@ def diagnose(
         "validation_on_withheld_effect_data": "see experiments/validate_diagnosis.py",
         "elapsed_s": clock.total(),
         "stage_s": clock.stages,
+        "code": code_version(),  # which code judged it
     }
     (out / "report.json").write_text(json.dumps(payload, indent=2))
     (out / "report.md").write_text(_markdown(payload, report, raw_ripple))
