@@ -203,6 +203,7 @@ def _diagnosed(report: dict) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    code = code_version()  # at the start: the code that runs it
     out = Path(args.out)
     (out / "data").mkdir(parents=True, exist_ok=True)
     base = generating_genes(Path(args.loocv))
@@ -284,7 +285,7 @@ def main(argv=None) -> int:
         )
         print(f"[{k + 1}] {name}: injected {effect or 'none'} -> diagnosed {found}", flush=True)
     summary = _score(cases)
-    payload = {"cases": cases, **summary, "code": code_version()}
+    payload = {"cases": cases, **summary, "code": code}
     (out / "validation.json").write_text(json.dumps(payload, indent=2))
     (out / "validation.md").write_text(_markdown(cases, summary))
     print((out / "validation.md").read_text())

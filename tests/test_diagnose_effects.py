@@ -629,6 +629,8 @@ def test_an_ambiguous_pair_shown_at_one_speed_and_taken_at_the_other_has_its_sco
     assert [r["scope"] for r in ranking] == ["undetermined", "undetermined"]
     words = [x for x in report._undetermined_lines(ranking) if x]
     assert len(words) == 2 and "(ambiguous, as in the table)" in words[0]
+    # (c) was not asked at 120 µm/s, which does not show them: not for a weak gain there.
+    assert all("not asked: the gain" not in line for line in report._ranking_table(ranking))
     assert words[1].startswith("**Where sensor_filter acts is undetermined**")
 
 

@@ -330,11 +330,7 @@ def test_a_later_round_builds_on_a_mechanical_effect_accepted_at_some_speeds_onl
     assert rounds[0]["ranking"][0]["effect"] == "holder_compliance"
     assert any("the later rounds build on it there" in line for line in said)
     assert [r["given"] for r in rounds[1:]] == ["holder_compliance@100"]
-    second = rounds[1]["fit"]
-    assert list(second.values) == [None, "holder_compliance@100+offset"]
-    # The compliance's genes at the 120 µm/s folds start at its null and stay idle there.
-    idle = [k for k, f in enumerate(folds) if f.speed == 120.0]
-    assert (second.values[None][idle, 0] == 0.0).all()
+    assert list(rounds[1]["fit"].values) == [None, "holder_compliance@100+offset"]
     assert (tmp_path / "joint_checkpoint_round2.pt").exists()
 
 

@@ -10,7 +10,7 @@ from torchcell import provenance
 
 
 def test_the_code_version_is_the_checkouts_commit():
-    if shutil.which("git") is None or provenance._git("rev-parse", "HEAD") is None:
+    if shutil.which("git") is None or not provenance._in_checkout():
         pytest.skip("torchcell is not imported from a git checkout here")
     head = subprocess.run(
         ["git", "-C", str(provenance.ROOT), "rev-parse", "HEAD"],
@@ -39,4 +39,16 @@ def test_outside_a_checkout_no_commit_is_claimed(tmp_path, monkeypatch):
     inner.mkdir()
     subprocess.run(["git", "init", "-q", str(tmp_path)], check=True)
     monkeypatch.setattr(provenance, "ROOT", inner)
+    assert provenance.code_version()["commit"] is None
+
+
+def test_a_git_that_fails_to_run_names_no_commit(monkeypatch):
+    def broken(*args, **kwargs):
+        raise subprocess.TimeoutExpired("git", 10)
+
+    monkeypatch.setattr(provenance.subprocess, "run", broken)
+    assert provenance.code_version()["commit"] is None
+    monkeypatch.setattr(
+        provenance.subprocess, "run", lambda *a, **k: (_ for _ in ()).throw(OSError)
+    )
     assert provenance.code_version()["commit"] is None

@@ -228,7 +228,8 @@ class Effect:
                         f"{', '.join(f'{s:g}' for s in gene.speeds)} µm/s only; its rows' "
                         "speeds are needed"
                     )
-                acts = torch.tensor([acts_at(s, gene.speeds) for s in speeds])
+                rows = torch.as_tensor(speeds, dtype=torch.float64)[:, None]
+                acts = torch.isclose(rows, torch.tensor(gene.speeds, dtype=torch.float64)).any(1)
                 value = torch.where(acts, value, gene.null)
             out[:, MECHANICS.index(column)] += value
         return out

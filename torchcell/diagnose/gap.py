@@ -788,7 +788,8 @@ def _signature_speeds(per_speed: dict, partial: bool, thresholds) -> list[str]:
     residual is too small for its signature to fall measurably (the clear stiffening's
     1.7 % at 120 µm/s beside 11.5 % at 100): their signature is reported, not judged."""
     showing = {s: v for s, v in per_speed.items() if v["shows_effect"] or not partial}
-    top = max((v["reduction_pct"] for v in showing.values()), default=0.0)
+    gains = [v["reduction_pct"] for v in showing.values()]
+    top = max((g for g in gains if math.isfinite(g)), default=0.0)
     if not top > 0:  # nowhere a gain (a failed (a)): every showing speed is asked
         return list(showing)
     weak = thresholds["signature_weak_ratio"]

@@ -103,6 +103,7 @@ def diagnose(
     names = list(effect_names) if effect_names is not None else effects.implemented()
     chosen = [effects.get(n) for n in names]
     clock = _Clock()
+    code = code_version()  # at the start: the code that runs it, whatever happens meanwhile
     baseline_ga = ga.GAConfig(population=population, max_generations=baseline_generations)
     loocv_dir = _baseline_fit(
         data, out, loocv, mesh, baseline_ga, restarts, polish, smooth_window, seed, device, log
@@ -200,7 +201,7 @@ def diagnose(
         "validation_on_withheld_effect_data": "see experiments/validate_diagnosis.py",
         "elapsed_s": clock.total(),
         "stage_s": clock.stages,
-        "code": code_version(),  # which code judged it
+        "code": code,  # which code judged it
     }
     (out / "report.json").write_text(json.dumps(payload, indent=2))
     (out / "report.md").write_text(_markdown(payload, report, raw_ripple))
@@ -412,13 +413,18 @@ def _speed_cell(speed: str, v: dict, refitted: bool) -> str:
         carried = raw + (", not asked" if refitted else "")
     p = v.get("heldout_p_value")  # (older reports: no paired test)
     paired = "" if p is None else f", paired p {p:.2g}"
-    # (c) is not asked where the effect shows too weakly (gap._signature_speeds); older
-    # reports do not say
-    weak = "" if v.get("signature_asked", True) else " (not asked: the gain here is weak)"
     return (
         f"{speed}: {v['reduction_pct']:.1f} %{paired} ({carried}), "
-        f"{v['signature_drop_pct']:.0f} %{weak}"
+        f"{v['signature_drop_pct']:.0f} %{_weak(v)}"
     )
+
+
+def _weak(v: dict) -> str:
+    """Words for a speed that shows an effect where criterion (c) was not asked, its gain
+    there being weak (:func:`torchcell.diagnose.gap._signature_speeds`); older reports do
+    not say."""
+    weak = v["shows_effect"] and not v.get("signature_asked", True)
+    return " (not asked: the gain here is weak)" if weak else ""
 
 
 def _too_few_lines(ranking, thresholds) -> list[str]:
@@ -552,7 +558,7 @@ def _speed_specific_lines(ranking, thresholds) -> list[str]:
         refuted = ", ".join(f"{s:g}" for s in r["refuted_at_speeds"])
         gains = "; ".join(
             f"{s}: {v['reduction_pct']:.1f} %, paired p {v['heldout_p_value']:.2g}, signature "
-            f"down {v['signature_drop_pct']:.0f} %"
+            f"down {v['signature_drop_pct']:.0f} %{_weak(v)}"
             for s, v in r["per_speed"].items()
             if v["shows_effect"]
         )
