@@ -372,7 +372,7 @@ def _found_both(case) -> bool:
 
 def _only_at(speeds) -> str:
     """`` at SPEEDS µm/s only`` for some speeds, ``""`` for None (every speed)."""
-    return f" at {', '.join(f'{v:g}' for v in speeds)} µm/s only" if speeds else ""
+    return f" at {effects.speeds_text(speeds)} µm/s only" if speeds else ""
 
 
 def _in_turn(case) -> str:

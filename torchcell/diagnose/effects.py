@@ -225,12 +225,9 @@ class Effect:
                 if speeds is None:
                     raise ValueError(
                         f"{self.name!r}: gene {gene.name!r} acts at "
-                        f"{', '.join(f'{s:g}' for s in gene.speeds)} µm/s only; its rows' "
-                        "speeds are needed"
+                        f"{speeds_text(gene.speeds)} µm/s only; its rows' speeds are needed"
                     )
-                rows = torch.as_tensor(speeds, dtype=torch.float64)[:, None]
-                acts = torch.isclose(rows, torch.tensor(gene.speeds, dtype=torch.float64)).any(1)
-                value = torch.where(acts, value, gene.null)
+                value = torch.where(acts_at(speeds, gene.speeds), value, gene.null)
             out[:, MECHANICS.index(column)] += value
         return out
 
@@ -409,15 +406,23 @@ def at_speeds(effect: Effect, speeds) -> Effect:
     return replace(
         effect,
         name=f"{effect.name}@{'/'.join(f'{s:g}' for s in speeds)}",
-        description=f"{effect.description}, at {', '.join(f'{s:g}' for s in speeds)} µm/s only",
+        description=f"{effect.description}, at {speeds_text(speeds)} µm/s only",
         genes=tuple(replace(g, speeds=speeds) for g in effect.genes),
         post=None if post is None else acting,
     )
 
 
-def acts_at(speed: float, speeds) -> bool:
-    """Whether a gene or effect acting at ``speeds`` (µm/s) acts at ``speed``."""
-    return any(math.isclose(speed, s) for s in speeds)
+def acts_at(speed, speeds) -> torch.Tensor:
+    """Whether a gene or effect acting at ``speeds`` (µm/s) acts at ``speed``: a pipette
+    speed, or one per row ``[n]`` (a bool tensor of that shape)."""
+    rows = torch.as_tensor(speed, dtype=torch.float64)[..., None]
+    at = torch.tensor(speeds, dtype=torch.float64)
+    return torch.isclose(rows, at, rtol=1e-9, atol=0.0).any(-1)
+
+
+def speeds_text(speeds) -> str:
+    """``"100, 120"``: pipette speeds (µm/s) as the reports name them."""
+    return ", ".join(f"{s:g}" for s in speeds)
 
 
 def evaluate(effect: Effect, curves: list[Curve], values: torch.Tensor) -> torch.Tensor:

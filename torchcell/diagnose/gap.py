@@ -105,14 +105,13 @@ carrying it at 120 µm/s only were found speed-specific, before the cohorts that
 it; see the README.) An effect whose gain is within ``ambiguity_ratio`` (relative) of the
 top one's makes both ``ambiguous``, each naming the other and the experiment that would
 separate them. An accepted or ambiguous effect's ``scope`` says where it acts as far as
-the data say
-(:func:`_scope`): ``"every speed"``, ``"some speeds"`` (the speed-specific acceptance), or
-``"undetermined"`` for an effect of the setup shown at some speeds and neither shown nor
-refuted at the others, which one model for every speed and one for the showing speeds fit
-alike (the seed-17 one-speed offset cohort; words only, set before the cohorts that use
-it; given for ambiguous rows too since session 25, after the seed-26 cohort's ambiguous
-pair, each shown at 120 µm/s only, was left without one). :func:`judge` is one round; the report re-judges what remains on top of the accepted
-effect (one accepted at some speeds only acting at those speeds only,
+the data say (:func:`_scope`): ``"every speed"``, ``"some speeds"`` (the speed-specific
+acceptance), or ``"undetermined"`` for an effect of the setup shown at some speeds and
+neither shown nor refuted at the others, which one model for every speed and one for the
+showing speeds fit alike (the seed-17 one-speed offset cohort; words only, set before the
+cohorts that use it; given for ambiguous rows too since session 25, after the seed-26
+cohort's ambiguous pair, each shown at 120 µm/s only, was left without one). :func:`judge`
+is one round; the report re-judges what remains on top of the accepted effect (one accepted at some speeds only acting at those speeds only,
 :func:`torchcell.diagnose.effects.at_speeds`; :func:`torchcell.diagnose.report._joint_rounds`).
 """
 

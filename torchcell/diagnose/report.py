@@ -293,7 +293,7 @@ def _joint_rounds(
         base = jf.after[top["effect"]]
         if speeds:
             part = effects.at_speeds(part, speeds)
-            idle = torch.tensor([not effects.acts_at(f.speed, speeds) for f in base.problem.folds])
+            idle = ~effects.acts_at([f.speed for f in base.problem.folds], speeds)
             n_prev = given_values.shape[1] - len(part.genes)
             given_values[idle, n_prev:] = part.null(int(idle.sum())).to(given_values)
             if n_prev:  # the effects accepted before it: as the before arm has them there
@@ -306,7 +306,7 @@ def _joint_rounds(
                 base.t_s,
                 torch.where(keep, jf.before.force_mN, base.force_mN),
             )
-            log(f"{top['effect']} accepted at {', '.join(f'{s:g}' for s in speeds)} µm/s only: "
+            log(f"{top['effect']} accepted at {effects.speeds_text(speeds)} µm/s only: "
                 "the later rounds build on it there, the baseline at the other speeds")  # fmt: skip
         given = part if given is None else effects.compose(given, part)
         remaining = [e for n, e in zip(arms, remaining, strict=True) if n != top["effect"]]
@@ -335,8 +335,8 @@ def _carried(jf, fit, given, iterations: int, log):
     if not receiving:  # no speed shows it, or one speed only and nothing to carry it to
         return fit
     arm = jf.effects[fit.effect]
-    to = ", ".join(f"{s:g}" for s in receiving)
-    log(f"{fit.effect}: shown at {', '.join(f'{s:g}' for s in shown)} µm/s; refitting the "
+    to = effects.speeds_text(receiving)
+    log(f"{fit.effect}: shown at {effects.speeds_text(shown)} µm/s; refitting the "
         f"baseline genes at {to} µm/s under its genes from the other speeds ...")  # fmt: skip
     held = gap.carried_genes(arm, jf.values[fit.effect], speeds, shown, given)
     free = 0 if given is None else len(given.genes)  # the model it is added to: refitted
@@ -383,12 +383,12 @@ def _ranking_table(ranking) -> list[str]:
         if r.get("gain_at_speeds"):
             verdict += (
                 f" (its gain here with the effect at "
-                f"{', '.join(f'{s:g}' for s in r['gain_at_speeds'])} µm/s only: speed-specific; "
+                f"{effects.speeds_text(r['gain_at_speeds'])} µm/s only: speed-specific; "
                 f"shared by every speed it is rejected, {r['shared_failed']}, "
                 f"{r['shared_reduction_pct']:.1f} %)"
             )
         elif partial:
-            verdict += f" (shown at {', '.join(f'{s:g}' for s in r['shown_at_speeds'])} µm/s only)"
+            verdict += f" (shown at {effects.speeds_text(r['shown_at_speeds'])} µm/s only)"
         if r["verdict"] == "ambiguous":
             verdict += f" — cannot be told from {r['confused_with']}; {r['separating_experiment']}"
         lines.append(
@@ -475,7 +475,7 @@ def _visible_cell(row: dict) -> str:
     if not row["visible"]:
         return "no"
     at = row.get("visible_at")  # (older reports: visible at every speed)
-    return "at " + ", ".join(f"{s:g}" for s in at) + " µm/s" if at else "yes"
+    return "at " + effects.speeds_text(at) + " µm/s" if at else "yes"
 
 
 def _undetermined_lines(ranking) -> list[str]:
@@ -485,7 +485,7 @@ def _undetermined_lines(ranking) -> list[str]:
     for r in ranking:
         if r.get("scope") != "undetermined":
             continue
-        shown = ", ".join(f"{s:g}" for s in r["shown_at_speeds"])
+        shown = effects.speeds_text(r["shown_at_speeds"])
         others = ", ".join(s for s, v in r["per_speed"].items() if not v["shows_effect"])
         out += [
             f"**Where {r['effect']} acts is undetermined**: it is shown at {shown} µm/s only; "
@@ -501,7 +501,7 @@ def _undetermined_lines(ranking) -> list[str]:
 
 def where_accepted(speeds) -> str:
     """`` (at SPEEDS µm/s only)`` for an acceptance at some speeds only, else ``""``."""
-    return f" (at {', '.join(f'{s:g}' for s in speeds)} µm/s only)" if speeds else ""
+    return f" (at {effects.speeds_text(speeds)} µm/s only)" if speeds else ""
 
 
 def in_turn(payload: dict) -> list[str]:
@@ -554,8 +554,8 @@ def _speed_specific_lines(ranking, thresholds) -> list[str]:
     for r in ranking:
         if not r.get("speed_specific"):
             continue
-        shown = ", ".join(f"{s:g}" for s in r["shown_at_speeds"])
-        refuted = ", ".join(f"{s:g}" for s in r["refuted_at_speeds"])
+        shown = effects.speeds_text(r["shown_at_speeds"])
+        refuted = effects.speeds_text(r["refuted_at_speeds"])
         gains = "; ".join(
             f"{s}: {v['reduction_pct']:.1f} %, paired p {v['heldout_p_value']:.2g}, signature "
             f"down {v['signature_drop_pct']:.0f} %{_weak(v)}"
