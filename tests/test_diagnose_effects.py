@@ -484,6 +484,55 @@ def test_a_disturbance_is_reported_with_its_amplitude_before_the_moving_average(
     assert "f 0.5 [0.5, 0.5] (at its lower bound)" in report._ranking_table([held])[2]
 
 
+def test_a_disturbance_at_a_frequency_bound_is_rejected_by_e_one_at_its_amplitude_cap_is_not():
+    # Six folds whose left-out embryos all gain and whose ripple at the fitted frequency is
+    # gone: (a)-(c) hold. At 0.5 Hz the sine makes under two periods over these 3.7 s
+    # curves, a slow trend: (e) rejects it, as at 6 Hz (near the Nyquist frequency). A at
+    # its 0.1 mN bound only caps the size: flagged, not judged.
+    d = SPEED * 0.075 * np.arange(50)
+    t = d / SPEED
+    folds = []
+    for k in range(1, 7):
+        test = IndentationSeries(SPEED, k, t * 1000, d, _quadratic(d))
+        grid = np.linspace(0.0, 300.0, 40)
+        folds.append(Fold(SPEED, k, (), grid, _quadratic(grid), np.zeros_like(grid), test))
+
+    def judged(amplitude, frequency):
+        ripple = [(d, amplitude * np.sin(2 * np.pi * frequency * t))] * 6
+        after = [(x, 0.01 * r) for x, r in ripple]
+        params = np.tile([amplitude, frequency, 0.5], (6, 1))
+        fit = _effect_fit("periodic_disturbance", 6, ripple, after, params=params)
+        return gap.judge([fit], folds, effects.REGISTRY)[0]
+
+    inside = judged(0.03, 1.5)
+    assert inside["verdict"] == "accepted" and inside["params_at_bound"] == {}
+    slow = judged(0.03, 0.5)
+    assert slow["verdict"] == "rejected" and slow["params_at_bound"] == {"f": "lower"}
+    assert slow["failed"].startswith("(e) f ended at its lower bound, 0.5 Hz: slower, a sine")
+    fast = judged(0.03, 6.0)
+    assert fast["verdict"] == "rejected"
+    assert fast["failed"].startswith("(e) f ended at its upper bound, 6 Hz: faster")
+    capped = judged(0.1, 1.5)
+    assert capped["verdict"] == "accepted" and capped["params_at_bound"] == {"A": "upper"}
+    # Just inside the 1 % (of the log range) of 0.5 Hz it is at the bound; 2 % is not.
+    span = math.log(6.0 / 0.5)
+    assert judged(0.03, 0.5 * math.exp(0.009 * span))["failed"].startswith("(e)")
+    assert judged(0.03, 0.5 * math.exp(0.02 * span))["verdict"] == "accepted"
+
+
+def test_an_edge_names_a_bound_that_is_not_the_null():
+    # A bound the null sits on is never flagged (a gene at its null is the baseline), so
+    # an edge there could never reject anything; the two genes with edges have both.
+    with_edges = {}
+    for effect in effects.REGISTRY.values():
+        for g in effect.genes:
+            for side, beyond in g.edges:
+                assert side in ("lower", "upper") and beyond
+                assert g.null != (g.lower if side == "lower" else g.upper), g.name
+                with_edges.setdefault(g.name, []).append(side)
+    assert with_edges == {"f": ["lower", "upper"], "tau_r": ["lower", "upper"]}
+
+
 def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     # A gain at 100 µm/s only; the 120 µm/s folds neither gain (their residuals stay) nor
     # carry its genes, and their bootstrap finds nothing.

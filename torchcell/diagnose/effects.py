@@ -49,6 +49,10 @@ class Gene:
     # the speeds (µm/s) it acts at, where not every speed (:func:`at_speeds`); elsewhere
     # it is idle and its fitted values mean nothing
     speeds: tuple[float, ...] | None = None
+    # ``(side, what the effect becomes beyond it)`` for a bound ("lower", "upper") that is
+    # the edge of what the effect is, not of how large it may be: a fit ending there wants
+    # something else, which criterion (e) of :func:`torchcell.diagnose.gap.judge` rejects
+    edges: tuple[tuple[str, str], ...] = ()
 
     def decode(self, u: torch.Tensor) -> torch.Tensor:
         if self.log:
@@ -284,7 +288,28 @@ REGISTRY: dict[str, Effect] = {
             "a disturbance A sin(2π f t + φ) at a fixed temporal frequency",
             (
                 Gene("A", 0.0, 0.1, 0.0, False, "mN"),
-                Gene("f", 0.5, 6.0, 1.0, True, "Hz"),
+                # 0.5 Hz: two periods over the shortest curves (4 s at 120 µm/s); 6 Hz:
+                # under the Nyquist frequency of the records' 70-80 ms samples.
+                Gene(
+                    "f",
+                    0.5,
+                    6.0,
+                    1.0,
+                    True,
+                    "Hz",
+                    edges=(
+                        (
+                            "lower",
+                            "slower, a sine makes under two periods over a 4 s curve: a "
+                            "slow trend, not a periodic disturbance",
+                        ),
+                        (
+                            "upper",
+                            "faster, a sine nears the Nyquist frequency of 80 ms samples "
+                            "(6.25 Hz), where it aliases to a slower one",
+                        ),
+                    ),
+                ),
                 Gene("phi", 0.0, 2 * math.pi, 0.0, False, "rad", circular=True),
             ),
             _periodic,
@@ -321,7 +346,26 @@ REGISTRY: dict[str, Effect] = {
             # is idle, so its null (1 s) is arbitrary.
             (
                 Gene("k_r", 0.0, 1.0, 0.0, False, "µN/µm"),
-                Gene("tau_r", 0.05, 10.0, 1.0, True, "s"),
+                Gene(
+                    "tau_r",
+                    0.05,
+                    10.0,
+                    1.0,
+                    True,
+                    "s",
+                    edges=(
+                        (
+                            "lower",
+                            "faster, the arm relaxes within a sample: a dashpot k_r tau_r "
+                            "beside the link, as the baseline's b1",
+                        ),
+                        (
+                            "upper",
+                            "slower, the arm hardly relaxes over a 4-5.5 s curve: a spring "
+                            "k_r beside the link, as the baseline's k1",
+                        ),
+                    ),
+                ),
             ),
             columns=("k_r", "tau_r"),
         ),

@@ -51,7 +51,7 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
       it; set after the seed-7 stiffening cohort lost 1.4 % at 120 µm/s, before the
       cohorts that checked it); with three or more speeds, each showing speed must also
       keep
-      ``min_transfer_pct`` under the other showing speeds' genes; (b) and (c) are then
+      ``min_transfer_pct`` under the other showing speeds' genes; (b), (c) and (e) are then
       asked of the showing speeds' folds.
       (Added after the validation's clear stiffening cohorts, found at 100 µm/s and
       rejected for no gain at 120 µm/s, where the generating genes leave little to
@@ -84,11 +84,21 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     of seed 5 (11.5 / 1.7 %, its signature down 15 % at 120 µm/s) and the seed-27 offset
     beside a ripple (12.0 / 1.6 %, down 1.6 % at 120 µm/s) failed (c) at their weak speed
     alone; before the fresh cohorts that check it, see the README.)
+(e) no fitted gene ends at a bound that is the edge of what the effect is (``Gene.edges``):
+    its median over the folds the row's genes come from within ``edge_tol`` of its range
+    from such a bound. Beyond the disturbance's 0.5 Hz a sine makes under two periods over
+    a 4 s curve, a slow trend; beyond its 6 Hz it aliases; beyond the relaxation time's
+    bounds the Maxwell arm is a dashpot or a spring, as the baseline's. A fit that ends
+    there is pulled by something the effect is not. A bound that only caps how large an
+    effect may be (an amplitude's, β's) is flagged (``params_at_bound``) but not judged:
+    beyond it the effect is the same, larger. (Set in session 26 after the real data's
+    smoothed verdict and the disturbance arms of all four session-25 softening cohorts
+    ended at f = 0.5 Hz; before the fresh cohorts that check it, see the README.)
 
 Verdict: ``accepted`` for the effect with the largest held-out gain among those where (a),
-(b) and (c) hold; ``rejected`` naming the first failed criterion, or (d) when an effect
+(b), (c) and (e) hold; ``rejected`` naming the first failed criterion, or (d) when an effect
 passes but explains clearly less than the top one. *Speed-specific* (``speed_specific``):
-shown at some speeds, passing (b) and (c) there, and refuted at others (a carried loss
+shown at some speeds, passing (b), (c) and (e) there, and refuted at others (a carried loss
 over ``max_consistency_loss_pct`` that their left-out embryos bear out, :func:`_refuted_at`).
 Such an effect of the setup (``Effect.origin``: the instrument, the pipettes, the
 recording), refuted at every speed that does not show it, is ``accepted`` at the showing
@@ -140,6 +150,7 @@ THRESHOLDS = {
     "min_signature_drop_pct": 20.0,
     "signature_weak_ratio": 0.25,
     "ambiguity_ratio": 0.25,
+    "edge_tol": 0.01,
 }
 
 SEPARATING_EXPERIMENT = {
@@ -816,7 +827,7 @@ def _acting(gene, folds, at: list[int]) -> list[int]:
     return [k for k in at if k in acts] or acts
 
 
-def _at_bound(genes, medians, tol: float = 0.01) -> dict[str, str]:
+def _at_bound(genes, medians, tol: float) -> dict[str, str]:
     """``{name: "lower" | "upper"}`` of the genes whose median lies within ``tol`` of their
     range (unit coordinates) from a bound that is not their null: there the bound, not the
     data, holds the fitted value (the real data's disturbance, f at 0.5 Hz)."""
@@ -829,6 +840,18 @@ def _at_bound(genes, medians, tol: float = 0.01) -> dict[str, str]:
             if abs(u - edge) <= tol and g.null != value:
                 out[g.name] = side
     return out
+
+
+def _criterion_e(genes, at_bound: dict[str, str]) -> tuple[bool, str]:
+    """``(passed, why not)`` of criterion (e): no gene ends at a bound that is the edge of
+    what the effect is (``Gene.edges``), beyond which it would be another thing."""
+    for g in genes:
+        beyond = dict(g.edges).get(at_bound.get(g.name))
+        if beyond:
+            side = at_bound[g.name]
+            value = g.lower if side == "lower" else g.upper
+            return False, f"(e) {g.name} ended at its {side} bound, {value:g} {g.unit}: {beyond}"
+    return True, ""
 
 
 def _reach_floor(gains: list[float], floor: float, failed: str, fell: str) -> tuple[bool, str]:
@@ -891,6 +914,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
             g.summary(torch.from_numpy(fit.params[_acting(g, folds, at), i]))
             for i, g in enumerate(genes)
         ]
+        at_bound = _at_bound(genes, [s[0] for s in summaries], thresholds["edge_tol"])
         lr_wins = int((fit.p_value[at] <= thresholds["alpha"]).sum())
         checks = [
             _criterion_a(per_speed, refitted, thresholds),
@@ -901,6 +925,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 + ("" if len(at) == len(folds) else " of the speeds that show it"),
             ),
             _criterion_c(per_speed, asked, thresholds),
+            _criterion_e(genes, at_bound),
         ]
         failed = [msg for ok, msg in checks if not ok]
         refuted = _refuted_at(per_speed, thresholds)
@@ -943,9 +968,9 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "params_interval": {
                     g.name: [s[1], s[2]] for g, s in zip(genes, summaries, strict=True)
                 },
-                "params_at_bound": _at_bound(genes, [s[0] for s in summaries]),
+                "params_at_bound": at_bound,
                 "refuted_at_speeds": refuted,
-                # shown at some speeds, passing (b) and (c) there, refuted at the others
+                # shown at some speeds, passing (b), (c) and (e) there, refuted at the others
                 "speed_specific": specific,
                 "speed_specific_reduction_pct": float(100 * (before - where_shown) / before)
                 if specific
