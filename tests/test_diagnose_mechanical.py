@@ -282,3 +282,64 @@ def test_after_a_mechanical_effect_is_accepted_an_output_effect_is_refitted_on_t
     assert np.isfinite(judged.test_rmse_after).all() and np.isfinite(judged.p_value).all()
     # Noise-free stiffened data: the before arm (the given stiffening) already fits it.
     assert (judged.test_rmse_before < 0.01).all()
+
+
+TRUE_K_R, TRUE_TAU_R = 0.2, 1.0  # µN/µm (the stand-in's mN), s
+
+
+def _stiffened_and_relaxing(d):
+    return _truth(d) + TRUE_K_R * TRUE_TAU_R * (1 - np.exp(-d / SPEED / TRUE_TAU_R))
+
+
+def test_after_a_mechanical_effect_is_accepted_another_is_refitted_on_top_of_it():
+    # Round 2 of a diagnosis that accepted stiffening, on data that also relax: the
+    # composed arm simulates both at once, finds the relaxation, and its bootstrap reads a
+    # table over all three mechanical genes (5 per gene).
+    folds = folds_of(_stiffened_and_relaxing, 2)
+    base = _absorbed_baseline(folds)
+    stiff, relax = effects.get("stiffening"), effects.get("relaxation")
+    outer = ga.GAConfig(population=12, max_generations=10, tolerance=0.0)
+    inner = ga.GAConfig(population=4, max_generations=1, tolerance=0.0)
+    given = torch.full((2, 1), TRUE_BETA, dtype=torch.float64)
+    jf = joint.joint_refit(
+        base, [relax], outer, inner, seed=0, spread=0.1, polish=15, given=stiff,
+        given_values=given, log=lambda *_: None,
+    )  # fmt: skip
+    both = jf.effects["stiffening+relaxation"]
+    assert both.kind == "mechanical" and both.columns == ("beta", "k_r", "tau_r")
+    assert (jf.mse["stiffening+relaxation"] < 1e-2 * jf.mse[None]).all()
+    found = jf.values["stiffening+relaxation"]
+    assert torch.allclose(found[:, 0], torch.tensor(TRUE_BETA).double(), rtol=0.1)
+    assert torch.allclose(found[:, 1], torch.tensor(TRUE_K_R).double(), rtol=0.2)
+    curves = [base.curve(k, torch.linspace(0, 300, 9).double()) for k in range(2)]
+    assert effects.tabulate(both, curves)[0].table[2].shape[0] == 5**3
+    jacobian = gap.baseline_jacobian(jf.before, effect=stiff, values=jf.values[None])
+    cfg = ga.GAConfig(population=8, max_generations=3, tolerance=0.0)
+    judged = gap.assess(
+        jf.before, jf.after["stiffening+relaxation"], both, found, jf.mse[None],
+        jf.mse["stiffening+relaxation"], cfg, seed=0, n_rep=9, jacobian=jacobian, given=stiff,
+        values_before=effects.with_null_rest(both, jf.values[None]),
+    )  # fmt: skip
+    assert (judged.test_rmse_after < 0.2 * judged.test_rmse_before).all()
+    assert (judged.p_value <= 0.1).all()  # the smallest p of 9 replicates
+
+
+def test_the_rounds_refit_the_mechanical_candidates_on_top_of_an_accepted_mechanical_one(
+    tmp_path, monkeypatch
+):
+    def accept_stiffening(fits, folds, arms, *args, **kwargs):
+        return [
+            {"effect": f.effect, "verdict": "accepted" if f.effect == "stiffening" else "rejected"}
+            for f in fits
+        ]
+
+    monkeypatch.setattr(report.gap, "judge", accept_stiffening)
+    monkeypatch.setattr(report, "_carried", lambda jf, fit, *a: fit)
+    folds = folds_of(_stiffened_and_relaxing, 2)
+    chosen = [effects.get("stiffening"), effects.get("relaxation")]
+    small = ga.GAConfig(population=4, max_generations=1, tolerance=0.0)
+    rounds = report._joint_rounds(
+        _absorbed_baseline(folds), chosen, small, small, small, 0, 0, tmp_path, log=lambda *_: None
+    )
+    assert [r["given"] for r in rounds] == [None, "stiffening"]
+    assert list(rounds[1]["fit"].values) == [None, "stiffening+relaxation"]

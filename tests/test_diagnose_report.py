@@ -111,5 +111,5 @@ def test_the_words_for_an_effect_accepted_at_some_speeds_say_whether_a_later_rou
     mechanical = report._speed_specific_verdict(
         {**row, "kind": "mechanical", "origin": "setup"}, "120"
     )
-    assert "the output ones: two mechanical effects at once are not built" in mechanical
-    assert "25.0 %" in mechanical and "the output ones" not in output
+    assert "Any later round tries the remaining candidates" in mechanical
+    assert "25.0 %" in mechanical

@@ -526,14 +526,15 @@ def _mechanical_forces(effect: Effect, curves: list[Curve], values: torch.Tensor
 def tabulate(effect: Effect, curves: list[Curve], nodes: int | None = None) -> list[Curve]:
     """``curves`` with ``effect``'s curves simulated on a grid of its mechanical genes,
     ``nodes`` values per gene evenly spaced in unit coordinates (17 for one gene, 9 per
-    gene for two; one batch for all curves), so that :func:`evaluate` interpolates them
+    gene for two, 5 for three or more, as two mechanical effects composed have: 125
+    curves, not 729; one batch for all curves), so that :func:`evaluate` interpolates them
     (multi)linearly instead of simulating: for the many refits of a parametric bootstrap.
     Exact at the nodes. Of a composed effect (:func:`compose`) only the mechanical part is
     tabulated; its output transform then acts on the curve read from the table."""
     mech = [i for i, c in enumerate(effect.columns) if c is not None]
     if not mech:
         raise ValueError(f"tabulate: {effect.name!r} has no mechanical genes to tabulate")
-    per_gene = nodes if nodes is not None else (17 if len(mech) == 1 else 9)
+    per_gene = nodes if nodes is not None else {1: 17, 2: 9}.get(len(mech), 5)
     u = torch.linspace(0.0, 1.0, per_gene, dtype=torch.float64)
     grid = torch.cartesian_prod(*[u] * len(mech)).reshape(-1, len(mech))  # [K, d], last fastest
     values = effect.null(len(grid))

@@ -310,11 +310,6 @@ def _joint_rounds(
                 "the later rounds build on it there, the baseline at the other speeds")  # fmt: skip
         given = part if given is None else effects.compose(given, part)
         remaining = [e for n, e in zip(arms, remaining, strict=True) if n != top["effect"]]
-        if given.kind == "mechanical":  # two mechanical effects at once: not supported yet
-            skipped = [e.name for e in remaining if e.kind == "mechanical"]
-            if skipped:
-                log(f"round {r + 1}: {', '.join(skipped)} not refitted on top of {given.name}")
-            remaining = [e for e in remaining if e.kind != "mechanical"]
     return rounds
 
 
@@ -517,12 +512,7 @@ def _speed_specific_verdict(r: dict, shown: str) -> str:
     if r["verdict"] == "accepted" and r.get("accepted_at_speeds"):
         later = (
             "Any later round tries the remaining candidates on top of the model with it at "
-            f"{shown} µm/s only"
-            + (
-                " (the output ones: two mechanical effects at once are not built)."
-                if r["kind"] == "mechanical"
-                else "."
-            )
+            f"{shown} µm/s only."
         )
         return (
             f"As an effect of the setup it is **accepted at {shown} µm/s only**: there it "
