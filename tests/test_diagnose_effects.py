@@ -509,6 +509,9 @@ def test_a_disturbance_at_a_frequency_bound_is_rejected_by_e_one_at_its_amplitud
     slow = judged(0.03, 0.5)
     assert slow["verdict"] == "rejected" and slow["params_at_bound"] == {"f": "lower"}
     assert slow["failed"].startswith("(e) f ended at its lower bound, 0.5 Hz: slower, a sine")
+    (words,) = [x for x in report._edge_lines([slow, inside]) if x]
+    assert words.startswith("**periodic_disturbance gains 50.0 % and passes (a)–(c), but is")
+    assert "f ended at its lower bound, 0.5 Hz: slower" in words
     fast = judged(0.03, 6.0)
     assert fast["verdict"] == "rejected"
     assert fast["failed"].startswith("(e) f ended at its upper bound, 6 Hz: faster")

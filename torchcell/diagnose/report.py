@@ -494,6 +494,23 @@ def _undetermined_lines(ranking) -> list[str]:
     return ["", *out] if out else []
 
 
+def _edge_lines(ranking) -> list[str]:
+    """Words for an effect rejected by criterion (e) alone (it passed (a)-(c)): a fitted gene
+    at a bound that is the edge of what the effect is (``gap._criterion_e``)."""
+    out = []
+    for r in ranking:
+        if not (r.get("failed") or "").startswith("(e)"):
+            continue
+        out += [
+            f"**{r['effect']} gains {r['reduction_pct']:.1f} % and passes (a)–(c), but is "
+            f"rejected by (e)**: {r['failed'][4:]}. The gain is the data's, the effect is not: "
+            "what takes it up is something this candidate can only mimic at its edge, an effect "
+            "outside the catalogue or a misfit of the model.",
+            "",
+        ]
+    return ["", *out] if out else []
+
+
 def where_accepted(speeds) -> str:
     """`` (at SPEEDS µm/s only)`` for an acceptance at some speeds only, else ``""``."""
     return f" (at {effects.speeds_text(speeds)} µm/s only)" if speeds else ""
@@ -608,6 +625,7 @@ def _markdown(payload, report, raw_ripple) -> str:
     ]
     lines += _too_few_lines(payload["ranking"], payload["thresholds"])
     lines += _speed_specific_lines(payload["ranking"], payload["thresholds"])
+    lines += _edge_lines(payload["ranking"])
     top = payload["top_effect"]
     lines += [
         "",
@@ -626,6 +644,7 @@ def _markdown(payload, report, raw_ripple) -> str:
             "adds one candidate on top (same criteria).",
             "",
             *_ranking_table(rnd["ranking"]),
+            *_edge_lines(rnd["ranking"]),
             *_undetermined_lines(rnd["ranking"]),
             "",
         ]
