@@ -253,32 +253,44 @@ def test_the_carried_refit_moves_the_baseline_genes_under_the_held_effect():
     assert (both[5:] < 0.01).all() and (both[:5] > 0.01).all()
 
 
+def _on_top_of_stiffening(folds, candidate, outer, inner, **refit):
+    """Round 2 of a diagnosis that accepted stiffening (β at the truth's) on ``folds``:
+    the absorbed baseline and the joint refit of ``candidate`` on top of it."""
+    base = _absorbed_baseline(folds)
+    given = torch.full((len(folds), 1), TRUE_BETA, dtype=torch.float64)
+    jf = joint.joint_refit(
+        base, [effects.get(candidate)], outer, inner, seed=0, given=effects.get("stiffening"),
+        given_values=given, log=lambda *_: None, **refit,
+    )  # fmt: skip
+    return base, jf
+
+
+def _assess_on_top_of_stiffening(jf, name, cfg, n_rep):
+    """The round-2 evidence for arm ``name`` of ``jf`` (:func:`_on_top_of_stiffening`)."""
+    stiff = effects.get("stiffening")
+    jacobian = gap.baseline_jacobian(jf.before, effect=stiff, values=jf.values[None])
+    arm = jf.effects[name]
+    return gap.assess(
+        jf.before, jf.after[name], arm, jf.values[name], jf.mse[None], jf.mse[name], cfg,
+        seed=0, n_rep=n_rep, jacobian=jacobian, given=stiff,
+        values_before=effects.with_null_rest(arm, jf.values[None]),
+    )  # fmt: skip
+
+
 def test_after_a_mechanical_effect_is_accepted_an_output_effect_is_refitted_on_top():
     # Round 2 of a diagnosis that accepted stiffening: every arm is then mechanical (the
     # composed stiffening+offset simulates, then shifts), and the bootstrap refits the
     # given stiffening too.
-    folds = _folds(2)
-    base = _absorbed_baseline(folds)
-    stiff, offset = effects.get("stiffening"), effects.get("offset")
     outer = ga.GAConfig(population=4, max_generations=2, tolerance=0.0)
     inner = ga.GAConfig(population=6, max_generations=2, tolerance=0.0)
-    given = torch.full((2, 1), TRUE_BETA, dtype=torch.float64)
-    jf = joint.joint_refit(
-        base, [offset], outer, inner, seed=0, polish=3, given=stiff, given_values=given,
-        log=lambda *_: None,
-    )  # fmt: skip
+    _, jf = _on_top_of_stiffening(_folds(2), "offset", outer, inner, polish=3)
     both = jf.effects["stiffening+offset"]
     assert both.kind == "mechanical"
     # The given stiffening is kept (the before arm fits at least as well as the power law
     # alone), and the composed arm contains it.
     assert (jf.mse["stiffening+offset"] <= jf.mse[None]).all()
-    jacobian = gap.baseline_jacobian(jf.before, effect=stiff, values=jf.values[None])
     cfg = ga.GAConfig(population=6, max_generations=2, tolerance=0.0)
-    judged = gap.assess(
-        jf.before, jf.after["stiffening+offset"], both, jf.values["stiffening+offset"],
-        jf.mse[None], jf.mse["stiffening+offset"], cfg, seed=0, n_rep=3, jacobian=jacobian,
-        given=stiff, values_before=effects.with_null_rest(both, jf.values[None]),
-    )  # fmt: skip
+    judged = _assess_on_top_of_stiffening(jf, "stiffening+offset", cfg, n_rep=3)
     assert np.isfinite(judged.test_rmse_after).all() and np.isfinite(judged.p_value).all()
     # Noise-free stiffened data: the before arm (the given stiffening) already fits it.
     assert (judged.test_rmse_before < 0.01).all()
@@ -295,16 +307,10 @@ def test_after_a_mechanical_effect_is_accepted_another_is_refitted_on_top_of_it(
     # Round 2 of a diagnosis that accepted stiffening, on data that also relax: the
     # composed arm simulates both at once, finds the relaxation, and its bootstrap reads a
     # table over all three mechanical genes (5 per gene).
-    folds = folds_of(_stiffened_and_relaxing, 2)
-    base = _absorbed_baseline(folds)
-    stiff, relax = effects.get("stiffening"), effects.get("relaxation")
     outer = ga.GAConfig(population=12, max_generations=10, tolerance=0.0)
     inner = ga.GAConfig(population=4, max_generations=1, tolerance=0.0)
-    given = torch.full((2, 1), TRUE_BETA, dtype=torch.float64)
-    jf = joint.joint_refit(
-        base, [relax], outer, inner, seed=0, spread=0.1, polish=15, given=stiff,
-        given_values=given, log=lambda *_: None,
-    )  # fmt: skip
+    folds = folds_of(_stiffened_and_relaxing, 2)
+    base, jf = _on_top_of_stiffening(folds, "relaxation", outer, inner, spread=0.1, polish=15)
     both = jf.effects["stiffening+relaxation"]
     assert both.kind == "mechanical" and both.columns == ("beta", "k_r", "tau_r")
     assert (jf.mse["stiffening+relaxation"] < 1e-2 * jf.mse[None]).all()
@@ -313,13 +319,8 @@ def test_after_a_mechanical_effect_is_accepted_another_is_refitted_on_top_of_it(
     assert torch.allclose(found[:, 1], torch.tensor(TRUE_K_R).double(), rtol=0.2)
     curves = [base.curve(k, torch.linspace(0, 300, 9).double()) for k in range(2)]
     assert effects.tabulate(both, curves)[0].table[2].shape[0] == 5**3
-    jacobian = gap.baseline_jacobian(jf.before, effect=stiff, values=jf.values[None])
     cfg = ga.GAConfig(population=8, max_generations=3, tolerance=0.0)
-    judged = gap.assess(
-        jf.before, jf.after["stiffening+relaxation"], both, found, jf.mse[None],
-        jf.mse["stiffening+relaxation"], cfg, seed=0, n_rep=9, jacobian=jacobian, given=stiff,
-        values_before=effects.with_null_rest(both, jf.values[None]),
-    )  # fmt: skip
+    judged = _assess_on_top_of_stiffening(jf, "stiffening+relaxation", cfg, n_rep=9)
     assert (judged.test_rmse_after < 0.2 * judged.test_rmse_before).all()
     assert (judged.p_value <= 0.1).all()  # the smallest p of 9 replicates
 
