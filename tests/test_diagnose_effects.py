@@ -497,9 +497,9 @@ def test_a_disturbance_at_a_frequency_bound_is_rejected_by_e_one_at_its_amplitud
         grid = np.linspace(0.0, 300.0, 40)
         folds.append(Fold(SPEED, k, (), grid, _quadratic(grid), np.zeros_like(grid), test))
 
-    def judged(amplitude, frequency):
+    def judged(amplitude, frequency, kept=0.01):
         ripple = [(d, amplitude * np.sin(2 * np.pi * frequency * t))] * 6
-        after = [(x, 0.01 * r) for x, r in ripple]
+        after = [(x, kept * r) for x, r in ripple]
         params = np.tile([amplitude, frequency, 0.5], (6, 1))
         fit = _effect_fit("periodic_disturbance", 6, ripple, after, params=params)
         return gap.judge([fit], folds, effects.REGISTRY)[0]
@@ -509,9 +509,14 @@ def test_a_disturbance_at_a_frequency_bound_is_rejected_by_e_one_at_its_amplitud
     slow = judged(0.03, 0.5)
     assert slow["verdict"] == "rejected" and slow["params_at_bound"] == {"f": "lower"}
     assert slow["failed"].startswith("(e) f ended at its lower bound, 0.5 Hz: slower, a sine")
+    assert slow["failed_criteria"] == ["e"] and inside["failed_criteria"] == []
     (words,) = [x for x in report._edge_lines([slow, inside]) if x]
     assert words.startswith("**periodic_disturbance gains 50.0 % and passes (a)–(c), but is")
     assert "f ended at its lower bound, 0.5 Hz: slower" in words
+    # At the bound with its ripple kept: (c) fails too, so the report has no (e) words.
+    kept = judged(0.03, 0.5, kept=1.0)
+    assert kept["failed_criteria"] == ["c", "e"], kept["failed_criteria"]
+    assert report._edge_lines([kept]) == []
     fast = judged(0.03, 6.0)
     assert fast["verdict"] == "rejected"
     assert fast["failed"].startswith("(e) f ended at its upper bound, 6 Hz: faster")

@@ -928,6 +928,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
             _criterion_e(genes, at_bound),
         ]
         failed = [msg for ok, msg in checks if not ok]
+        failed_criteria = [c for c, (ok, _) in zip("abce", checks, strict=True) if not ok]
         refuted = _refuted_at(per_speed, thresholds)
         specific = bool(shown) and bool(refuted) and all(ok for ok, _ in checks[1:])
         # Accepted at the showing speeds only: an effect of the setup, which may differ
@@ -959,6 +960,8 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "shared_heldout_rmse_after_mN": shared_after,
                 "shared_reduction_pct": float(100 * (before - shared_after) / before),
                 "shared_failed": failed[0] if failed else None,
+                # the letters of the criteria (a), (b), (c), (e) it fails (before (d) ranks it)
+                "failed_criteria": failed_criteria,
                 "per_speed": per_speed,
                 "shown_at_speeds": shown,
                 "lr_wins": lr_wins,

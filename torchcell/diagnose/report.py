@@ -499,7 +499,7 @@ def _edge_lines(ranking) -> list[str]:
     at a bound that is the edge of what the effect is (``gap._criterion_e``)."""
     out = []
     for r in ranking:
-        if not (r.get("failed") or "").startswith("(e)"):
+        if r.get("failed_criteria") != ["e"] or r["verdict"] != "rejected":
             continue
         out += [
             f"**{r['effect']} gains {r['reduction_pct']:.1f} % and passes (a)–(c), but is "
