@@ -86,6 +86,33 @@ def test_a_composed_effects_table_holds_its_mechanical_part_and_the_output_acts_
         effects.tabulate(effects.get("offset"), curves)
 
 
+def test_a_tables_error_vanishes_at_its_nodes_and_falls_as_the_square_of_its_spacing():
+    # Multilinear interpolation is second order: the RMS error between nodes falls as h²
+    # (h the node spacing in unit coordinates). The stand-in's relaxation arm is linear in
+    # k_r and smooth but not linear in ln τ_r, so the error is τ_r's.
+    base = _absorbed_baseline(_folds(2))
+    relax = effects.get("relaxation")
+    curves = [base.curve(k, torch.linspace(0, 300, 9).double()) for k in range(2)]
+    nodes = torch.tensor([[0.25, 0.5], [1.0, 0.75]], dtype=torch.float64)
+    error, change = effects.table_error(relax, curves, nodes, nodes=5)
+    assert error.shape == change.shape == (2, 2)
+    assert error.max() < 1e-12 and change.min() > 1e-3  # exact where the effect acts
+    u = torch.rand(64, 2, generator=torch.Generator().manual_seed(0), dtype=torch.float64)
+    h = np.array([1 / 8, 1 / 16, 1 / 32])
+    rms = [
+        float(
+            effects.table_error(relax, curves, u, nodes=round(1 / x) + 1)[0].square().mean().sqrt()
+        )
+        for x in h
+    ]
+    order = np.polyfit(np.log(h), np.log(rms), 1)[0]
+    assert 1.8 < order < 2.2, (rms, order)
+    with pytest.raises(ValueError, match=r"u must be \[m, 2\] unit coordinates"):
+        effects.table_error(relax, curves, u[:, :1])
+    with pytest.raises(ValueError, match="in \\[0, 1\\]"):
+        effects.table_error(relax, curves, u + 1)
+
+
 def test_a_two_gene_table_is_exact_at_its_nodes_and_multilinear_between():
     base = _absorbed_baseline(_folds(2))
     relax = effects.get("relaxation")

@@ -551,6 +551,35 @@ def tabulate(effect: Effect, curves: list[Curve], nodes: int | None = None) -> l
     ]
 
 
+def table_error(
+    effect: Effect, curves: list[Curve], u: torch.Tensor, nodes: int | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """How far :func:`tabulate`'s multilinear reading of ``effect`` departs from simulating
+    it: at unit coordinates ``u [m, d]`` of its ``d`` mechanical genes (the others at their
+    null), on each of ``curves``. Returns ``(error, change)``, each ``[len(curves), m]``:
+    the RMS (mN) over the query points of table − simulated, and of simulated − the
+    baseline curve (how much the effect changes the curve there). NaN where a simulation
+    failed."""
+    mech = [i for i, c in enumerate(effect.columns) if c is not None]
+    u = torch.as_tensor(u, dtype=torch.float64)
+    if u.ndim != 2 or u.shape[1] != len(mech) or not ((u >= 0) & (u <= 1)).all():
+        raise ValueError(
+            f"table_error: u must be [m, {len(mech)}] unit coordinates of {effect.name!r}'s "
+            f"mechanical genes, in [0, 1]; got shape {tuple(u.shape)}"
+        )
+    values = effect.null(len(u))
+    for j, i in enumerate(mech):
+        values[:, i] = effect.genes[i].decode(u[:, j])
+    table = tabulate(effect, curves, nodes)
+    every = values.repeat(len(curves), 1)
+    simulated = evaluate(effect, [c for c in curves for _ in u], every)
+    read = evaluate(effect, [c for c in table for _ in u], every)
+    bare = evaluate(effect, curves, effect.null(len(curves))).repeat_interleave(len(u), 0)
+    shape = (len(curves), len(u))
+    error = ((read - simulated) ** 2).mean(1).sqrt().reshape(shape)
+    return error, ((simulated - bare) ** 2).mean(1).sqrt().reshape(shape)
+
+
 def _table_weights(table: tuple, ext: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """The grid nodes ``[n, 2^d]`` (flat indices into the table) and weights ``[n, 2^d]``
     of the multilinear interpolation of :func:`tabulate`'s table at extension columns
