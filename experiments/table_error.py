@@ -4,9 +4,9 @@
 
 Criterion (b)'s parametric bootstrap refits each mechanical effect to thousands of
 replicates, reading its curves from a table simulated on a grid of its genes and
-interpolated multilinearly between the nodes (torchcell.diagnose.effects.tabulate: 17
-nodes for one gene, 9 × 9 for two, 5 × 5 × 5 for three, as two mechanical effects composed
-have). Here each effect is tabulated on every fold's training curve of the finished fit
+interpolated multilinearly between the nodes (torchcell.diagnose.effects.tabulate, with
+effects.nodes_per_gene nodes per gene unless --nodes sets them; three genes when two
+mechanical effects are composed). Here each effect is tabulated on every fold's training curve of the finished fit
 --loocv, as the bootstrap tabulates it, and read at --points random gene values per fold
 (uniform in the unit coordinates the GA searches), each also simulated. Per effect and
 speed: the error (RMS over the training grid, mN), what the effect changes of the curve
@@ -46,11 +46,16 @@ def parse_args(argv=None):
     p.add_argument("--out", default="logs/table_error")
     p.add_argument("--effects", default=DEFAULT, help="comma-separated; A+B composes two")
     p.add_argument("--points", type=int, default=16, help="random gene values per fold")
+    p.add_argument(
+        "--nodes", type=int, default=None, help="nodes per gene (default: the bootstrap's)"
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
     if args.points < 1:
         p.error(f"--points must be ≥ 1; got {args.points}")
+    if args.nodes is not None and args.nodes < 2:
+        p.error(f"--nodes must be ≥ 2 (a node at each bound); got {args.nodes}")
     args.arms = []
     for name in [n.strip() for n in args.effects.split(",") if n.strip()]:
         parts = name.split("+")
@@ -133,11 +138,11 @@ def main(argv=None) -> int:
     rows = []
     for arm in args.arms:
         mech = [g for g, c in zip(arm.genes, arm.columns, strict=True) if c is not None]
-        per_gene = {1: 17, 2: 9}.get(len(mech), 5)  # tabulate's default
+        per_gene = args.nodes or effects.nodes_per_gene(len(mech))
         u = torch.rand(args.points, len(mech), generator=gen, dtype=torch.float64)
         curves = base.grid_curves([arm])
         t0 = time.time()
-        error, change = (x.numpy() for x in effects.table_error(arm, curves, u))
+        error, change = (x.numpy() for x in effects.table_error(arm, curves, u, per_gene))
         for s in sorted(set(speeds)):
             at = speeds == s
             rows.append(

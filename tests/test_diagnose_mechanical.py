@@ -119,7 +119,7 @@ def test_a_two_gene_table_is_exact_at_its_nodes_and_multilinear_between():
     curves = [base.curve(k, torch.linspace(0, 300, 9).double()) for k in range(2)]
     table = effects.tabulate(relax, curves, nodes=5)
     assert table[0].table[2].shape[0] == 25  # 5 k_r × 5 tau_r nodes
-    assert effects.tabulate(relax, curves[:1])[0].table[2].shape[0] == 81  # 9 × 9 by default
+    assert effects.tabulate(relax, curves[:1])[0].table[2].shape[0] == 289  # 17 × 17 by default
     u = torch.tensor([[0.25, 0.5], [1.0, 0.75], [0.0, 0.0]], dtype=torch.float64)  # nodes
     at_nodes = relax.decode(u)
     exact = effects.evaluate(relax, curves[:1] * 3, at_nodes)
@@ -345,7 +345,7 @@ def test_after_a_mechanical_effect_is_accepted_another_is_refitted_on_top_of_it(
     assert torch.allclose(found[:, 0], torch.tensor(TRUE_BETA).double(), rtol=0.1)
     assert torch.allclose(found[:, 1], torch.tensor(TRUE_K_R).double(), rtol=0.2)
     curves = [base.curve(k, torch.linspace(0, 300, 9).double()) for k in range(2)]
-    assert effects.tabulate(both, curves)[0].table[2].shape[0] == 5**3
+    assert effects.tabulate(both, curves)[0].table[2].shape[0] == 9**3
     cfg = ga.GAConfig(population=8, max_generations=3, tolerance=0.0)
     judged = _assess_on_top_of_stiffening(jf, "stiffening+relaxation", cfg, n_rep=9)
     assert (judged.test_rmse_after < 0.2 * judged.test_rmse_before).all()

@@ -182,3 +182,26 @@ def test_validate_cohorts_keep_their_seeds_whichever_subset_is_injected(capsys):
     with pytest.raises(SystemExit):
         validate.parse_args(["--inject", "offset,wobble"])
     assert "--inject" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--effects", "stiffening,wobble"], "--effects: 'wobble'"),
+        (["--effects", "stiffening+prestress+relaxation"], "two joined by '+'"),
+        (["--effects", "offset"], "no mechanical genes"),
+        (["--points", "0"], "--points"),
+        (["--nodes", "1"], "--nodes"),
+    ],
+)
+def test_table_error_refuses_bad_flags_naming_them(argv, message, capsys):
+    with pytest.raises(SystemExit) as stop:
+        _script("table_error").parse_args(argv)
+    assert stop.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_table_error_composes_two_effects_joined_by_a_plus():
+    args = _script("table_error").parse_args(["--effects", "relaxation,stiffening+relaxation"])
+    assert [a.name for a in args.arms] == ["relaxation", "stiffening+relaxation"]
+    assert [len(a.genes) for a in args.arms] == [2, 3]

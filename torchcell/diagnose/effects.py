@@ -523,18 +523,26 @@ def _mechanical_forces(effect: Effect, curves: list[Curve], values: torch.Tensor
     return curves[0].simulate(params, fold, curves[0].t_s)
 
 
+def nodes_per_gene(d: int) -> int:
+    """:func:`tabulate`'s default nodes per gene for ``d`` mechanical genes: 17 for one or
+    two, 9 for three (729 curves per fold), 5 beyond. The error between nodes falls as the
+    spacing squared; on the real fits (experiments/table_error.py) 17 nodes keep one gene's
+    under 0.006 mN, where 9 per gene left up to 0.01 mN of the relaxation's two and 5 per
+    gene up to 0.47 mN of three genes (logs/table_error)."""
+    return {1: 17, 2: 17, 3: 9}.get(d, 5)
+
+
 def tabulate(effect: Effect, curves: list[Curve], nodes: int | None = None) -> list[Curve]:
     """``curves`` with ``effect``'s curves simulated on a grid of its mechanical genes,
-    ``nodes`` values per gene evenly spaced in unit coordinates (17 for one gene, 9 per
-    gene for two, 5 for three or more, as two mechanical effects composed have: 125
-    curves, not 729; one batch for all curves), so that :func:`evaluate` interpolates them
+    ``nodes`` values per gene evenly spaced in unit coordinates (:func:`nodes_per_gene`;
+    one batch for all curves), so that :func:`evaluate` interpolates them
     (multi)linearly instead of simulating: for the many refits of a parametric bootstrap.
     Exact at the nodes. Of a composed effect (:func:`compose`) only the mechanical part is
     tabulated; its output transform then acts on the curve read from the table."""
     mech = [i for i, c in enumerate(effect.columns) if c is not None]
     if not mech:
         raise ValueError(f"tabulate: {effect.name!r} has no mechanical genes to tabulate")
-    per_gene = nodes if nodes is not None else {1: 17, 2: 9}.get(len(mech), 5)
+    per_gene = nodes if nodes is not None else nodes_per_gene(len(mech))
     u = torch.linspace(0.0, 1.0, per_gene, dtype=torch.float64)
     grid = torch.cartesian_prod(*[u] * len(mech)).reshape(-1, len(mech))  # [K, d], last fastest
     values = effect.null(len(grid))
