@@ -856,10 +856,10 @@ def _criterion_e(genes, at_bound: dict[str, str]) -> tuple[bool, str]:
 
 def _reach_floor(gains: list[float], floor: float, failed: str, fell: str) -> tuple[bool, str]:
     """``(passed, why not)`` of the held-out gains (%) with carried effect genes, each of
-    which must reach ``floor``: ``failed`` where a prediction went non-finite, ``fell``
+    which must reach ``floor``: ``failed`` where a prediction failed (NaN), ``fell``
     where a gain falls short."""
     if not all(math.isfinite(g) for g in gains):
-        return False, f"{failed} (a simulation went non-finite)"
+        return False, f"{failed} (a simulation failed: it collapsed, exploded or went non-finite)"
     return all(g >= floor for g in gains), fell
 
 
