@@ -135,7 +135,7 @@ def main(argv=None) -> int:
     mse = gap.training_mse(base).numpy()
     speeds = np.array([f.speed for f in problem.folds])
     gen = torch.Generator().manual_seed(args.seed)
-    rows = []
+    rows, points = [], {}
     for arm in args.arms:
         mech = [g for g, c in zip(arm.genes, arm.columns, strict=True) if c is not None]
         per_gene = args.nodes or effects.nodes_per_gene(len(mech))
@@ -143,6 +143,14 @@ def main(argv=None) -> int:
         curves = base.grid_curves([arm])
         t0 = time.time()
         error, change = (x.numpy() for x in effects.table_error(arm, curves, u, per_gene))
+        points[arm.name] = {  # where the error lies: per fold [F, points], and the genes
+            "genes": [g.name for g in mech],
+            "u": u.tolist(),
+            "values": [[float(g.decode(x)) for g, x in zip(mech, p, strict=True)] for p in u],
+            "fold_speed": speeds.tolist(),
+            "error_mN": np.where(np.isfinite(error), error, None).tolist(),
+            "change_mN": np.where(np.isfinite(change), change, None).tolist(),
+        }
         for s in sorted(set(speeds)):
             at = speeds == s
             rows.append(
@@ -164,7 +172,7 @@ def main(argv=None) -> int:
                 flush=True,
             )
     seconds = time.time() - start
-    payload = {"argv": argv, "seconds": seconds, "seed": args.seed, "rows": rows}
+    payload = {"argv": argv, "seconds": seconds, "seed": args.seed, "rows": rows, "points": points}
     (out / "table_error.json").write_text(json.dumps(payload, indent=2))
     (out / "table_error.md").write_text(_markdown(rows, seconds, argv))
     print(f"wrote {out / 'table_error.md'} ({seconds / 60:.1f} min)")

@@ -205,3 +205,37 @@ def test_table_error_composes_two_effects_joined_by_a_plus():
     args = _script("table_error").parse_args(["--effects", "relaxation,stiffening+relaxation"])
     assert [a.name for a in args.arms] == ["relaxation", "stiffening+relaxation"]
     assert [len(a.genes) for a in args.arms] == [2, 3]
+
+
+def test_table_error_measures_a_finished_fits_tables_and_writes_where_the_error_lies(tmp_path):
+    import json
+
+    from torchcell import ga
+    from torchcell.diagnose.synthetic import make_dataset
+    from torchcell.mesh import build_mesh
+    from torchcell.params import make_params
+    from torchcell.runner import RunSettings, file_sha256, run
+
+    genes = make_params(m=1e-7, m_c=1e-7, k1=1.0, k2=0.5, b1=1e-3, b2=1e-2, kappa=1.0)
+    frame = make_dataset({100.0: genes, 120.0: genes}, build_mesh(4, 8), None, None, seed=1,
+                         n_embryos=3, dt=1e-2)  # fmt: skip
+    data = tmp_path / "cohort.csv"
+    frame.to_csv(data, index=False)
+    settings = RunSettings(data=str(data), data_sha256=file_sha256(data), mesh="4x8",
+                           ga=ga.GAConfig(population=4, max_generations=1), dt=1e-2)  # fmt: skip
+    run(settings, tmp_path / "loocv", log=lambda *_: None)
+    out = tmp_path / "table"
+    argv = ["--loocv", str(tmp_path / "loocv"), "--out", str(out), "--points", "3"]
+    assert _script("table_error").main([*argv, "--effects", "stiffening", "--nodes", "3"]) == 0
+    saved = json.loads((out / "table_error.json").read_text())
+    assert [(r["effect"], r["speed"], r["nodes_per_gene"]) for r in saved["rows"]] == [
+        ("stiffening", 100.0, 3),
+        ("stiffening", 120.0, 3),
+    ]
+    for r in saved["rows"]:  # every figure a measurement: the table errs between its nodes
+        assert r["points"] == 3 * 3 and r["failed"] == 0
+        assert 0 < r["error_median_mN"] <= r["error_max_mN"] < r["change_median_mN"]
+    where = saved["points"]["stiffening"]
+    assert where["genes"] == ["beta"] and len(where["error_mN"]) == 6  # folds × points
+    assert all(len(e) == 3 for e in where["error_mN"])
+    assert "| stiffening | 100 | 3 |" in (out / "table_error.md").read_text()
