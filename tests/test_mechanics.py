@@ -148,10 +148,11 @@ def test_holder_compliance_is_a_spring_in_series_with_the_cell(backend):
     # force at pipette travel d is the cell's force at its own deformation d − c_h F.
     mesh = build_mesh(6, 12, dtype=torch.float64)
     c_h = 0.5
-    fine = torch.linspace(0.0, 300.0, 601)
-    stiff = simulate(_with(ELASTIC), 20.0, fine, mesh, dt=5e-3, backend=backend).force[0]
+    fine = torch.linspace(0.0, 300.0, 601)  # every 0.5 µm
+    both = torch.cat([_with(ELASTIC), _with(ELASTIC, c_h=c_h)])  # one batch: one run's time
+    stiff, soft = simulate(both, 20.0, fine, mesh, dt=5e-3, backend=backend).force
     d = torch.linspace(50.0, 300.0, 6)
-    soft = simulate(_with(ELASTIC, c_h=c_h), 20.0, d, mesh, dt=5e-3, backend=backend).force[0]
+    soft = soft[(d / 0.5).round().long()]  # at the travels d
     cell = d - c_h * soft
     expected = torch.from_numpy(np.interp(cell.numpy(), fine.numpy(), stiff.numpy()))
     assert (d - cell)[-1] > 10.0  # the spring takes a visible share of the travel
@@ -163,11 +164,9 @@ def test_a_vanishing_compliance_tends_to_the_driven_top_pole(backend):
     mesh = build_mesh(6, 12, dtype=torch.float64)
     base = make_params(m=1e-7, m_c=1e-7, k1=1.0, k2=0.1, b1=1e-3, b2=1e-2, kappa=1.0)
     d = torch.tensor([50.0, 150.0, 300.0])
-    driven = simulate(_with(base), 100.0, d, mesh, dt=5e-3, backend=backend).force[0]
-    errors = []
-    for c_h in (1e-2, 1e-3):
-        f = simulate(_with(base, c_h=c_h), 100.0, d, mesh, dt=5e-3, backend=backend).force[0]
-        errors.append(float(((f - driven).abs() / driven.abs()).max()))
+    rows = torch.cat([_with(base), _with(base, c_h=1e-2), _with(base, c_h=1e-3)])  # one batch
+    driven, *held = simulate(rows, 100.0, d, mesh, dt=5e-3, backend=backend).force
+    errors = [float(((f - driven).abs() / driven.abs()).max()) for f in held]
     assert errors[1] < errors[0] / 5  # first order in c_h
     assert errors[1] < 1e-2
 
