@@ -109,7 +109,7 @@ def test_a_tables_error_vanishes_at_its_nodes_and_falls_as_the_square_of_its_spa
     assert 1.8 < order < 2.2, (rms, order)
     with pytest.raises(ValueError, match=r"u must be \[m, 2\] unit coordinates"):
         effects.table_error(relax, curves, u[:, :1])
-    with pytest.raises(ValueError, match="in \\[0, 1\\]"):
+    with pytest.raises(ValueError, match=r"in \[0, 1\]; got shape \(64, 2\), values in \[1"):
         effects.table_error(relax, curves, u + 1)
 
 

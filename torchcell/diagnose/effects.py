@@ -574,6 +574,7 @@ def table_error(
         raise ValueError(
             f"table_error: u must be [m, {len(mech)}] unit coordinates of {effect.name!r}'s "
             f"mechanical genes, in [0, 1]; got shape {tuple(u.shape)}"
+            + (f", values in [{float(u.min()):g}, {float(u.max()):g}]" if u.numel() else "")
         )
     values = effect.null(len(u))
     for j, i in enumerate(mech):
