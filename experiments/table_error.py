@@ -6,13 +6,14 @@ Criterion (b)'s parametric bootstrap refits each mechanical effect to thousands 
 replicates, reading its curves from a table simulated on a grid of its genes and
 interpolated multilinearly between the nodes (torchcell.diagnose.effects.tabulate, with
 effects.nodes_per_gene nodes per gene unless --nodes sets them; three genes when two
-mechanical effects are composed). Here each effect is tabulated on every fold's training curve of the finished fit
---loocv, as the bootstrap tabulates it, and read at --points random gene values per fold
-(uniform in the unit coordinates the GA searches), each also simulated. Per effect and
-speed: the error (RMS over the training grid, mN), what the effect changes of the curve
-there, and the error's share of the fold's training residual: an interpolation error e
-adds about e² to a replicate fit's mean square, so the likelihood ratio n ln(MSE0 / MSE1)
-moves by about n e² / MSE. Writes OUT/table_error.json and OUT/table_error.md.
+mechanical effects are composed). Here each effect is tabulated on every fold's training
+curve of the finished fit --loocv, as the bootstrap tabulates it, and read at --points
+random gene values per fold (uniform in the unit coordinates the GA searches), each also
+simulated. Per effect and speed: the error (RMS over the training grid, mN), what the
+effect changes of the curve there, the folds' training residual, and the likelihood
+ratio's shift: an interpolation error e adds about e² to a replicate fit's mean square,
+so n ln(MSE0 / MSE1) moves by about n e² / MSE (n grid points). Writes
+OUT/table_error.json (with each point's genes and per-fold errors) and OUT/table_error.md.
 
 --effects names single effects or two joined by "+" (the first given, the second on top:
 a later round's composed arm).
@@ -128,9 +129,12 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     args = parse_args(argv)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    results, problem = load_run(args.loocv, args.device)
+    try:
+        results, problem = load_run(args.loocv, args.device)
+    except ValueError as e:
+        print(f"error: --loocv: {e}", file=sys.stderr)
+        return 2
     base = gap.baseline(problem, results["folds"])
     mse = gap.training_mse(base).numpy()
     speeds = np.array([f.speed for f in problem.folds])
@@ -172,6 +176,7 @@ def main(argv=None) -> int:
                 flush=True,
             )
     seconds = time.time() - start
+    out.mkdir(parents=True, exist_ok=True)
     payload = {"argv": argv, "seconds": seconds, "seed": args.seed, "rows": rows, "points": points}
     (out / "table_error.json").write_text(json.dumps(payload, indent=2))
     (out / "table_error.md").write_text(_markdown(rows, seconds, argv))

@@ -239,3 +239,6 @@ def test_table_error_measures_a_finished_fits_tables_and_writes_where_the_error_
     assert where["genes"] == ["beta"] and len(where["error_mN"]) == 6  # folds × points
     assert all(len(e) == 3 for e in where["error_mN"])
     assert "| stiffening | 100 | 3 |" in (out / "table_error.md").read_text()
+    missing = [*argv[2:], "--loocv", str(tmp_path / "none"), "--out", str(tmp_path / "no")]
+    assert _script("table_error").main(missing) == 2
+    assert not (tmp_path / "no").exists()  # nothing written for a failed start
