@@ -141,16 +141,16 @@ def main(argv=None) -> int:
     gen = torch.Generator().manual_seed(args.seed)
     rows, points = [], {}
     for arm in args.arms:
-        mech = [g for g, c in zip(arm.genes, arm.columns, strict=True) if c is not None]
+        mech = effects.mechanical_genes(arm)
         per_gene = args.nodes or effects.nodes_per_gene(len(mech))
         u = torch.rand(args.points, len(mech), generator=gen, dtype=torch.float64)
         curves = base.grid_curves([arm])
         t0 = time.time()
         error, change = (x.numpy() for x in effects.table_error(arm, curves, u, per_gene))
         points[arm.name] = {  # where the error lies: per fold [F, points], and the genes
-            "genes": [g.name for g in mech],
+            "genes": [arm.genes[i].name for i in mech],
             "u": u.tolist(),
-            "values": [[float(g.decode(x)) for g, x in zip(mech, p, strict=True)] for p in u],
+            "values": effects.at_mechanical(arm, u)[:, mech].tolist(),
             "fold_speed": speeds.tolist(),
             "error_mN": np.where(np.isfinite(error), error, None).tolist(),
             "change_mN": np.where(np.isfinite(change), change, None).tolist(),

@@ -523,6 +523,20 @@ def _mechanical_forces(effect: Effect, curves: list[Curve], values: torch.Tensor
     return curves[0].simulate(params, fold, curves[0].t_s)
 
 
+def mechanical_genes(effect: Effect) -> list[int]:
+    """The indices of ``effect``'s genes that set simulator columns: its mechanical part."""
+    return [i for i, c in enumerate(effect.columns) if c is not None]
+
+
+def at_mechanical(effect: Effect, u: torch.Tensor) -> torch.Tensor:
+    """Genes ``[m, g]`` of ``effect``: its mechanical genes (:func:`mechanical_genes`) at
+    unit coordinates ``u [m, d]``, the others at their null."""
+    values = effect.null(len(u))
+    for j, i in enumerate(mechanical_genes(effect)):
+        values[:, i] = effect.genes[i].decode(u[:, j])
+    return values
+
+
 def nodes_per_gene(d: int) -> int:
     """:func:`tabulate`'s default nodes per gene for ``d`` mechanical genes: 17 for one or
     two, 9 for three (729 curves per fold), 5 beyond. The error between nodes falls as the
@@ -539,15 +553,13 @@ def tabulate(effect: Effect, curves: list[Curve], nodes: int | None = None) -> l
     (multi)linearly instead of simulating: for the many refits of a parametric bootstrap.
     Exact at the nodes. Of a composed effect (:func:`compose`) only the mechanical part is
     tabulated; its output transform then acts on the curve read from the table."""
-    mech = [i for i, c in enumerate(effect.columns) if c is not None]
+    mech = mechanical_genes(effect)
     if not mech:
         raise ValueError(f"tabulate: {effect.name!r} has no mechanical genes to tabulate")
     per_gene = nodes if nodes is not None else nodes_per_gene(len(mech))
     u = torch.linspace(0.0, 1.0, per_gene, dtype=torch.float64)
     grid = torch.cartesian_prod(*[u] * len(mech)).reshape(-1, len(mech))  # [K, d], last fastest
-    values = effect.null(len(grid))
-    for j, i in enumerate(mech):
-        values[:, i] = effect.genes[i].decode(grid[:, j])
+    values = at_mechanical(effect, grid)
     bare = [replace(c, table=None) for c in curves]  # simulated, not read from a table
     rows = [c for c in bare for _ in range(len(grid))]
     made = _mechanical_forces(effect, rows, values.repeat(len(curves), 1))
@@ -568,7 +580,7 @@ def table_error(
     the RMS (mN) over the query points of table − simulated, and of simulated − the
     baseline curve (how much the effect changes the curve there). NaN where a simulation
     failed."""
-    mech = [i for i, c in enumerate(effect.columns) if c is not None]
+    mech = mechanical_genes(effect)
     u = torch.as_tensor(u, dtype=torch.float64)
     if u.ndim != 2 or u.shape[1] != len(mech) or not ((u >= 0) & (u <= 1)).all():
         raise ValueError(
@@ -576,9 +588,7 @@ def table_error(
             f"mechanical genes, in [0, 1]; got shape {tuple(u.shape)}"
             + (f", values in [{float(u.min()):g}, {float(u.max()):g}]" if u.numel() else "")
         )
-    values = effect.null(len(u))
-    for j, i in enumerate(mech):
-        values[:, i] = effect.genes[i].decode(u[:, j])
+    values = at_mechanical(effect, u)
     table = tabulate(effect, curves, nodes)
     every = values.repeat(len(curves), 1)
     simulated = evaluate(effect, [c for c in curves for _ in u], every)
