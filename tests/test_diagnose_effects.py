@@ -101,6 +101,25 @@ def _fold(k, d0, f0):
     return Fold(SPEED, k, (), grid, truth(grid), np.zeros_like(grid), test)
 
 
+def test_the_shape_error_sets_the_embryos_own_stiffness_aside():
+    fold = _fold(1, d0=0.0, f0=0.0)
+    d, measured = fold.test.deformation_um, fold.test.force_mN
+    inside = (d >= fold.grid[0]) & (d <= fold.grid[-1])
+    stiffer = 1.3 * measured  # the right shape, the embryo 30 % stiffer than predicted
+    assert gap._heldout_rmse(fold, stiffer) > 0.2 * np.sqrt(np.mean(measured[inside] ** 2))
+    assert gap._heldout_rmse(fold, stiffer, scaled=True) == pytest.approx(0.0, abs=1e-12)
+    # A wrong shape stays wrong at any scale: the least-squares residual, never above the plain.
+    wrong = measured + 0.05 * np.sin(d / 30.0)
+    shape = gap._heldout_rmse(fold, wrong, scaled=True)
+    x, y = wrong[inside, None], measured[inside]
+    lstsq = y - x @ np.linalg.lstsq(x, y, rcond=None)[0]
+    assert shape == pytest.approx(np.sqrt(np.mean(lstsq**2)), rel=1e-10)
+    assert 0.0 < shape < gap._heldout_rmse(fold, wrong)
+    for c in (0.5, 2.0):
+        assert gap._heldout_rmse(fold, c * wrong, scaled=True) == pytest.approx(shape, rel=1e-10)
+    assert np.isnan(gap._heldout_rmse(fold, np.full_like(d, np.nan), scaled=True))
+
+
 def test_a_planted_touch_point_offset_is_recovered_accepted_and_a_wrong_effect_rejected():
     folds = [_fold(k, d0=12.0, f0=0.02) for k in range(1, 7)]  # 6: the paired test's p ≥ 2⁻ⁿ
     base = gap.Baseline(SimpleNamespace(folds=folds), None, T, _quadratic(SPEED * T).expand(6, -1))
@@ -116,6 +135,11 @@ def test_a_planted_touch_point_offset_is_recovered_accepted_and_a_wrong_effect_r
     assert ranking[0]["effect"] == "offset" and verdicts["offset"]["verdict"] == "accepted"
     assert verdicts["sensor_filter"]["verdict"] == "rejected"
     assert verdicts["offset"]["params"]["d0"] == pytest.approx(12.0, abs=1.0)
+    # Beside (a), not judged: the error of the shape, never above the plain error.
+    (at,) = verdicts["offset"]["per_speed"].values()
+    assert at["shape_rmse_before_mN"] <= at["heldout_rmse_before_mN"] + 1e-12
+    assert at["shape_rmse_after_mN"] <= at["heldout_rmse_after_mN"] + 1e-12
+    assert at["shape_reduction_pct"] > 50.0 and at["shape_p_value"] <= 2.0**-6 + 1e-12
 
 
 def test_ar1_replicates_have_the_residuals_autocorrelation_and_mean_square():

@@ -44,6 +44,10 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
     # The refitted baseline starts from the LOOCV fit, so it cannot be worse on training.
     assert refit["train_mse_mN2"]["baseline"] <= refit["train_mse_loocv_fit_mN2"] * (1 + 1e-6)
     assert "joint refits" in (out / "report.md").read_text()
+    for v in row["per_speed"].values():  # the shape's error, reported beside (a)
+        assert v["shape_rmse_before_mN"] <= v["heldout_rmse_before_mN"] + 1e-12
+        assert v["shape_rmse_after_mN"] <= v["heldout_rmse_after_mN"] + 1e-12
+    assert "**reported, not judged**" in (out / "report.md").read_text()
     # Three embryos per speed: the paired test's smallest p is 1/8, and the report says so.
     assert "At 100 µm/s only 3 left-out embryos" in (out / "report.md").read_text()
     assert saved["ranking"][0]["per_speed"]["120"]["embryos"] == [1, 2, 3]

@@ -321,6 +321,10 @@ class EffectFit:
     # and the baseline genes refitted under them (:func:`with_carried`); None where no such
     # refit was made (a profile fit, or no speed shows the effect).
     test_carried: np.ndarray | None = None
+    # [F] held-out RMSE of the curve's shape (:func:`_heldout_rmse` with ``scaled``), before
+    # and after: reported beside criterion (a), not judged. None in fits made without it.
+    test_shape_before: np.ndarray | None = None
+    test_shape_after: np.ndarray | None = None
 
 
 def _profile_fit(
@@ -550,11 +554,14 @@ def assess(
     transferred = carried_genes(effect, values, speeds, sorted(set(speeds)), given)
     pairs = [(before, null), (after, values), (after, transferred)]
     test_before, test_after, test_transfer, res_b, res_a = [], [], [], [], []
+    shape_before, shape_after = [], []
     for f, (pb, pa, pt) in zip(folds, _heldout_predictions(effect, pairs), strict=True):
         d, measured = f.test.deformation_um, f.test.force_mN
         inside = (d >= f.grid[0]) & (d <= f.grid[-1])
         test_before.append(_heldout_rmse(f, pb))
         test_after.append(_heldout_rmse(f, pa))
+        shape_before.append(_heldout_rmse(f, pb, scaled=True))
+        shape_after.append(_heldout_rmse(f, pa, scaled=True))
         test_transfer.append(_heldout_rmse(f, pt))
         res_b.append((d[inside], (measured - pb)[inside]))
         res_a.append((d[inside], (measured - pa)[inside]))
@@ -570,6 +577,8 @@ def assess(
         p_value=p_value,
         residual_before=res_b,
         residual_after=res_a,
+        test_shape_before=np.array(shape_before),
+        test_shape_after=np.array(shape_after),
     )
 
 
@@ -601,11 +610,21 @@ def _heldout_predictions(effect, pairs) -> list:
     ]
 
 
-def _heldout_rmse(fold, predicted: np.ndarray) -> float:
-    """RMSE (mN) of ``predicted`` at the left-out embryo of ``fold``, inside its grid."""
+def _heldout_rmse(fold, predicted: np.ndarray, scaled: bool = False) -> float:
+    """RMSE (mN) of ``predicted`` at the left-out embryo of ``fold``, inside its grid.
+
+    With ``scaled``, of the shape only: the prediction is first multiplied by the one
+    factor that fits the embryo best (least squares), so that the embryo's own stiffness,
+    which no model of the training mean can know, is set aside. The embryos' scatter
+    dominates the plain held-out error (the report's gap budget); what an effect changes
+    in the curve's shape stays in this one."""
     d, measured = fold.test.deformation_um, fold.test.force_mN
     inside = (d >= fold.grid[0]) & (d <= fold.grid[-1])
-    return float(np.sqrt(np.mean((predicted - measured)[inside] ** 2)))
+    p, y = predicted[inside], measured[inside]
+    if scaled:
+        norm = float(p @ p)
+        p = p * (float(p @ y) / norm if norm > 0 else 1.0)
+    return float(np.sqrt(np.mean((p - y) ** 2)))
 
 
 def paired_gain_p(before, after, exact_up_to: int = 16, draws: int = 2**16) -> float:
@@ -897,6 +916,14 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "signature_after_mN": sig_a,
                 "signature_drop_pct": float(100 * (sig_b - sig_a) / sig_b) if sig_b > 0 else 0.0,
             }
+            if fit.test_shape_before is not None:  # reported, not judged
+                sb, sa = fit.test_shape_before[idx], fit.test_shape_after[idx]
+                per_speed[f"{s:g}"]["shape_rmse_before_mN"] = float(sb.mean())
+                per_speed[f"{s:g}"]["shape_rmse_after_mN"] = float(sa.mean())
+                per_speed[f"{s:g}"]["shape_reduction_pct"] = float(
+                    100 * (sb.mean() - sa.mean()) / sb.mean()
+                )
+                per_speed[f"{s:g}"]["shape_p_value"] = paired_gain_p(sb, sa)
             if s in receiving:
                 c = fit.test_carried[idx]
                 per_speed[f"{s:g}"]["carried_rmse_after_mN"] = float(c.mean())

@@ -393,6 +393,32 @@ def _ranking_table(ranking) -> list[str]:
     return lines
 
 
+def _shape_lines(ranking) -> list[str]:
+    """The held-out gain of the curves' shape (each prediction scaled to its left-out
+    embryo, :func:`torchcell.diagnose.gap._heldout_rmse`): reported, not judged; older
+    reports do not have it."""
+    rows = [r for r in ranking if any("shape_p_value" in v for v in r["per_speed"].values())]
+    if not rows:
+        return []
+    lines = [
+        "",
+        "Held-out error of the shape (each prediction first scaled by the one factor that fits "
+        "its left-out embryo best, so that the embryo's own stiffness is set aside): "
+        "**reported, not judged**; no criterion reads it.",
+        "",
+        "| effect | per speed: shape RMSE before → after (mN), reduction, paired p |",
+        "|---|---|",
+    ]
+    for r in rows:
+        cells = "; ".join(
+            f"{s}: {v['shape_rmse_before_mN']:.4f} → {v['shape_rmse_after_mN']:.4f}, "
+            f"{v['shape_reduction_pct']:.1f} %, p {v['shape_p_value']:.2g}"
+            for s, v in r["per_speed"].items()
+        )
+        lines.append(f"| {r['effect']} | {cells} |")
+    return lines
+
+
 def _speed_cell(speed: str, v: dict, refitted: bool) -> str:
     """One speed's part of the ranking table's per-speed column; ``refitted``: the baseline
     genes were refitted under the carried genes at the speeds they were carried to."""
@@ -622,6 +648,7 @@ def _markdown(payload, report, raw_ripple) -> str:
         "",
         *_refit_lines(payload["refit"]),
         *_ranking_table(payload["ranking"]),
+        *_shape_lines(payload["ranking"]),
     ]
     lines += _too_few_lines(payload["ranking"], payload["thresholds"])
     lines += _speed_specific_lines(payload["ranking"], payload["thresholds"])
@@ -644,6 +671,7 @@ def _markdown(payload, report, raw_ripple) -> str:
             "adds one candidate on top (same criteria).",
             "",
             *_ranking_table(rnd["ranking"]),
+            *_shape_lines(rnd["ranking"]),
             *_edge_lines(rnd["ranking"]),
             *_undetermined_lines(rnd["ranking"]),
             "",
