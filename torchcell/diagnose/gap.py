@@ -95,6 +95,13 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     smoothed verdict and the disturbance arms of all four session-25 softening cohorts
     ended at f = 0.5 Hz; before the fresh cohorts that check it, see the README.)
 
+Reported beside (a), not judged: the held-out error of the curve's *shape*, each
+prediction first scaled by the one factor that fits its left-out embryo best
+(:func:`_heldout_rmse` with ``scaled``), per speed with its paired p. The embryos' own
+stiffness dominates the plain held-out error (the report's gap budget) and hides an effect
+that changes the curve's shape; no criterion reads this yet (added in session 28, to be
+calibrated on nulls before any rule uses it).
+
 Verdict: ``accepted`` for the effect with the largest held-out gain among those where (a),
 (b), (c) and (e) hold; ``rejected`` naming the first failed criterion, or (d) when an effect
 passes but explains clearly less than the top one. *Speed-specific* (``speed_specific``):
