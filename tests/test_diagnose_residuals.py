@@ -78,6 +78,23 @@ def test_a_prediction_that_ends_early_is_named_and_its_missing_samples_left_out(
     assert "fails before" not in whole.summary[0]
 
 
+def test_a_depth_no_prediction_reaches_is_an_empty_bin_without_a_share():
+    # Every embryo's simulated cell failed after 300 µm: the deeper bins hold no residual,
+    # and the summary names the bins that carry the error, without a warning.
+    embryos = []
+    for k in range(1, 5):
+        e = _embryo(k, lambda d, t: np.where(d < 150, 0.05, 0.01))
+        pred = np.where(e.deformation_um > 300.0, np.nan, e.predicted_mN)
+        embryos.append(EmbryoResidual(e.speed, k, e.deformation_um, e.time_s, e.measured_mN, pred))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        report = analyze_residuals(embryos, bin_um=50.0)
+    b = report.by_deformation[100.0]
+    assert (b.count[7:] == 0).all() and b.count[:6].min() == 4
+    regions = report.summary[0].split("Worst")[0]
+    assert "0–50 µm" in regions and "50–100 µm" in regions and "nan" not in regions
+
+
 def test_held_out_residuals_refit_nothing_and_name_a_missing_fold():
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -206,7 +206,8 @@ def _summary(report: ResidualReport) -> list[str]:
     lines = []
     for speed, binned in report.by_deformation.items():
         group = [e for e in report.embryos if e.speed == speed]
-        sq = np.nanmean(binned.per_embryo**2, 0) * binned.count  # share of squared error
+        # each bin's share of the squared error (0 in a bin no embryo's prediction reaches)
+        sq = np.nansum(binned.per_embryo**2, 0)
         share = sq / np.nansum(sq)
         top = np.argsort(-np.nan_to_num(share))[:2]
         regions = ", ".join(
