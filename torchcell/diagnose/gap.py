@@ -658,11 +658,15 @@ def paired_gain_p(before, after, exact_up_to: int = 16, draws: int = 2**16) -> f
     return float((1 + ((signs @ fall) / n >= seen - tol).sum()) / (1 + draws))
 
 
-def _speed_gain(fit: EffectFit, idx: list[int]) -> tuple[float, float]:
-    """The held-out gain (%) of the folds ``idx`` (their mean RMSE before and after) and its
+def _gain(before: np.ndarray, after: np.ndarray) -> tuple[float, float]:
+    """The gain (%) of the mean of ``after`` over that of ``before`` (RMSE per fold) and its
     paired sign-flip p-value (:func:`paired_gain_p`)."""
-    b, a = fit.test_rmse_before[idx], fit.test_rmse_after[idx]
-    return float(100 * (b.mean() - a.mean()) / b.mean()), paired_gain_p(b, a)
+    return float(100 * (before.mean() - after.mean()) / before.mean()), paired_gain_p(before, after)
+
+
+def _speed_gain(fit: EffectFit, idx: list[int]) -> tuple[float, float]:
+    """The held-out gain (%) of the folds ``idx`` and its paired p (:func:`_gain`)."""
+    return _gain(fit.test_rmse_before[idx], fit.test_rmse_after[idx])
 
 
 def shown_at(fit: EffectFit, folds, thresholds=THRESHOLDS) -> list[float]:
@@ -925,12 +929,13 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
             }
             if fit.test_shape_before is not None:  # reported, not judged
                 sb, sa = fit.test_shape_before[idx], fit.test_shape_after[idx]
-                per_speed[f"{s:g}"]["shape_rmse_before_mN"] = float(sb.mean())
-                per_speed[f"{s:g}"]["shape_rmse_after_mN"] = float(sa.mean())
-                per_speed[f"{s:g}"]["shape_reduction_pct"] = float(
-                    100 * (sb.mean() - sa.mean()) / sb.mean()
+                shape_gain, shape_p = _gain(sb, sa)
+                per_speed[f"{s:g}"].update(
+                    shape_rmse_before_mN=float(sb.mean()),
+                    shape_rmse_after_mN=float(sa.mean()),
+                    shape_reduction_pct=shape_gain,
+                    shape_p_value=shape_p,
                 )
-                per_speed[f"{s:g}"]["shape_p_value"] = paired_gain_p(sb, sa)
             if s in receiving:
                 c = fit.test_carried[idx]
                 per_speed[f"{s:g}"]["carried_rmse_after_mN"] = float(c.mean())
