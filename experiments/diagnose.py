@@ -26,7 +26,14 @@ import argparse
 import sys
 import time
 
-from torchcell.cli import add_smooth_window, check_mesh, check_minimums, check_smooth_window
+from torchcell.cli import (
+    add_shape_gain,
+    add_smooth_window,
+    check_mesh,
+    check_minimums,
+    check_shape_gain,
+    check_smooth_window,
+)
 from torchcell.diagnose import effects
 from torchcell.diagnose.report import REFITS, diagnose, in_turn, where_accepted
 
@@ -63,6 +70,7 @@ def parse_args(argv=None):
         help="Levenberg–Marquardt iterations after the baseline fit and after each joint refit",
     )
     add_smooth_window(p)
+    add_shape_gain(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--quick", action="store_true", help="6x12 baseline, small GAs: a smoke run")
@@ -94,6 +102,7 @@ def parse_args(argv=None):
         ],
     )
     check_smooth_window(p, args.smooth_window)
+    check_shape_gain(p, args.shape_gain)
     if args.quick:
         args.generations, args.mesh, args.population, args.baseline_generations = 5, "6x12", 8, 3
         args.joint_population, args.joint_generations = 4, 2
@@ -128,6 +137,7 @@ def main(argv=None) -> int:
             seed=args.seed,
             device=args.device,
             detect=not args.no_detect,
+            shape_gain_pct=args.shape_gain,
             log=log,
         )
     except (ValueError, OSError) as e:

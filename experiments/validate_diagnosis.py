@@ -18,8 +18,9 @@ with `none` and `ambiguous` columns), top-1 accuracy per strength, the false-pos
 on nulls, the rate of forced attributions on the out-of-catalogue effect, recovered vs
 true effect genes, and how converged each blind fit is (its training MSE against that of
 the generating genes).
-Resumable: a dataset whose report exists is not diagnosed again, and a finished blind
-baseline fit (DIR/diag/NAME/loocv) is reused.
+Resumable: a dataset whose report exists is not diagnosed again (it must have been judged
+with the same --shape-gain), and a finished blind baseline fit (DIR/diag/NAME/loocv) is
+reused.
 """
 
 from __future__ import annotations
@@ -31,7 +32,14 @@ from pathlib import Path
 
 import torch
 
-from torchcell.cli import add_smooth_window, check_mesh, check_minimums, check_smooth_window
+from torchcell.cli import (
+    add_shape_gain,
+    add_smooth_window,
+    check_mesh,
+    check_minimums,
+    check_shape_gain,
+    check_smooth_window,
+)
 from torchcell.diagnose import effects, gap
 from torchcell.diagnose.report import REFITS, diagnose
 from torchcell.diagnose.synthetic import (
@@ -102,6 +110,7 @@ def parse_args(argv=None):
         "accepted in turn",
     )
     add_smooth_window(p)
+    add_shape_gain(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
@@ -134,6 +143,7 @@ def parse_args(argv=None):
             )
     check_mesh(p, "--mesh", args.mesh)
     check_smooth_window(p, args.smooth_window)
+    check_shape_gain(p, args.shape_gain)
     check_minimums(
         p,
         [
@@ -244,9 +254,11 @@ def main(argv=None) -> int:
                 seed=args.seed,
                 device=args.device,
                 detect=False,  # what the data can show: experiments/absorption.py
+                shape_gain_pct=args.shape_gain,
                 log=lambda *_: None,
             )
         report = json.loads((diag / "report.json").read_text())
+        _check_shape_gain(diag / "report.json", report, args.shape_gain)
         fit_mse, truth_mse = _convergence(diag / "loocv", base, args.device)
         found = _diagnosed(report)
         row = next((r for r in report["ranking"] if r["effect"] == effect), None)
@@ -285,11 +297,21 @@ def main(argv=None) -> int:
         )
         print(f"[{k + 1}] {name}: injected {effect or 'none'} -> diagnosed {found}", flush=True)
     summary = _score(cases)
-    payload = {"cases": cases, **summary, "code": code}
+    payload = {"cases": cases, **summary, "shape_gain_pct": args.shape_gain, "code": code}
     (out / "validation.json").write_text(json.dumps(payload, indent=2))
-    (out / "validation.md").write_text(_markdown(cases, summary))
+    (out / "validation.md").write_text(_markdown(cases, summary, args.shape_gain))
     print((out / "validation.md").read_text())
     return 0
+
+
+def _check_shape_gain(path: Path, report: dict, asked: float | None) -> None:
+    """A report kept from an earlier run must have been judged by the rule asked for."""
+    theirs = report.get("thresholds", {}).get("min_shape_reduction_pct")
+    if theirs != asked:
+        raise SystemExit(
+            f"error: {path} was judged with --shape-gain {theirs} (None: off), not {asked} as "
+            "asked: use another --out, or the same --shape-gain to resume"
+        )
 
 
 def _score(cases) -> dict:
@@ -386,8 +408,9 @@ def _where(case) -> str:
     return _only_at(case.get("diagnosed_at_speeds"))
 
 
-def _markdown(cases, s) -> str:
+def _markdown(cases, s, shape_gain=None) -> str:
     columns = list(next(iter(s["confusion"].values())))
+    rule = "off (reported only)" if shape_gain is None else f"at {shape_gain:g} %"
     lines = [
         "# Validation of the diagnosis on withheld-effect data",
         "",
@@ -395,6 +418,7 @@ def _markdown(cases, s) -> str:
         + ", ".join(sorted({f"{c['smooth_window']}" for c in cases})),
         "Sample clock of the cohorts: "
         + ", ".join(sorted({c.get("sampling", "uniform") for c in cases})),
+        f"Criterion (a) on the shape (--shape-gain): {rule}",
         "",
         "| injected \\ diagnosed | " + " | ".join(columns) + " |",
         "|---" * (len(columns) + 1) + "|",

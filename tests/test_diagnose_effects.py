@@ -806,3 +806,42 @@ def test_a_speed_shows_an_effect_only_where_its_left_out_embryos_bear_the_gain_o
     assert row["verdict"] == "rejected" and "bear out" in row["failed"]
     # Borne out but negligible: 0.5 % on every embryo is below the floor.
     assert shown([0.0995] * 6)[0] == [120.0]
+
+
+def test_a_speed_shows_an_effect_by_its_shape_only_where_the_rule_is_set():
+    # No plain gain at 100 µm/s (the embryos' own stiffness hides it), a 10 % shape gain on
+    # every embryo there; 120 µm/s: both halved.
+    after = np.array([0.1] * 6 + [0.05] * 6)
+    shape_after = np.array([0.018] * 6 + [0.01] * 6)
+    folds, fit = _two_speed_offset_fit(
+        test_rmse_after=after, test_shape_before=np.full(12, 0.02), test_shape_after=shape_after
+    )
+    assert gap.shown_at(fit, folds) == [120.0]  # off by default: the shape is reported only
+    row = gap.judge([fit], folds, effects.REGISTRY)[0]
+    assert row["verdict"] == "rejected" and "no held-out gain of 1 % that" in row["failed"]
+    assert row["per_speed"]["100"]["shape_reduction_pct"] == pytest.approx(10.0)
+    assert row["per_speed"]["100"]["shown_by_shape"] is False
+    five, twenty = gap.with_shape_gain(5.0), gap.with_shape_gain(20.0)
+    assert gap.shown_at(fit, folds, five) == [100.0, 120.0]
+    assert gap.shown_at(fit, folds, twenty) == [120.0]  # 10 % is under 20 %
+    row = gap.judge([fit], folds, effects.REGISTRY, five)[0]
+    assert row["verdict"] == "accepted" and row["shown_at_speeds"] == [100.0, 120.0]
+    assert row["per_speed"]["100"]["shown_by_shape"] is True
+    assert row["per_speed"]["120"]["shown_by_shape"] is False  # the plain gain shows it there
+    failed = gap.judge([fit], folds, effects.REGISTRY, twenty)[0]["failed"]
+    assert "no held-out gain of 1 % (nor of 20 % of the shape) that" in failed
+    # The same 10 % of the mean, all of it one embryo's: the embryos do not bear it out.
+    one = dataclasses.replace(fit, test_shape_after=np.array([0.008] + [0.02] * 5 + [0.01] * 6))
+    assert row["per_speed"]["100"]["shape_p_value"] == pytest.approx(1 / 64)
+    assert gap.shown_at(one, folds, five) == [120.0]
+    # A fit without shape errors (older checkpoints) is shown by its plain gain alone.
+    bare = dataclasses.replace(fit, test_shape_before=None, test_shape_after=None)
+    assert gap.shown_at(bare, folds, five) == [120.0]
+    # The report says whether the shape was judged, and which speed it alone showed.
+    judged = report._shape_lines([row], five)
+    assert "**judged**" in judged[1] and "5 % at least" in judged[1]
+    assert "10.0 %, p 0.016, *shown by the shape*" in judged[-1]
+    assert "**reported, not judged**" in report._shape_lines([row], gap.THRESHOLDS)[1]
+    for bad in (0.0, -5.0, math.inf, math.nan):
+        with pytest.raises(ValueError, match="shape gain must be a finite percentage > 0"):
+            gap.with_shape_gain(bad)

@@ -273,6 +273,16 @@ def test_the_carried_refit_moves_the_baseline_genes_under_the_held_effect():
     np.testing.assert_array_equal(made, judged.test_carried)
     nowhere = dataclasses.replace(fit, test_rmse_after=np.full(10, 0.1))
     assert report._carried(jf, nowhere, None, 15, quiet) is nowhere
+    # Shown at 100 µm/s by its shape's gain alone: carried as above where the verdicts read
+    # the shape (the same thresholds), not where they do not.
+    shaped = dataclasses.replace(
+        nowhere,
+        test_shape_before=np.full(10, 0.02),
+        test_shape_after=np.array([0.01] * 5 + [0.02] * 5),
+    )
+    assert report._carried(jf, shaped, None, 15, quiet) is shaped
+    by_shape = report._carried(jf, shaped, None, 15, quiet, gap.with_shape_gain(5.0))
+    np.testing.assert_array_equal(by_shape.test_carried, judged.test_carried)
     # Shown at both speeds, each takes the other's genes: β 0 from 120 µm/s cannot fit the
     # stiffened embryos at 100 µm/s, β 60 from 100 µm/s fits those at 120 µm/s.
     everywhere = dataclasses.replace(fit, test_rmse_after=np.full(10, 0.05))

@@ -74,11 +74,17 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
     assert all(v >= 0 for v in stages.values())
     assert sum(stages.values()) <= saved["elapsed_s"]
     lines = []
-    again = diagnose(
+    again = diagnose(  # re-judged with the shape rule on: the refit is resumed, not redone
         cohort, out, ["offset"], joint_population=3, joint_generations=1, detect=False,
-        **{**TINY, "log": lines.append},
+        shape_gain_pct=5.0, **{**TINY, "log": lines.append},
     )  # fmt: skip
     assert again["detectability"] is None
+    assert saved["thresholds"]["min_shape_reduction_pct"] is None
+    assert (
+        json.loads((out / "report.json").read_text())["thresholds"]["min_shape_reduction_pct"]
+        == 5.0
+    )
+    assert "**judged**: criterion (a) counts a speed" in (out / "report.md").read_text()
     assert any("reusing the finished baseline fit" in x for x in lines)
     assert any("resumed at generation 1" in x for x in lines)
     assert again["ranking"][0]["params"] == row["params"]

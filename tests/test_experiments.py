@@ -72,6 +72,9 @@ def test_mesh_study_refuses_bad_meshes(capsys):
         (["--effects", "offset,wobble"], "--effects"),
         (["--smooth-window", "4"], "--smooth-window"),
         (["--smooth-window", "0"], "--smooth-window"),
+        (["--shape-gain", "0"], "--shape-gain: the shape gain must be a finite percentage"),
+        (["--shape-gain", "inf"], "--shape-gain"),
+        (["--shape-gain", "five"], "--shape-gain"),
     ],
 )
 def test_diagnose_refuses_bad_flags_naming_them(argv, message, capsys):
@@ -103,6 +106,8 @@ def test_diagnose_flags_default_to_the_library_and_quick_shrinks_them():
     assert args.refit == defaults["refit"] == "joint"
     for name in (*SIZES, "mesh", "seed", "smooth_window"):
         assert getattr(args, name) == defaults[name], name
+    assert args.shape_gain is defaults["shape_gain_pct"] is None  # the shape rule: off
+    assert diagnose.parse_args(["--shape-gain", "5"]).shape_gain == 5.0
     quick = diagnose.parse_args(["--quick"])
     assert all(getattr(quick, n) <= getattr(args, n) for n in SIZES)
     assert quick.polish > 0 and quick.mesh == "6x12"
@@ -182,6 +187,10 @@ def test_validate_cohorts_keep_their_seeds_whichever_subset_is_injected(capsys):
     with pytest.raises(SystemExit):
         validate.parse_args(["--inject", "offset,wobble"])
     assert "--inject" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        validate.parse_args(["--shape-gain", "-1"])
+    assert "--shape-gain" in capsys.readouterr().err
+    assert validate.parse_args(["--shape-gain", "5"]).shape_gain == 5.0
 
 
 @pytest.mark.parametrize(
@@ -242,3 +251,15 @@ def test_table_error_measures_a_finished_fits_tables_and_writes_where_the_error_
     missing = [*argv[2:], "--loocv", str(tmp_path / "none"), "--out", str(tmp_path / "no")]
     assert _script("table_error").main(missing) == 2
     assert not (tmp_path / "no").exists()  # nothing written for a failed start
+
+
+def test_a_resumed_validation_refuses_reports_judged_by_another_shape_rule(tmp_path):
+    validate = _script("validate_diagnosis")
+    path = tmp_path / "diag" / "null0" / "report.json"
+    off = {"thresholds": {"min_shape_reduction_pct": None}}
+    validate._check_shape_gain(path, off, None)  # the same rule: kept
+    validate._check_shape_gain(path, {"thresholds": {}}, None)  # older reports: off
+    with pytest.raises(SystemExit, match=r"null0/report.json was judged with --shape-gain None"):
+        validate._check_shape_gain(path, off, 5.0)
+    with pytest.raises(SystemExit, match="not None as asked"):
+        validate._check_shape_gain(path, {"thresholds": {"min_shape_reduction_pct": 5.0}}, None)

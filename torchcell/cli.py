@@ -31,6 +31,30 @@ def check_smooth_window(parser: argparse.ArgumentParser, value: int) -> None:
         parser.error(f"--smooth-window: expected an odd integer >= 1, got {value}")
 
 
+def add_shape_gain(parser: argparse.ArgumentParser) -> None:
+    """The ``--shape-gain`` flag: criterion (a) read on the curve's shape as well
+    (:func:`torchcell.diagnose.gap.with_shape_gain`); off by default."""
+    parser.add_argument(
+        "--shape-gain",
+        type=float,
+        default=None,
+        metavar="PCT",
+        help="criterion (a) on the shape as well: a speed also shows an effect where its "
+        "shape's held-out gain (each prediction scaled to its left-out embryo) is at least "
+        "PCT %% with the embryos bearing it out (default: off, the shape reported only; "
+        "proposed at 5, not yet validated)",
+    )
+
+
+def check_shape_gain(parser: argparse.ArgumentParser, value: float | None) -> None:
+    from torchcell.diagnose.gap import with_shape_gain  # the rule's own check
+
+    try:
+        with_shape_gain(value)
+    except ValueError as e:
+        parser.error(f"--shape-gain: {e}")
+
+
 def check_minimums(parser: argparse.ArgumentParser, checks: Iterable[tuple[str, float, float]]):
     """``parser.error`` for the first ``(flag, value, lowest allowed)`` below its minimum."""
     for flag, value, low in checks:

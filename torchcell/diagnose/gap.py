@@ -95,12 +95,19 @@ Criteria, per effect (documented thresholds, :data:`THRESHOLDS`):
     smoothed verdict and the disturbance arms of all four session-25 softening cohorts
     ended at f = 0.5 Hz; before the fresh cohorts that check it, see the README.)
 
-Reported beside (a), not judged: the held-out error of the curve's *shape*, each
-prediction first scaled by the one factor that fits its left-out embryo best
-(:func:`_heldout_rmse` with ``scaled``), per speed with its paired p. The embryos' own
-stiffness dominates the plain held-out error (the report's gap budget) and hides an effect
-that changes the curve's shape; no criterion reads this yet (added in session 28, to be
-calibrated on nulls before any rule uses it).
+Reported beside (a): the held-out error of the curve's *shape*, each prediction first
+scaled by the one factor that fits its left-out embryo best (:func:`_heldout_rmse` with
+``scaled``), per speed with its paired p. The embryos' own stiffness dominates the plain
+held-out error (the report's gap budget) and hides an effect that changes the curve's
+shape (added in session 28). By default no criterion reads it. With
+``min_shape_reduction_pct`` set (``None``, off, by default; ``--shape-gain`` of
+``experiments/diagnose.py``), a speed shows the effect also where its shape gain reaches
+that, borne out by the left-out embryos (paired ``p ≤ heldout_alpha``; :func:`shown_at`);
+the carried refits, (b), (c) and (e) then apply to the speeds so shown, unchanged (the
+carried and consistency checks read the plain gain, the weak ratio of (c) too). (Proposed
+in session 30 at 5 %, a figure chosen after seeing the seed-38 and seed-39 stiffening
+cohorts and the seed-39 nulls; built in session 31, off by default until fresh cohorts
+have judged it.)
 
 Verdict: ``accepted`` for the effect with the largest held-out gain among those where (a),
 (b), (c) and (e) hold; ``rejected`` naming the first failed criterion, or (d) when an effect
@@ -158,7 +165,18 @@ THRESHOLDS = {
     "signature_weak_ratio": 0.25,
     "ambiguity_ratio": 0.25,
     "edge_tol": 0.01,
+    # None: the shape's held-out gain is reported, not judged (see the module docstring)
+    "min_shape_reduction_pct": None,
 }
+
+
+def with_shape_gain(pct: float | None, thresholds=THRESHOLDS) -> dict:
+    """``thresholds`` with criterion (a) read on the curve's shape as well, a speed showing
+    the effect where its shape gain reaches ``pct`` (%; ``None``: off, the default)."""
+    if pct is not None and not (math.isfinite(pct) and pct > 0):
+        raise ValueError(f"the shape gain must be a finite percentage > 0, or None; got {pct}")
+    return {**thresholds, "min_shape_reduction_pct": pct}
+
 
 SEPARATING_EXPERIMENT = {
     frozenset({"offset", "sensor_filter"}): "indent at several speeds: a filter's lag in "
@@ -672,13 +690,32 @@ def _speed_gain(fit: EffectFit, idx: list[int]) -> tuple[float, float]:
 def shown_at(fit: EffectFit, folds, thresholds=THRESHOLDS) -> list[float]:
     """The speeds whose left-out embryos ``fit``'s effect improves by criterion (a): a gain
     of the mean held-out RMSE over their folds of ``min_reduction_pct`` at least, that
-    the embryos bear out (paired sign-flip ``p ≤ heldout_alpha``)."""
+    the embryos bear out (paired sign-flip ``p ≤ heldout_alpha``), or, where
+    ``min_shape_reduction_pct`` is set, such a gain of the shape's (:func:`shape_shows`)."""
     out = []
     for s in sorted({f.speed for f in folds}):
-        gain, p = _speed_gain(fit, [k for k, f in enumerate(folds) if f.speed == s])
-        if gain >= thresholds["min_reduction_pct"] and p <= thresholds["heldout_alpha"]:
+        idx = [k for k, f in enumerate(folds) if f.speed == s]
+        if _borne_out(*_speed_gain(fit, idx), "min_reduction_pct", thresholds) or shape_shows(
+            fit, idx, thresholds
+        ):
             out.append(s)
     return out
+
+
+def _borne_out(gain: float, p: float, need: str, thresholds) -> bool:
+    """A gain (%) of at least ``thresholds[need]`` whose paired p is ``≤ heldout_alpha``."""
+    return gain >= thresholds[need] and p <= thresholds["heldout_alpha"]
+
+
+def shape_shows(fit: EffectFit, idx: list[int], thresholds=THRESHOLDS) -> bool:
+    """Whether the folds ``idx`` (one speed's) show ``fit``'s effect by the shape's
+    held-out gain: at least ``min_shape_reduction_pct``, with the shape's paired
+    ``p ≤ heldout_alpha``. Never where that threshold is ``None`` (the default) or the fit
+    has no shape errors."""
+    if thresholds.get("min_shape_reduction_pct") is None or fit.test_shape_before is None:
+        return False
+    gain = _gain(fit.test_shape_before[idx], fit.test_shape_after[idx])
+    return _borne_out(*gain, "min_shape_reduction_pct", thresholds)
 
 
 def with_carried(fit: EffectFit, effect: Effect, refit: Baseline, held: torch.Tensor):
@@ -771,9 +808,12 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
         return False, "(a) the held-out prediction failed at some speed"
     shows = [v["shows_effect"] for v in per_speed.values()]
     if not any(shows) or (not all(shows) and not refitted):
+        shape = thresholds.get("min_shape_reduction_pct")
         return False, (
-            f"(a) at some speed no held-out gain of {need:g} % that its left-out embryos "
-            f"bear out (paired sign-flip p ≤ {thresholds['heldout_alpha']:g})"
+            f"(a) at some speed no held-out gain of {need:g} % "
+            + ("" if shape is None else f"(nor of {shape:g} % of the shape) ")
+            + f"that its left-out embryos bear out (paired sign-flip p ≤ "
+            f"{thresholds['heldout_alpha']:g})"
         )
     floor = thresholds["min_transfer_pct"]
     if not refitted:  # a profile fit that every speed shows: the raw transfer
@@ -896,7 +936,7 @@ def _reach_floor(gains: list[float], floor: float, failed: str, fell: str) -> tu
 def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[dict]:
     """Criteria and verdicts of each effect, ranked by held-out gain (module docstring).
     A fit's ``test_carried`` must have been made for the speeds that show it under these
-    ``thresholds`` (:func:`torchcell.diagnose.report._carried` uses :data:`THRESHOLDS`)."""
+    ``thresholds`` (:func:`torchcell.diagnose.report._carried` is given the same)."""
     speeds = sorted({f.speed for f in folds})
     rows = []
     for fit in fits:
@@ -927,7 +967,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "signature_after_mN": sig_a,
                 "signature_drop_pct": float(100 * (sig_b - sig_a) / sig_b) if sig_b > 0 else 0.0,
             }
-            if fit.test_shape_before is not None:  # reported, not judged
+            if fit.test_shape_before is not None:  # judged where the threshold is set
                 sb, sa = fit.test_shape_before[idx], fit.test_shape_after[idx]
                 shape_gain, shape_p = _gain(sb, sa)
                 per_speed[f"{s:g}"].update(
@@ -935,6 +975,9 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                     shape_rmse_after_mN=float(sa.mean()),
                     shape_reduction_pct=shape_gain,
                     shape_p_value=shape_p,
+                    # shown by the shape's gain where the plain one does not show it
+                    shown_by_shape=s in shown
+                    and not _borne_out(gain, p, "min_reduction_pct", thresholds),
                 )
             if s in receiving:
                 c = fit.test_carried[idx]

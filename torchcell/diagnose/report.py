@@ -76,6 +76,7 @@ def diagnose(
     seed: int = 0,
     device: str = "cpu",
     detect: bool = True,
+    shape_gain_pct: float | None = None,
     log=print,
 ) -> dict:
     """Diagnose the gap of ``data`` (a CSV in the data schema) into folder ``out``; return
@@ -95,7 +96,13 @@ def diagnose(
 
     ``detect``: also say which candidates these data could show at all
     (:func:`torchcell.diagnose.absorption.detectability`: the baseline refitted, as it was
-    fitted, to clean curves of each effect at a strong probe strength)."""
+    fitted, to clean curves of each effect at a strong probe strength).
+
+    ``shape_gain_pct``: criterion (a) read on the curve's shape as well, a speed showing an
+    effect where its shape's held-out gain reaches that (%) with the left-out embryos
+    bearing it out (:func:`torchcell.diagnose.gap.with_shape_gain`); ``None`` (default):
+    the shape is reported, not judged."""
+    thresholds = gap.with_shape_gain(shape_gain_pct)
     if refit not in REFITS:
         raise ValueError(f"diagnose: refit must be one of {REFITS}; got {refit!r}")
     out = Path(out)
@@ -126,14 +133,16 @@ def diagnose(
     later_rounds = []
     if refit == "profile":
         fits = [gap.fit_effect(base, e, cfg, seed) for e in chosen]
-        ranking = gap.judge(fits, folds, effects.REGISTRY)
+        ranking = gap.judge(fits, folds, effects.REGISTRY, thresholds)
         clock.lap("profile_refits_and_verdicts")
     else:
         outer = ga.GAConfig(
             population=joint_population, max_generations=joint_generations, tolerance=0.0
         )
         inner = ga.GAConfig(population=16, max_generations=max(1, generations // 2), tolerance=0.0)
-        rounds = _joint_rounds(base, chosen, outer, inner, cfg, polish, seed, out, log, clock)
+        rounds = _joint_rounds(
+            base, chosen, outer, inner, cfg, polish, seed, out, log, clock, thresholds
+        )
         ranking, jf = rounds[0]["ranking"], rounds[0]["fit"]
         later_rounds = [{"given": r["given"], "ranking": r["ranking"]} for r in rounds[1:]]
         refit_summary.update(
@@ -194,7 +203,7 @@ def diagnose(
         "not_tested": not_tested,
         "detectability": visibility,
         "refit": refit_summary,
-        "thresholds": gap.THRESHOLDS,
+        "thresholds": thresholds,
         "gap_budget": gap_budget(results["folds"]),
         "residuals": report.as_dict(),
         "raw_ripple": [s.as_dict() for s in raw_ripple],
@@ -229,7 +238,7 @@ class _Clock:
 
 
 def _joint_rounds(
-    base, chosen, outer, inner, cfg, polish, seed, out: Path, log, clock=None
+    base, chosen, outer, inner, cfg, polish, seed, out: Path, log, clock=None, thresholds=None
 ) -> list[dict]:
     """Joint refits and verdicts of the candidates, then, while one is accepted, of the rest
     on top of it (each round's before is the model with the effects accepted so far,
@@ -238,8 +247,11 @@ def _joint_rounds(
     folds set to their null, idle, a mechanical one's extension columns there too).
     Returns per round the given effect's name, the
     :class:`~torchcell.diagnose.joint.JointFit` and the ranking; ``clock`` (a
-    :class:`_Clock`) times each round's refit and verdicts."""
+    :class:`_Clock`) times each round's refit and verdicts; ``thresholds`` (default
+    :data:`torchcell.diagnose.gap.THRESHOLDS`) decide both the carried refits and the
+    verdicts."""
     clock = clock or _Clock()
+    thresholds = thresholds or gap.THRESHOLDS
     rounds, given, given_values, remaining = [], None, None, list(chosen)
     while remaining:
         r = len(rounds) + 1
@@ -280,8 +292,8 @@ def _joint_rounds(
                     values_before=values_before,
                 )  # fmt: skip
             )
-        fits = [_carried(jf, fit, given, polish, log) for fit in fits]
-        ranking = gap.judge(fits, base.problem.folds, {**effects.REGISTRY, **arms})
+        fits = [_carried(jf, fit, given, polish, log, thresholds) for fit in fits]
+        ranking = gap.judge(fits, base.problem.folds, {**effects.REGISTRY, **arms}, thresholds)
         clock.lap(f"round{r}_verdicts")
         rounds.append({"given": given.name if given else None, "fit": jf, "ranking": ranking})
         top = next((x for x in ranking if x["verdict"] == "accepted"), None)
@@ -313,7 +325,7 @@ def _joint_rounds(
     return rounds
 
 
-def _carried(jf, fit, given, iterations: int, log):
+def _carried(jf, fit, given, iterations: int, log, thresholds=gap.THRESHOLDS):
     """``fit`` with its carried refit (:func:`torchcell.diagnose.gap.with_carried`) where
     some speed shows the effect and there is another to carry it to: every fold's baseline genes refitted under the effect
     genes of the other speeds that show it, for criterion (a)'s transfer (every speed
@@ -322,10 +334,11 @@ def _carried(jf, fit, given, iterations: int, log):
     its two starts). In a later round the given effect's genes are refitted with the
     baseline genes (the model the candidate is added to), the candidate's held. A later
     round starts from each fold's own joint-refit genes, not from this refit's (its GA and
-    polish refit them anyway)."""
+    polish refit them anyway). The speeds that show it are those of
+    :func:`~torchcell.diagnose.gap.shown_at` under ``thresholds``, as the verdicts'."""
     folds = jf.before.problem.folds
     speeds = [f.speed for f in folds]
-    shown = gap.shown_at(fit, folds)
+    shown = gap.shown_at(fit, folds, thresholds)
     receiving = gap.receiving_speeds(speeds, shown)
     if not receiving:  # no speed shows it, or one speed only and nothing to carry it to
         return fit
@@ -393,18 +406,26 @@ def _ranking_table(ranking) -> list[str]:
     return lines
 
 
-def _shape_lines(ranking) -> list[str]:
+def _shape_lines(ranking, thresholds) -> list[str]:
     """The held-out gain of the curves' shape (each prediction scaled to its left-out
-    embryo, :func:`torchcell.diagnose.gap._heldout_rmse`): reported, not judged; older
-    reports do not have it."""
+    embryo, :func:`torchcell.diagnose.gap._heldout_rmse`): reported, and judged where
+    ``min_shape_reduction_pct`` is set (older reports: not given, or never judged)."""
     rows = [r for r in ranking if any("shape_p_value" in v for v in r["per_speed"].values())]
     if not rows:
         return []
+    need = thresholds.get("min_shape_reduction_pct")
+    how = (
+        "**reported, not judged**; no criterion reads it."
+        if need is None
+        else f"**judged**: criterion (a) counts a speed as showing an effect also where its "
+        f"shape gains {need:g} % at least, the left-out embryos bearing it out (paired p ≤ "
+        f"{thresholds['heldout_alpha']:g}); a speed shown so and not by the plain gain is "
+        "marked *shown by the shape*."
+    )
     lines = [
         "",
         "Held-out error of the shape (each prediction first scaled by the one factor that fits "
-        "its left-out embryo best, so that the embryo's own stiffness is set aside): "
-        "**reported, not judged**; no criterion reads it.",
+        f"its left-out embryo best, so that the embryo's own stiffness is set aside): {how}",
         "",
         "| effect | per speed: shape RMSE before → after (mN), reduction, paired p |",
         "|---|---|",
@@ -413,6 +434,7 @@ def _shape_lines(ranking) -> list[str]:
         cells = "; ".join(
             f"{s}: {v['shape_rmse_before_mN']:.4f} → {v['shape_rmse_after_mN']:.4f}, "
             f"{v['shape_reduction_pct']:.1f} %, p {v['shape_p_value']:.2g}"
+            + (", *shown by the shape*" if v.get("shown_by_shape") else "")
             for s, v in r["per_speed"].items()
         )
         lines.append(f"| {r['effect']} | {cells} |")
@@ -648,7 +670,7 @@ def _markdown(payload, report, raw_ripple) -> str:
         "",
         *_refit_lines(payload["refit"]),
         *_ranking_table(payload["ranking"]),
-        *_shape_lines(payload["ranking"]),
+        *_shape_lines(payload["ranking"], payload["thresholds"]),
     ]
     lines += _too_few_lines(payload["ranking"], payload["thresholds"])
     lines += _speed_specific_lines(payload["ranking"], payload["thresholds"])
@@ -671,7 +693,7 @@ def _markdown(payload, report, raw_ripple) -> str:
             "adds one candidate on top (same criteria).",
             "",
             *_ranking_table(rnd["ranking"]),
-            *_shape_lines(rnd["ranking"]),
+            *_shape_lines(rnd["ranking"], payload["thresholds"]),
             *_edge_lines(rnd["ranking"]),
             *_undetermined_lines(rnd["ranking"]),
             "",
