@@ -842,6 +842,8 @@ def test_a_speed_shows_an_effect_by_its_shape_only_where_the_rule_is_set():
     assert "**judged**" in judged[1] and "5 % at least" in judged[1]
     assert "10.0 %, p 0.016, *shown by the shape*" in judged[-1]
     assert "**reported, not judged**" in report._shape_lines([row], gap.THRESHOLDS)[1]
+    (line,) = report._ranking_table([row])[2:]
+    assert "100: 0.0 %, paired p 1; shown by the shape, 10.0 %" in line
     for bad in (0.0, -5.0, math.inf, math.nan):
         with pytest.raises(ValueError, match="shape gain must be a finite percentage > 0"):
             gap.with_shape_gain(bad)

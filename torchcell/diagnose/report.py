@@ -456,6 +456,8 @@ def _speed_cell(speed: str, v: dict, refitted: bool) -> str:
         carried = raw + (", not asked" if refitted else "")
     p = v.get("heldout_p_value")  # (older reports: no paired test)
     paired = "" if p is None else f", paired p {p:.2g}"
+    if v.get("shown_by_shape"):  # (--shape-gain: the plain gain does not show it here)
+        paired += f"; shown by the shape, {v['shape_reduction_pct']:.1f} %"
     return (
         f"{speed}: {v['reduction_pct']:.1f} %{paired} ({carried}), "
         f"{v['signature_drop_pct']:.0f} %{_weak(v)}"
