@@ -821,6 +821,7 @@ def test_a_speed_shows_an_effect_by_its_shape_only_where_the_rule_is_set():
     assert row["verdict"] == "rejected" and "no held-out gain of 1 % that" in row["failed"]
     assert row["per_speed"]["100"]["shape_reduction_pct"] == pytest.approx(10.0)
     assert row["per_speed"]["100"]["shown_by_shape"] is False
+    assert row["per_speed"]["100"]["shape_rmse_after_per_embryo_mN"] == [0.018] * 6
     five, twenty = gap.with_shape_gain(5.0), gap.with_shape_gain(20.0)
     assert gap.shown_at(fit, folds, five) == [100.0, 120.0]
     assert gap.shown_at(fit, folds, twenty) == [120.0]  # 10 % is under 20 %

@@ -975,6 +975,8 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                     shape_rmse_after_mN=float(sa.mean()),
                     shape_reduction_pct=shape_gain,
                     shape_p_value=shape_p,
+                    shape_rmse_before_per_embryo_mN=sb.tolist(),
+                    shape_rmse_after_per_embryo_mN=sa.tolist(),
                     # shown by the shape's gain where the plain one does not show it
                     shown_by_shape=s in shown
                     and not _borne_out(gain, p, "min_reduction_pct", thresholds),
