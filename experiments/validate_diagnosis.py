@@ -291,6 +291,11 @@ def main(argv=None) -> int:
                 # The joint refits' arms: does the baseline alone fit as well as with the
                 # injected effect (then the effect is absorbed, not detectable by fit)?
                 "train_mse_refit_mN2": report["refit"].get("train_mse_mN2", {}),
+                # what a perfect model of each fold's training mean would remove held out
+                # (the rest is the embryos' scatter): how much any effect could gain at all
+                "gap_budget_max_reduction_pct": {
+                    s: b["max_reduction_pct"] for s, b in report["gap_budget"].items()
+                },
                 # the code that diagnosed it (a resumed validation keeps earlier reports)
                 "code": report.get("code"),
             }
@@ -392,6 +397,12 @@ def _found_both(case) -> bool:
     return (sorted(got) if got else None) == want
 
 
+def _budget(case) -> str:
+    """The gap budget's share per speed (older validations: not kept)."""
+    budget = case.get("gap_budget_max_reduction_pct")
+    return "–" if budget is None else ", ".join(f"{s}: {v:.1f} %" for s, v in budget.items())
+
+
 def _only_at(speeds) -> str:
     """`` at SPEEDS µm/s only`` for some speeds, ``""`` for None (every speed)."""
     return f" at {effects.speeds_text(speeds)} µm/s only" if speeds else ""
@@ -447,8 +458,8 @@ def _markdown(cases, s, shape_gain=None) -> str:
         ]
     lines += [
         "",
-        "| dataset | true | recovered (median over folds) | training MSE (mN²): blind fit / generating genes | joint refits' training MSE (mN²): baseline / with the injected effect |",
-        "|---|---|---|---|---|",
+        "| dataset | true | recovered (median over folds) | training MSE (mN²): blind fit / generating genes | joint refits' training MSE (mN²): baseline / with the injected effect | gap budget per speed: most of the held-out RMSE a perfect model of the training mean removes |",
+        "|---|---|---|---|---|---|",
     ]
     for c in cases:
         arms = c.get("train_mse_refit_mN2", {})
@@ -460,7 +471,7 @@ def _markdown(cases, s, shape_gain=None) -> str:
         lines.append(
             f"| {c['dataset']} | {c['true']} | {c['recovered']} | "
             f"{c['train_mse_blind_fit_mN2']:.3g} / {c['train_mse_generating_genes_mN2']:.3g} | "
-            f"{refit} |"
+            f"{refit} | {_budget(c)} |"
         )
     beside = [c for c in cases if c.get("beside")]
     if beside:

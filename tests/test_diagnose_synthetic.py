@@ -160,8 +160,13 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
     for c in cases:
         c.update(dataset=c["injected"], true=None, recovered=None, speed_specific=False)
         c.update(smooth_window=5, train_mse_blind_fit_mN2=1.0, train_mse_generating_genes_mN2=1.0)
+    cases[0]["gap_budget_max_reduction_pct"] = {"100": 1.57, "120": 0.49}
     words = v._markdown(cases, s)
     assert "- offset: offset at 120 µm/s only" in words  # the all-speeds cohort, at 120 only
+    assert "| 100: 1.6 %, 120: 0.5 % |" in words  # how much any effect could gain at all
+    assert "| – |" in words  # (older validations: the gap budget not kept)
+    assert "Criterion (a) on the shape (--shape-gain): off (reported only)" in words
+    assert "on the shape (--shape-gain): at 5 %" in v._markdown(cases, s, 5.0)
     assert "offset at 120 µm/s only -> diagnosed offset at 120 µm/s only" in words
     # A cohort with an effect at every speed beside the hidden one: scored apart, found
     # where both are accepted in turn, each at its own speeds.
