@@ -42,7 +42,7 @@ def add_shape_gain(parser: argparse.ArgumentParser) -> None:
         help="criterion (a) on the shape as well: a speed also shows an effect where its "
         "shape's held-out gain (each prediction scaled to its left-out embryo) is at least "
         "PCT %% with the embryos bearing it out (default: off, the shape reported only; at 5 "
-        "it changed no verdict on the seven cohorts of session 31, see the README)",
+        "it changed no verdict on the eight cohorts of session 31, see the README)",
     )
 
 

@@ -107,7 +107,7 @@ the carried refits, (b), (c) and (e) then apply to the speeds so shown, unchange
 carried and consistency checks read the plain gain, the weak ratio of (c) too). (Proposed
 in session 30 at 5 %, a figure chosen after seeing the seed-38 and seed-39 stiffening
 cohorts and the seed-39 nulls; built in session 31 and judged there at 5 % on one
-re-judged and six fresh cohorts, on which it changed no verdict: kept off by default.)
+re-judged and seven fresh cohorts, on which it changed no verdict: kept off by default.)
 
 Verdict: ``accepted`` for the effect with the largest held-out gain among those where (a),
 (b), (c) and (e) hold; ``rejected`` naming the first failed criterion, or (d) when an effect
