@@ -238,7 +238,17 @@ class _Clock:
 
 
 def _joint_rounds(
-    base, chosen, outer, inner, cfg, polish, seed, out: Path, log, clock=None, thresholds=None
+    base,
+    chosen,
+    outer,
+    inner,
+    cfg,
+    polish,
+    seed,
+    out: Path,
+    log,
+    clock=None,
+    thresholds=gap.THRESHOLDS,
 ) -> list[dict]:
     """Joint refits and verdicts of the candidates, then, while one is accepted, of the rest
     on top of it (each round's before is the model with the effects accepted so far,
@@ -247,11 +257,9 @@ def _joint_rounds(
     folds set to their null, idle, a mechanical one's extension columns there too).
     Returns per round the given effect's name, the
     :class:`~torchcell.diagnose.joint.JointFit` and the ranking; ``clock`` (a
-    :class:`_Clock`) times each round's refit and verdicts; ``thresholds`` (default
-    :data:`torchcell.diagnose.gap.THRESHOLDS`) decide both the carried refits and the
-    verdicts."""
+    :class:`_Clock`) times each round's refit and verdicts; ``thresholds`` decide both the
+    carried refits and the verdicts."""
     clock = clock or _Clock()
-    thresholds = thresholds or gap.THRESHOLDS
     rounds, given, given_values, remaining = [], None, None, list(chosen)
     while remaining:
         r = len(rounds) + 1
