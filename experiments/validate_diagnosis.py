@@ -42,6 +42,7 @@ from torchcell.cli import (
 )
 from torchcell.diagnose import effects, gap
 from torchcell.diagnose.report import REFITS, diagnose
+from torchcell.diagnose.residuals import LITTLE_ROOM_PCT, has_room
 from torchcell.diagnose.synthetic import (
     COHORTS_ADDED_LATER,
     OUT_OF_CATALOGUE,
@@ -350,6 +351,8 @@ def _score(cases) -> dict:
         "confusion": matrix,
         "top1_accuracy": acc,
         "top1_hits_at_some_speeds_only": at_some,
+        # the same cohorts split by whether their data left an effect room to gain held out
+        "top1_by_room": _by_room(cases, labels),
         # cohorts whose effect only some speeds carry: found, at exactly those speeds
         "found_at_their_speeds": (
             sum(
@@ -384,6 +387,31 @@ def _score(cases) -> dict:
     }
 
 
+def _by_room(cases, labels) -> dict:
+    """Per strength, the top-1's hits and cohorts among those whose gap budget leaves an
+    effect room at some speed (``room``) and those where it leaves little at every speed
+    (``little_room``; :func:`torchcell.diagnose.residuals.has_room`). Cohorts from older
+    validations, without a budget, are left out."""
+    out = {}
+    for strength in STRENGTH_NAMES:
+        for c in cases:
+            budget = c.get("gap_budget_max_reduction_pct")
+            if (
+                c["strength"] != strength
+                or c["injected"] not in labels
+                or c.get("injected_speeds")
+                or budget is None
+            ):
+                continue
+            room = any(has_room(v) for v in budget.values())
+            tally = out.setdefault(strength, {}).setdefault(
+                "room" if room else "little_room", {"found": 0, "of": 0}
+            )
+            tally["found"] += c["diagnosed"] == c["injected"]
+            tally["of"] += 1
+    return out
+
+
 def _found_both(case) -> bool:
     """Whether a --beside cohort's report accepted, in some order, the beside effect at
     every speed and the hidden one at exactly the speeds that carry it."""
@@ -401,6 +429,19 @@ def _budget(case) -> str:
     """The gap budget's share per speed (older validations: not kept)."""
     budget = case.get("gap_budget_max_reduction_pct")
     return "–" if budget is None else ", ".join(f"{s}: {v:.1f} %" for s, v in budget.items())
+
+
+def _room_text(by_room: dict) -> str:
+    """``clear: 3 of 3 with room, 0 of 1 with little``, per strength (``–``: none kept)."""
+    parts = [
+        f"{strength}: "
+        + ", ".join(
+            f"{t['found']} of {t['of']} with {'room' if kind == 'room' else 'little'}"
+            for kind, t in tallies.items()
+        )
+        for strength, tallies in by_room.items()
+    ]
+    return "; ".join(parts) or "–"
 
 
 def _only_at(speeds) -> str:
@@ -440,6 +481,8 @@ def _markdown(cases, s, shape_gain=None) -> str:
         "",
         f"Top-1 accuracy (cohorts whose every speed carries the effect): {s['top1_accuracy']}"
         f" (of the hits, diagnosed at some speeds only: {s['top1_hits_at_some_speeds_only']})",
+        f"The same, by whether the gap budget left room (≥ {LITTLE_ROOM_PCT:g} % at some speed): "
+        f"{_room_text(s['top1_by_room'])}",
         "Cohorts whose effect only some speeds carry, found at exactly those speeds: "
         f"{s['found_at_their_speeds']} (found, where it acts undetermined: "
         f"{s['found_scope_undetermined']})",

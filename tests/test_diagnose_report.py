@@ -48,6 +48,8 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
         assert v["shape_rmse_before_mN"] <= v["heldout_rmse_before_mN"] + 1e-12
         assert v["shape_rmse_after_mN"] <= v["heldout_rmse_after_mN"] + 1e-12
     assert "**reported, not judged**" in (out / "report.md").read_text()
+    for line in report._room_lines(saved["gap_budget"], saved["top_effect"]):
+        assert line in (out / "report.md").read_text()  # the budget in words, as it was saved
     # Three embryos per speed: the paired test's smallest p is 1/8, and the report says so.
     assert "At 100 µm/s only 3 left-out embryos" in (out / "report.md").read_text()
     assert saved["ranking"][0]["per_speed"]["120"]["embryos"] == [1, 2, 3]
@@ -123,3 +125,18 @@ def test_the_words_for_an_effect_accepted_at_some_speeds_say_whether_a_later_rou
     )
     assert "Any later round tries the remaining candidates" in mechanical
     assert "25.0 %" in mechanical
+
+
+def test_the_report_says_where_the_scatter_leaves_an_effect_little_room():
+    # The real data's budget (session 31): nothing to gain at 100 µm/s, 6.5 % at 120.
+    budget = {"100": {"max_reduction_pct": -0.2}, "120": {"max_reduction_pct": 6.5}}
+    words = " ".join(report._room_lines(budget, top=None))
+    assert "**Little room at 100 µm/s**" in words and "-0.2 % at 100 µm/s" in words
+    assert "**Room that no candidate took at 120 µm/s**" in words and "6.5 % at 120" in words
+    # With an effect accepted the room it took is its gain: only the little room is named.
+    words = " ".join(report._room_lines(budget, top="stiffening"))
+    assert "Little room at 100 µm/s" in words and "Room that no candidate took" not in words
+    # At the threshold there is room; everywhere room and an effect accepted: no words.
+    at = {"100": {"max_reduction_pct": report.LITTLE_ROOM_PCT}}
+    assert report._room_lines(at, top="offset") == []
+    assert "Little room" not in " ".join(report._room_lines(at, top=None))

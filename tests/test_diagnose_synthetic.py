@@ -160,8 +160,14 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
     for c in cases:
         c.update(dataset=c["injected"], true=None, recovered=None, speed_specific=False)
         c.update(smooth_window=5, train_mse_blind_fit_mN2=1.0, train_mse_generating_genes_mN2=1.0)
-    cases[0]["gap_budget_max_reduction_pct"] = {"100": 1.57, "120": 0.49}
+    cases[0]["gap_budget_max_reduction_pct"] = {"100": 1.57, "120": 0.49}  # a null: not split
+    cases[2]["gap_budget_max_reduction_pct"] = {"100": 6.0, "120": 1.0}  # found, with room
+    cases[3]["gap_budget_max_reduction_pct"] = {"100": 1.6, "120": 0.5}  # missed, little room
+    s = v._score(cases)
+    room = {"room": {"found": 1, "of": 1}, "little_room": {"found": 0, "of": 1}}
+    assert s["top1_by_room"] == {"strong": room}
     words = v._markdown(cases, s)
+    assert "left room (≥ 4 % at some speed): strong: 1 of 1 with room, 0 of 1 with little" in words
     assert "- offset: offset at 120 µm/s only" in words  # the all-speeds cohort, at 120 only
     assert "| 100: 1.6 %, 120: 0.5 % |" in words  # how much any effect could gain at all
     assert "| – |" in words  # (older validations: the gap budget not kept)

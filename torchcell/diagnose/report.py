@@ -11,7 +11,13 @@ import torch
 
 from torchcell import figures, ga
 from torchcell.diagnose import absorption, effects, gap, joint, ripple
-from torchcell.diagnose.residuals import analyze_residuals, gap_budget, held_out_residuals
+from torchcell.diagnose.residuals import (
+    LITTLE_ROOM_PCT,
+    analyze_residuals,
+    gap_budget,
+    has_room,
+    held_out_residuals,
+)
 from torchcell.diagnose.synthetic import generating_genes
 from torchcell.provenance import code_version
 from torchcell.runner import RunSettings, file_sha256, load_run, run
@@ -531,6 +537,36 @@ def _visible_cell(row: dict) -> str:
     return "at " + effects.speeds_text(at) + " µm/s" if at else "yes"
 
 
+def _room_lines(budget: dict, top) -> list[str]:
+    """The gap budget in words: the speeds whose scatter leaves an effect little room to gain
+    held out (:data:`~torchcell.diagnose.residuals.LITTLE_ROOM_PCT`), and, where no
+    candidate is accepted, the room that none took."""
+
+    def share(speeds):
+        return ", ".join(f"{budget[s]['max_reduction_pct']:.1f} % at {s} µm/s" for s in speeds)
+
+    room = [s for s, b in budget.items() if has_room(b["max_reduction_pct"])]
+    little = [s for s in budget if s not in room]
+    out = []
+    if little:
+        out.append(
+            f"**Little room at {', '.join(little)} µm/s**: a perfect model of each fold's "
+            f"training mean would gain only {share(little)} of the held-out RMSE (under "
+            f"{LITTLE_ROOM_PCT:g} %): the rest is the embryos' scatter, and an effect they all "
+            "carry can hide in it. On the validation cohorts a clear stiffening went unfound "
+            "only where this budget was that small: there the paired test needs more embryos "
+            "to show so small a gain, not another candidate."
+        )
+    if room and not top:
+        out.append(
+            f"**Room that no candidate took at {', '.join(room)} µm/s**: there a perfect model "
+            f"of the training mean would gain {share(room)}, so the mean curve is missed by "
+            "something none of the candidates explains: an effect outside the catalogue, or one "
+            "that these criteria could not show."
+        )
+    return [*out, ""] if out else []
+
+
 def _undetermined_lines(ranking) -> list[str]:
     """Words for an accepted or ambiguous effect whose scope the data leave open
     (``scope`` "undetermined", :func:`torchcell.diagnose.gap._scope`)."""
@@ -693,6 +729,7 @@ def _markdown(payload, report, raw_ripple) -> str:
         else "**No candidate is accepted**: none explains the held-out gap.",
         "",
     ]
+    lines += _room_lines(payload["gap_budget"], top)
     lines += _undetermined_lines(payload["ranking"])
     for k, rnd in enumerate(payload["later_rounds"], start=2):
         at = " (NAME@SPEEDS: that effect at those speeds only)" if "@" in rnd["given"] else ""

@@ -257,6 +257,14 @@ def _ended_early(group: Sequence[EmbryoResidual]) -> str:
     )
 
 
+# A gap budget (``max_reduction_pct``) under this share of the held-out RMSE leaves an
+# effect little room to gain at that speed: the embryos' scatter is nearly all the gap. Set
+# from the clear stiffening cohorts of docs/diagnosis-record.md (sessions 30 to 32), where
+# stiffening was found at every budget at 100 µm/s of 5.7 % or more and missed at 1.6 %;
+# written down as a prediction before seeds 46 to 49 ran (the record, session 32).
+LITTLE_ROOM_PCT = 4.0
+
+
 def gap_budget(rows: Sequence[dict]) -> dict:
     """How much of the held-out error a better model of the *mean* curve could remove.
 
@@ -279,3 +287,9 @@ def gap_budget(rows: Sequence[dict]) -> dict:
             "max_reduction_pct": 100 * (model - base) / model,
         }
     return out
+
+
+def has_room(max_reduction_pct: float) -> bool:
+    """Whether one speed's gap budget (:func:`gap_budget`'s ``max_reduction_pct``) leaves an
+    effect room to gain held out (:data:`LITTLE_ROOM_PCT`)."""
+    return max_reduction_pct >= LITTLE_ROOM_PCT
