@@ -131,8 +131,11 @@ def test_the_report_says_where_the_scatter_leaves_an_effect_little_room():
     # The real data's budget (session 31): nothing to gain at 100 µm/s, 6.5 % at 120.
     budget = {"100": {"max_reduction_pct": -0.2}, "120": {"max_reduction_pct": 6.5}}
     words = " ".join(report._room_lines(budget, top=None))
-    assert "**Little room at 100 µm/s**" in words and "-0.2 % at 100 µm/s" in words
-    assert "**Room that no candidate took at 120 µm/s**" in words and "6.5 % at 120" in words
+    assert "**Little room at 100 µm/s**" in words and "remove nothing at 100 µm/s (-0.2 %)" in words
+    assert (
+        "**Room that no candidate took at 120 µm/s**" in words
+        and "remove 6.5 % at 120 µm/s" in words
+    )
     # With an effect accepted the room it took is its gain: only the little room is named.
     words = " ".join(report._room_lines(budget, top="stiffening"))
     assert "Little room at 100 µm/s" in words and "Room that no candidate took" not in words

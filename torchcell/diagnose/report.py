@@ -543,24 +543,29 @@ def _room_lines(budget: dict, top) -> list[str]:
     candidate is accepted, the room that none took."""
 
     def share(speeds):
-        return ", ".join(f"{budget[s]['max_reduction_pct']:.1f} % at {s} µm/s" for s in speeds)
+        pct = {s: budget[s]["max_reduction_pct"] for s in speeds}
+        return ", ".join(
+            f"{v:.1f} % at {s} µm/s" if v > 0 else f"nothing at {s} µm/s ({v:.1f} %)"
+            for s, v in pct.items()
+        )
 
     room = [s for s, b in budget.items() if has_room(b["max_reduction_pct"])]
     little = [s for s in budget if s not in room]
     out = []
     if little:
         out.append(
-            f"**Little room at {', '.join(little)} µm/s**: a perfect model of each fold's "
-            f"training mean would gain only {share(little)} of the held-out RMSE (under "
-            f"{LITTLE_ROOM_PCT:g} %): the rest is the embryos' scatter, and an effect they all "
-            "carry can hide in it. On the validation cohorts a clear stiffening went unfound "
-            "only where this budget was that small: there the paired test needs more embryos "
-            "to show so small a gain, not another candidate."
+            f"**Little room at {', '.join(little)} µm/s** (a gap budget under "
+            f"{LITTLE_ROOM_PCT:g} %): of the held-out RMSE, a perfect model of each fold's "
+            f"training mean would remove {share(little)}; the rest is the embryos' scatter, and "
+            "an effect they all carry can hide in it. On the validation cohorts a clear "
+            "stiffening went unfound only where this budget was that small: there the paired "
+            "test needs more embryos to show so small a gain, not another candidate."
         )
     if room and not top:
         out.append(
-            f"**Room that no candidate took at {', '.join(room)} µm/s**: there a perfect model "
-            f"of the training mean would gain {share(room)}, so the mean curve is missed by "
+            f"**Room that no candidate took at {', '.join(room)} µm/s**: of the held-out RMSE, "
+            f"a perfect model of the training mean would remove {share(room)}, so the mean "
+            "curve is missed by "
             "something none of the candidates explains: an effect outside the catalogue, or one "
             "that these criteria could not show."
         )
