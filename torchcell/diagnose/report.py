@@ -557,9 +557,8 @@ def _room_lines(budget: dict, top) -> list[str]:
             f"**Little room at {', '.join(little)} µm/s** (a gap budget under "
             f"{LITTLE_ROOM_PCT:g} %): of the held-out RMSE, a perfect model of each fold's "
             f"training mean would remove {share(little)}; the rest is the embryos' scatter, and "
-            "an effect they all carry can hide in it. On the validation cohorts a clear "
-            "stiffening went unfound only where this budget was that small: there the paired "
-            "test needs more embryos to show so small a gain, not another candidate."
+            "an effect they all carry can hide in it: so small a gain needs more embryos for "
+            "the paired test to show it, not another candidate."
         )
     if room and not top:
         out.append(

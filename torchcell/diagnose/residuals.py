@@ -259,9 +259,10 @@ def _ended_early(group: Sequence[EmbryoResidual]) -> str:
 
 # A gap budget (``max_reduction_pct``) under this share of the held-out RMSE leaves an
 # effect little room to gain at that speed: the embryos' scatter is nearly all the gap. Set
-# from the clear stiffening cohorts of docs/diagnosis-record.md (sessions 30 to 32), where
-# stiffening was found at every budget at 100 µm/s of 5.7 % or more and missed at 1.6 %;
-# written down as a prediction before seeds 46 to 49 ran (the record, session 32).
+# between the clear stiffening cohorts' budgets at 100 µm/s in docs/diagnosis-record.md
+# (session 32): the one under it was missed (seed 42, 1.6 %); of the 13 over it, 10 were
+# found (5.7-15.5 %) and seeds 30, 29 and 36 missed (4.1, 6.1, 7.1 %). Room is needed for
+# an effect to be shown, and it is not enough: this is a warning, not a verdict.
 LITTLE_ROOM_PCT = 4.0
 
 
