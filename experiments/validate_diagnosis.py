@@ -330,14 +330,8 @@ def _score(cases) -> dict:
     for c in cases:
         matrix[c["injected"]][c["diagnosed"] if c["diagnosed"] in columns else "none"] += 1
     acc, at_some = {}, {}
-    for strength in STRENGTH_NAMES:  # cohorts whose every speed carries the effect
-        sel = [
-            c
-            for c in cases
-            if c["strength"] == strength
-            and c["injected"] in labels
-            and not c.get("injected_speeds")
-        ]
+    for strength in STRENGTH_NAMES:
+        sel = _every_speed(cases, strength, labels)
         if sel:
             acc[strength] = sum(c["diagnosed"] == c["injected"] for c in sel) / len(sel)
             # of those hits, how many only at some speeds (the effect is at every speed)
@@ -387,6 +381,16 @@ def _score(cases) -> dict:
     }
 
 
+def _every_speed(cases, strength, labels) -> list:
+    """The cohorts of ``strength`` with a catalogue effect that every speed carries: those
+    the top-1 scores."""
+    return [
+        c
+        for c in cases
+        if c["strength"] == strength and c["injected"] in labels and not c.get("injected_speeds")
+    ]
+
+
 def _by_room(cases, labels) -> dict:
     """Per strength, the top-1's hits and cohorts among those whose gap budget leaves an
     effect room at some speed (``room``) and those where it leaves little at every speed
@@ -394,14 +398,9 @@ def _by_room(cases, labels) -> dict:
     validations, without a budget, are left out."""
     out = {}
     for strength in STRENGTH_NAMES:
-        for c in cases:
+        for c in _every_speed(cases, strength, labels):
             budget = c.get("gap_budget_max_reduction_pct")
-            if (
-                c["strength"] != strength
-                or c["injected"] not in labels
-                or c.get("injected_speeds")
-                or budget is None
-            ):
+            if budget is None:
                 continue
             room = any(has_room(v) for v in budget.values())
             tally = out.setdefault(strength, {}).setdefault(

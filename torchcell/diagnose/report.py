@@ -543,11 +543,11 @@ def _room_lines(budget: dict, top) -> list[str]:
     candidate is accepted, the room that none took."""
 
     def share(speeds):
-        pct = {s: budget[s]["max_reduction_pct"] for s in speeds}
-        return ", ".join(
-            f"{v:.1f} % at {s} µm/s" if v > 0 else f"nothing at {s} µm/s ({v:.1f} %)"
-            for s, v in pct.items()
-        )
+        parts = []
+        for s in speeds:
+            v = budget[s]["max_reduction_pct"]
+            parts.append(f"{v:.1f} % at {s} µm/s" if v > 0 else f"nothing at {s} µm/s ({v:.1f} %)")
+        return ", ".join(parts)
 
     room = [s for s, b in budget.items() if has_room(b["max_reduction_pct"])]
     little = [s for s in budget if s not in room]
@@ -564,9 +564,8 @@ def _room_lines(budget: dict, top) -> list[str]:
         out.append(
             f"**Room that no candidate took at {', '.join(room)} µm/s**: of the held-out RMSE, "
             f"a perfect model of the training mean would remove {share(room)}, so the mean "
-            "curve is missed by "
-            "something none of the candidates explains: an effect outside the catalogue, or one "
-            "that these criteria could not show."
+            "curve is missed by something none of the candidates explains: an effect outside "
+            "the catalogue, or one that these criteria could not show."
         )
     return [*out, ""] if out else []
 
