@@ -611,3 +611,32 @@ def test_a_later_rounds_carried_refit_refits_the_given_effect_and_holds_the_cand
     # Held with it (the first round's rule), the offset stays where it was carried.
     _, stuck = joint.carried_refit(jf, arm.name, held, 15, _quiet)
     assert torch.equal(stuck, held)
+
+
+def test_a_finished_refit_is_read_back_as_it_was_and_an_unfinished_one_refused(tmp_path):
+    folds = _folds(2)
+    base = _absorbed_baseline(folds)
+    offset = effects.get("offset")
+    outer = ga.GAConfig(population=6, max_generations=3, tolerance=0.0)
+    inner = ga.GAConfig(population=8, max_generations=3, tolerance=0.0)
+    path = tmp_path / "joint.pt"
+    made = joint.joint_refit(base, [offset], outer, inner, seed=2, checkpoint=path, polish=2,
+                             log=_quiet)  # fmt: skip
+    written = path.read_bytes()
+    back = joint.finished_refit(base, path, log=_quiet)
+    assert torch.equal(back.mse["offset"], made.mse["offset"])
+    assert torch.equal(back.values["offset"], made.values["offset"])
+    assert path.read_bytes() == written  # read, not written
+
+    def stop_after_one(line):
+        if "generation 1/" in line:
+            raise KeyboardInterrupt
+
+    early = tmp_path / "early.pt"
+    with pytest.raises(KeyboardInterrupt):
+        joint.joint_refit(base, [offset], outer, inner, seed=2, checkpoint=early, polish=2,
+                          log=stop_after_one)  # fmt: skip
+    with pytest.raises(ValueError, match="early.pt: its joint refit has not finished"):
+        joint.finished_refit(base, early)
+    with pytest.raises(ValueError, match="none.pt not found"):
+        joint.finished_refit(base, tmp_path / "none.pt")

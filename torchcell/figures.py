@@ -207,3 +207,37 @@ def ripple_figure(scans, path) -> None:
     b.legend(loc="lower left", bbox_to_anchor=(-0.1, -0.25), fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
+
+
+def profile_figure(p, path) -> None:
+    """An effect gene's profile (:class:`torchcell.diagnose.profile.Profile`) into ``path``:
+    per speed, each fold's training MSE over the arm's own fit against the held gene (under
+    1: the profile fits better than the search did; the arm's own value marked), and the
+    mean held-out RMSE with the before arm's and the arm's own beside it."""
+    speeds = sorted(set(p.speeds))
+    fig, axes = subplots(2, len(speeds), figsize=(5.5 * len(speeds), 7), squeeze=False)
+    x = p.values
+    for j, s in enumerate(speeds):
+        idx = [k for k, v in enumerate(p.speeds) if v == s]
+        top, bottom = axes[0, j], axes[1, j]
+        ratio = p.train_mse[:, idx] / p.fit["train_mse"][idx]
+        top.plot(x, ratio, color="0.6", lw=0.8)
+        top.plot(p.fit["value"][idx], np.ones(len(idx)), "kx", label="the arm's own fit")
+        top.axhline(1 - 0.01 * p.beats_pct, color="C3", ls=":", label="beats it")
+        top.set(yscale="log", ylabel="training MSE / the arm's own", title=f"{s:g} µm/s")
+        bottom.plot(x, p.heldout_rmse[:, idx].mean(1), "o-", label="profile")
+        bottom.axhline(p.before["heldout"][idx].mean(), color="0.4", ls="--", label="before")
+        bottom.plot(
+            np.median(p.fit["value"][idx]), p.fit["heldout"][idx].mean(), "kx", ms=9,
+            label="the arm's own fit (median gene)",
+        )  # fmt: skip
+        bottom.set(
+            xlabel=f"{p.effect}: {p.gene} (held on every fold)", ylabel="held-out RMSE, mean (mN)"
+        )
+        for ax in (top, bottom):
+            ax.set_xscale(
+                "symlog", linthresh=max(float(x[x > 0].min()), 1e-12) if (x > 0).any() else 1.0
+            )
+            ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)

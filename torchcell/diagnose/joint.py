@@ -59,6 +59,7 @@ import torch
 
 from torchcell import ga
 from torchcell.diagnose.effects import Curve, Effect, compose, evaluate, with_null_rest
+from torchcell.diagnose.effects import get as get_effect
 from torchcell.diagnose.gap import (
     Baseline,
     _profile_fit,
@@ -287,6 +288,30 @@ def joint_refit(
         best={n: s.best for n, s in zip(names, searches, strict=True)},
         effects={names[a]: arms[a] for a in range(1, len(arms))},
     )
+
+
+def finished_refit(base: Baseline, checkpoint: Path, log=print) -> JointFit:
+    """The first round's joint refit that ``checkpoint`` holds, finished, of the baseline
+    fit ``base`` it was made from, read back with the settings it was made with (none of
+    it is run again, and the checkpoint is not written). A clear error for a missing file,
+    a later round's checkpoint, or one whose refit had not finished."""
+    checkpoint = Path(checkpoint)
+    if not checkpoint.exists():
+        raise ValueError(f"{checkpoint} not found (a finished experiments/diagnose.py --out)")
+    state = torch.load(checkpoint, weights_only=False)
+    s = state["settings"]
+    if "given" in s:
+        raise ValueError(f"{checkpoint}: a later round's refit (on top of {s['given'][0]})")
+    searches = [ga.Search.from_state_dict(st, s["outer"], s["seed"]) for st in state["searches"]]
+    if not all(x.done for x in searches) or (s.get("polish", 0) and state.get("polished") is None):
+        raise ValueError(f"{checkpoint}: its joint refit has not finished; rerun its diagnosis")
+    if s.get("polish", 0) and s.get("polish_starts") != POLISH_STARTS:
+        raise ValueError(f"{checkpoint}: polished by older code; rerun its diagnosis first")
+    chosen = [get_effect(n) for n in s["effects"]]
+    return joint_refit(
+        base, chosen, s["outer"], s["inner"], s["seed"], s["spread"], checkpoint, log,
+        s.get("polish", 0),
+    )  # fmt: skip
 
 
 def _nested(arms, winners, u_eff):
