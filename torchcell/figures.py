@@ -234,10 +234,11 @@ def profile_figure(p, path) -> None:
         bottom.set(
             xlabel=f"{p.effect}: {p.gene} (held on every fold)", ylabel="held-out RMSE, mean (mN)"
         )
-        for ax in (top, bottom):
-            ax.set_xscale(
-                "symlog", linthresh=max(float(x[x > 0].min()), 1e-12) if (x > 0).any() else 1.0
-            )
+        positive = x[x > 0]
+        for ax in (top, bottom):  # linear up to the grid's smallest positive value
+            ax.set_xscale("symlog", linthresh=float(positive.min()) if len(positive) else 1.0)
+            if len(x) > 1:
+                ax.set_xlim(float(x.min()), float(x.max()))
             ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)

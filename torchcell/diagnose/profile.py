@@ -336,17 +336,18 @@ def _fold_values(p: Profile, beats: np.ndarray, idx) -> str:
 
 
 def _row(label, n_beat, ratio, heldout_rmse, before, idx, shape=None) -> str:
-    plain = gap._gain(before["heldout"][idx], heldout_rmse)
+    """A table row; ``shape`` ``None`` for the before arm itself (no gain over itself)."""
+
+    def gain(key, after):
+        g, p = gap._gain(before[key][idx], after)
+        return f"{g:.2f} % ({p:.2g})"
+
     cells = [
         label,
         "–" if n_beat is None else str(n_beat),
         f"{np.median(ratio):.3g}",
         f"{heldout_rmse.mean():.4f}",
-        f"{plain[0]:.2f} % ({plain[1]:.2g})",
+        "–" if shape is None else gain("heldout", heldout_rmse),
+        "–" if shape is None else gain("shape", shape),
     ]
-    if shape is None:
-        cells.append("–")
-    else:
-        g = gap._gain(before["shape"][idx], shape)
-        cells.append(f"{g[0]:.2f} % ({g[1]:.2g})")
     return "| " + " | ".join(cells) + " |"
