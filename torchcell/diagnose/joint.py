@@ -600,11 +600,24 @@ def carried_refit(
     """Every fold's baseline genes refitted with effect ``name``'s genes held at ``held
     [F, g]`` (:func:`torchcell.diagnose.gap.carried_genes`: those of the other speeds that
     show the effect), its first ``free`` genes refitted with them (a given effect's, in a
-    later round: part of the model the candidate is added to): Levenberg–Marquardt,
-    ``iterations`` of it, from the fold's before arm and from its ``name`` arm, the better
-    end kept. Returns the refitted baseline and the effect's genes ``[F, g]`` it ended
-    with. Asks whether a speed can take the effect at the strength the others found
+    later round: part of the model the candidate is added to): :func:`held_refit`.
+    Returns the refitted baseline and the effect's genes ``[F, g]`` it ended with. Asks
+    whether a speed can take the effect at the strength the others found
     (:func:`gap.with_carried`)."""
+    refit, values, _ = held_refit(jf, name, held, iterations, log, free)
+    return refit, values
+
+
+def held_refit(
+    jf: JointFit, name: str, held: torch.Tensor, iterations: int, log=print, free: int = 0,
+    starts=(), later: str = "its arm's baseline genes",
+) -> tuple[Baseline, torch.Tensor, torch.Tensor]:  # fmt: skip
+    """Every fold's baseline genes (and effect ``name``'s first ``free`` genes) refitted
+    with its other genes held at ``held [F, g]``: Levenberg–Marquardt, ``iterations`` of
+    it, from the fold's before arm, from its ``name`` arm and from each of ``starts``
+    (further unit baseline genes ``[F, 7]``), the better end kept (the log names the folds
+    where a ``later`` start won). Returns the refitted
+    baseline, the effect's genes ``[F, g]`` it ended with and its training MSE ``[F]``."""
     before, arm = jf.before, jf.effects[name]
     problem = before.problem
     unit = [
@@ -614,13 +627,13 @@ def carried_refit(
     t = fit_times(before, [arm])
     targets = fold_targets(problem.folds)
     polished = polish_from_starts(
-        problem, [arm], [[u] for u in unit], [arm.encode(held).clamp(0.0, 1.0)], t, targets,
-        iterations, log, hold_from=free, later="its arm's baseline genes",
+        problem, [arm], [[u] for u in [*unit, *starts]], [arm.encode(held).clamp(0.0, 1.0)], t,
+        targets, iterations, log, hold_from=free, later=later,
     )  # fmt: skip
     params = problem.params(polished["u"][0])
     force = simulate_folds(problem, params, torch.arange(len(problem.folds)), before.t_s)
     values = torch.cat([arm.decode(polished["u_eff"][0])[:, :free], held[:, free:]], 1)
-    return Baseline(problem, params, before.t_s, force), values
+    return Baseline(problem, params, before.t_s, force), values, polished["mse"][0]
 
 
 def _key(u: torch.Tensor) -> bytes:

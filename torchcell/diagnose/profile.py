@@ -8,8 +8,8 @@ better than the arm's own fit. If the data do not prefer it (the embryos' scatte
 noise), no larger value does.
 
 The profile tells them apart: for each value on a grid, held on every fold, the fold's
-baseline genes are refitted by the joint refit's Levenberg–Marquardt (the same iterations),
-from three starts, the better end kept: the before arm's genes, the effect arm's, and the
+baseline genes are refitted by Levenberg–Marquardt as criterion (a)'s carried refits are
+(:func:`torchcell.diagnose.joint.held_refit`), from three starts, the better end kept: the before arm's genes, the effect arm's, and the
 grid's previous point's (so that the profile is traced along the grid, each point starting
 where the last one ended). Per value and fold it records the training MSE and the left-out
 embryo's held-out RMSE (plain and of the shape, as :func:`torchcell.diagnose.gap.assess`
@@ -31,7 +31,7 @@ import torch
 
 from torchcell import ga
 from torchcell.diagnose import gap
-from torchcell.diagnose.joint import JointFit, finished_refit, polish_from_starts
+from torchcell.diagnose.joint import JointFit, finished_refit, held_refit
 
 # A profile point "beats the arm" on a fold where its training MSE is at least this much
 # (%) below the arm's own fit: a search that stopped short, not a tie within the polish's
@@ -191,22 +191,6 @@ def heldout(base: gap.Baseline, effect, genes: torch.Tensor) -> tuple[np.ndarray
     return np.array(plain), np.array(shape)
 
 
-def profile_point(jf: JointFit, name: str, held: torch.Tensor, starts, iterations: int, log):
-    """Every fold's baseline genes refitted with effect ``name``'s genes held at ``held
-    [F, g]``, from each of ``starts`` (unit baseline genes ``[F, 7]``), the better end kept.
-    Returns the refitted :class:`gap.Baseline` and its training MSE ``[F]``."""
-    arm = jf.effects[name]
-    problem = jf.before.problem
-    polished = polish_from_starts(
-        problem, [arm], [[u] for u in starts], [arm.encode(held).clamp(0.0, 1.0)],
-        gap.fit_times(jf.before, [arm]), gap.fold_targets(problem.folds), iterations, log,
-        hold_from=0, later="a later start",
-    )  # fmt: skip
-    params = problem.params(polished["u"][0])
-    force = gap.simulate_folds(problem, params, torch.arange(len(problem.folds)), jf.before.t_s)
-    return gap.Baseline(problem, params, jf.before.t_s, force), polished["mse"][0]
-
-
 def profile(
     jf: JointFit, name: str, gene: str, values, iterations: int, log=print, done=None, save=None
 ) -> Profile:
@@ -221,18 +205,13 @@ def profile(
     i = gene_index(arm, gene)
     values = check_values(arm, gene, values)
     problem = jf.before.problem
-    unit = {
-        k: ga.encode(b.params, problem.lower, problem.upper).clamp(0.0, 1.0)
-        for k, b in (("before", jf.before), ("arm", jf.after[name]))
-    }
     points = list(done or [])
     for v in values[len(points) :]:
         held = jf.values[name].clone()
         held[:, i] = float(v)
-        starts = [unit["before"], unit["arm"]]
-        if points:
-            starts.append(torch.as_tensor(points[-1]["unit_genes"]))
-        base, mse = profile_point(jf, name, held, starts, iterations, log)
+        starts = [torch.as_tensor(points[-1]["unit_genes"])] if points else []
+        base, _, mse = held_refit(jf, name, held, iterations, log, starts=starts,
+                                  later="the arm's genes or the previous value")  # fmt: skip
         plain, shape = heldout(base, arm, held)
         points.append(
             {
