@@ -66,12 +66,16 @@ def test_a_joint_refit_finds_an_offset_the_baseline_absorbed_where_a_profile_fit
     assert (judged.lr > 0).all()
 
 
+def _two_folds_offset(generations: int):
+    """Two absorbed folds, the offset, and an outer and inner GA of ``generations``."""
+    base = _absorbed_baseline(_folds(2))
+    outer = ga.GAConfig(population=6, max_generations=generations, tolerance=0.0)
+    inner = ga.GAConfig(population=8, max_generations=generations, tolerance=0.0)
+    return base, effects.get("offset"), outer, inner
+
+
 def test_an_interrupted_joint_refit_resumes_to_the_same_result(tmp_path):
-    folds = _folds(2)
-    base = _absorbed_baseline(folds)
-    offset = effects.get("offset")
-    outer = ga.GAConfig(population=6, max_generations=4, tolerance=0.0)
-    inner = ga.GAConfig(population=8, max_generations=4, tolerance=0.0)
+    base, offset, outer, inner = _two_folds_offset(4)
     whole = joint.joint_refit(base, [offset], outer, inner, seed=3, log=lambda *_: None)
 
     def stop_after_two(line):
@@ -614,11 +618,7 @@ def test_a_later_rounds_carried_refit_refits_the_given_effect_and_holds_the_cand
 
 
 def test_a_finished_refit_is_read_back_as_it_was_and_an_unfinished_one_refused(tmp_path):
-    folds = _folds(2)
-    base = _absorbed_baseline(folds)
-    offset = effects.get("offset")
-    outer = ga.GAConfig(population=6, max_generations=3, tolerance=0.0)
-    inner = ga.GAConfig(population=8, max_generations=3, tolerance=0.0)
+    base, offset, outer, inner = _two_folds_offset(3)
     path = tmp_path / "joint.pt"
     made = joint.joint_refit(base, [offset], outer, inner, seed=2, checkpoint=path, polish=2,
                              log=_quiet)  # fmt: skip
