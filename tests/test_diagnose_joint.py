@@ -623,7 +623,8 @@ def test_a_finished_refit_is_read_back_as_it_was_and_an_unfinished_one_refused(t
     made = joint.joint_refit(base, [offset], outer, inner, seed=2, checkpoint=path, polish=2,
                              log=_quiet)  # fmt: skip
     written = path.read_bytes()
-    back = joint.finished_refit(base, path, log=_quiet)
+    back, settings = joint.finished_refit(base, path, log=_quiet)
+    assert settings["polish"] == 2 and settings["effects"] == ["offset"]
     assert torch.equal(back.mse["offset"], made.mse["offset"])
     assert torch.equal(back.values["offset"], made.values["offset"])
     assert path.read_bytes() == written  # read, not written

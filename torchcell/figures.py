@@ -218,7 +218,7 @@ def profile_figure(p, path) -> None:
     fig, axes = subplots(2, len(speeds), figsize=(5.5 * len(speeds), 7), squeeze=False)
     x = p.values
     for j, s in enumerate(speeds):
-        idx = [k for k, v in enumerate(p.speeds) if v == s]
+        idx = p.folds_at(s)
         top, bottom = axes[0, j], axes[1, j]
         ratio = p.train_mse[:, idx] / p.fit["train_mse"][idx]
         top.plot(x, ratio, color="0.6", lw=0.8)

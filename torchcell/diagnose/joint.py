@@ -290,11 +290,12 @@ def joint_refit(
     )
 
 
-def finished_refit(base: Baseline, checkpoint: Path, log=print) -> JointFit:
+def finished_refit(base: Baseline, checkpoint: Path, log=print) -> tuple[JointFit, dict]:
     """The first round's joint refit that ``checkpoint`` holds, finished, of the baseline
     fit ``base`` it was made from, read back with the settings it was made with (none of
-    it is run again, and the checkpoint is not written). A clear error for a missing file,
-    a later round's checkpoint, or one whose refit had not finished."""
+    it is run again, and the checkpoint is not written), and those settings (``"polish"``:
+    its polish iterations, ...). A clear error for a missing file, a later round's
+    checkpoint, or one whose refit had not finished."""
     checkpoint = Path(checkpoint)
     if not checkpoint.exists():
         raise ValueError(f"{checkpoint} not found (a finished experiments/diagnose.py --out)")
@@ -308,10 +309,11 @@ def finished_refit(base: Baseline, checkpoint: Path, log=print) -> JointFit:
     if s.get("polish", 0) and s.get("polish_starts") != POLISH_STARTS:
         raise ValueError(f"{checkpoint}: polished by older code; rerun its diagnosis first")
     chosen = [get_effect(n) for n in s["effects"]]
-    return joint_refit(
+    jf = joint_refit(
         base, chosen, s["outer"], s["inner"], s["seed"], s["spread"], checkpoint, log,
         s.get("polish", 0),
     )  # fmt: skip
+    return jf, s
 
 
 def _nested(arms, winners, u_eff):

@@ -59,6 +59,10 @@ class Profile:
     before: dict
     beats_pct: float = BEATS_PCT
 
+    def folds_at(self, speed: float) -> list[int]:
+        """The indices of the folds at ``speed``."""
+        return [k for k, v in enumerate(self.speeds) if v == speed]
+
     def beats_fit(self) -> np.ndarray:
         """``[V, F]``: where the profile's training MSE is ``beats_pct`` % or more below
         the arm's own."""
@@ -80,6 +84,13 @@ class Profile:
         for name, part in (("fit", self.fit), ("before", self.before)):
             out[name] = {k: np.asarray(v).tolist() for k, v in part.items()}
         return out
+
+
+def arm_of(jf: JointFit, name: str, where: str = "the joint refit"):
+    """The effect of ``jf``'s arm ``name``; a clear error, naming ``where``, if it has none."""
+    if name not in jf.effects:
+        raise ValueError(f"{where} has no arm {name!r}; its arms: {list(jf.effects)}")
+    return jf.effects[name]
 
 
 def gene_index(effect, gene: str) -> int:
@@ -138,17 +149,11 @@ def profile_diagnosis(
     loocv = json.loads(report.read_text())["baseline_fit"] if report.exists() else diag / "loocv"
     results, problem = load_run(loocv, device)
     base = gap.baseline(problem, results["folds"])
-    jf = finished_refit(base, diag / "joint_checkpoint.pt", log=lambda *_: None)
-    if effect not in jf.effects:
-        raise ValueError(
-            f"{diag}: its joint refit has no arm {effect!r}; its arms: {list(jf.effects)}"
-        )
-    arm = jf.effects[effect]
+    jf, refit = finished_refit(base, diag / "joint_checkpoint.pt", log=lambda *_: None)
+    arm = arm_of(jf, effect, f"{diag}: its joint refit")
     values = default_values(arm, gene) if values is None else check_values(arm, gene, values)
     if iterations is None:
-        iterations = torch.load(diag / "joint_checkpoint.pt", weights_only=False)["settings"][
-            "polish"
-        ]
+        iterations = refit["polish"]
     out.mkdir(parents=True, exist_ok=True)
     settings = {
         "diagnosis": str(diag.resolve()),
@@ -199,9 +204,7 @@ def profile(
 
     ``done``: the points of an interrupted profile of the same settings (a list of dicts as
     ``save`` receives them), taken as they are; ``save(points)`` is called after each point."""
-    if name not in jf.effects:
-        raise ValueError(f"the joint refit has no arm {name!r}; its arms: {list(jf.effects)}")
-    arm = jf.effects[name]
+    arm = arm_of(jf, name)
     i = gene_index(arm, gene)
     values = check_values(arm, gene, values)
     problem = jf.before.problem
@@ -209,7 +212,8 @@ def profile(
     for v in values[len(points) :]:
         held = jf.values[name].clone()
         held[:, i] = float(v)
-        starts = [torch.as_tensor(points[-1]["unit_genes"])] if points else []
+        starts = [ga.encode(torch.as_tensor(p["genes"]), problem.lower, problem.upper)
+                  .clamp(0.0, 1.0) for p in points[-1:]]  # fmt: skip
         base, _, mse = held_refit(jf, name, held, iterations, log, starts=starts,
                                   later="the arm's genes or the previous value")  # fmt: skip
         plain, shape = heldout(base, arm, held)
@@ -220,9 +224,6 @@ def profile(
                 "heldout": plain,
                 "shape": shape,
                 "genes": base.params.numpy(),
-                "unit_genes": ga.encode(base.params, problem.lower, problem.upper)
-                .clamp(0.0, 1.0)
-                .numpy(),
             }
         )
         log(
@@ -268,7 +269,7 @@ def markdown(p: Profile, source: str) -> str:
     ]
     beats = p.beats_fit()
     for s in sorted(set(p.speeds)):
-        idx = [k for k, v in enumerate(p.speeds) if v == s]
+        idx = p.folds_at(s)
         n = len(idx)
         fit, before = p.fit, p.before
         best = p.values[p.train_mse[:, idx].argmin(0)]
