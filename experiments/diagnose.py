@@ -27,6 +27,7 @@ import sys
 import time
 
 from torchcell.cli import (
+    add_continuation,
     add_shape_gain,
     add_smooth_window,
     check_mesh,
@@ -71,6 +72,7 @@ def parse_args(argv=None):
     )
     add_smooth_window(p)
     add_shape_gain(p)
+    add_continuation(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     p.add_argument("--quick", action="store_true", help="6x12 baseline, small GAs: a smoke run")
@@ -99,6 +101,7 @@ def parse_args(argv=None):
             ("--joint-generations", args.joint_generations, 1),
             ("--restarts", args.restarts, 1),
             ("--polish", args.polish, 0),
+            ("--continuation", args.continuation, 0),
         ],
     )
     check_smooth_window(p, args.smooth_window)
@@ -138,6 +141,7 @@ def main(argv=None) -> int:
             device=args.device,
             detect=not args.no_detect,
             shape_gain_pct=args.shape_gain,
+            continuation=args.continuation,
             log=log,
         )
     except (ValueError, OSError) as e:

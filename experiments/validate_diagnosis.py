@@ -33,6 +33,7 @@ from pathlib import Path
 import torch
 
 from torchcell.cli import (
+    add_continuation,
     add_shape_gain,
     add_smooth_window,
     check_mesh,
@@ -112,6 +113,7 @@ def parse_args(argv=None):
     )
     add_smooth_window(p)
     add_shape_gain(p)
+    add_continuation(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
     args = p.parse_args(argv)
@@ -156,6 +158,7 @@ def parse_args(argv=None):
             ("--joint-generations", args.joint_generations, 1),
             ("--restarts", args.restarts, 1),
             ("--polish", args.polish, 0),
+            ("--continuation", args.continuation, 0),
         ],
     )
     return args
@@ -256,6 +259,7 @@ def main(argv=None) -> int:
                 device=args.device,
                 detect=False,  # what the data can show: experiments/absorption.py
                 shape_gain_pct=args.shape_gain,
+                continuation=args.continuation,
                 log=lambda *_: None,
             )
         report = json.loads((diag / "report.json").read_text())

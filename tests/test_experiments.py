@@ -75,6 +75,7 @@ def test_mesh_study_refuses_bad_meshes(capsys):
         (["--shape-gain", "0"], "--shape-gain: the shape gain must be a finite percentage"),
         (["--shape-gain", "inf"], "--shape-gain"),
         (["--shape-gain", "five"], "--shape-gain"),
+        (["--continuation", "-1"], "--continuation must be >= 0; got -1"),
     ],
 )
 def test_diagnose_refuses_bad_flags_naming_them(argv, message, capsys):
@@ -95,16 +96,20 @@ SIZES = (
 )
 
 
-def test_diagnose_flags_default_to_the_library_and_quick_shrinks_them():
+def diagnose_defaults() -> dict:
     import inspect
 
     from torchcell.diagnose.report import diagnose as library
 
-    defaults = {k: v.default for k, v in inspect.signature(library).parameters.items()}
+    return {k: v.default for k, v in inspect.signature(library).parameters.items()}
+
+
+def test_diagnose_flags_default_to_the_library_and_quick_shrinks_them():
+    defaults = diagnose_defaults()
     diagnose = _script("diagnose")
     args = diagnose.parse_args([])
     assert args.refit == defaults["refit"] == "joint"
-    for name in (*SIZES, "mesh", "seed", "smooth_window"):
+    for name in (*SIZES, "mesh", "seed", "smooth_window", "continuation"):
         assert getattr(args, name) == defaults[name], name
     assert args.shape_gain is defaults["shape_gain_pct"] is None  # the shape rule: off
     assert diagnose.parse_args(["--shape-gain", "5"]).shape_gain == 5.0
@@ -191,6 +196,10 @@ def test_validate_cohorts_keep_their_seeds_whichever_subset_is_injected(capsys):
         validate.parse_args(["--shape-gain", "-1"])
     assert "--shape-gain" in capsys.readouterr().err
     assert validate.parse_args(["--shape-gain", "5"]).shape_gain == 5.0
+    with pytest.raises(SystemExit):
+        validate.parse_args(["--continuation", "-2"])
+    assert "--continuation must be >= 0" in capsys.readouterr().err
+    assert validate.parse_args([]).continuation == diagnose_defaults()["continuation"] == 2
 
 
 @pytest.mark.parametrize(

@@ -55,6 +55,23 @@ def check_shape_gain(parser: argparse.ArgumentParser, value: float | None) -> No
         parser.error(f"--shape-gain: {e}")
 
 
+def add_continuation(parser: argparse.ArgumentParser) -> None:
+    """The ``--continuation`` flag: the values of each mechanical arm's size that the joint
+    refit's continuation holds before its polish (:func:`torchcell.diagnose.joint.size_continuation`)."""
+    from torchcell.diagnose.joint import CONTINUATION_VALUES
+
+    parser.add_argument(
+        "--continuation",
+        type=int,
+        default=CONTINUATION_VALUES,
+        metavar="N",
+        help="the joint refit's continuation in each mechanical arm's size (β, p0, k_r, c_h, "
+        "r_tip): N values half a decade apart, rising to the upper bound, each held while the "
+        "baseline genes are refitted, the best a further start of the polish (default "
+        f"{CONTINUATION_VALUES}: 0.316 and 1 of the range; 0: none, as before session 34)",
+    )
+
+
 def check_minimums(parser: argparse.ArgumentParser, checks: Iterable[tuple[str, float, float]]):
     """``parser.error`` for the first ``(flag, value, lowest allowed)`` below its minimum."""
     for flag, value, low in checks:

@@ -33,6 +33,16 @@ where its GA left them (:func:`other_speed_starts`), and keeps the better end: t
 a local search, and another speed's fits may lie in another basin. The two starts race:
 after a few iterations only the one ahead goes on (:func:`polish_from_starts`).
 
+A mechanical arm's GA starts its size (its first gene whose null is its lower bound: the
+stiffening's β, the relaxation's k_r, ...) uniform over its bounds beside baseline genes
+that may have absorbed the effect, so a large size starts badly and the GA and the polish
+stay near the absorbed fit (measured: the README's session-33 profiles, where the training
+curve asked for β 30–100 and the arm stopped at 1–18). With ``continuation`` values, every
+such arm is also polished from the end of a *continuation* in its size
+(:func:`size_continuation`): the size held at each value in turn, rising to its upper
+bound, the baseline genes refitted to each from where the last one ended, the best point
+a further start of the race.
+
 The arms nest both ways, before the polish and again after it: the before arm takes any
 effect arm's baseline genes (that arm's effect at the null) on a fold where they fit
 better (:func:`_best_before`), and every effect arm takes the before arm's winner with its
@@ -135,10 +145,13 @@ def joint_refit(
     polish: int = 0,
     given: Effect | None = None,
     given_values: torch.Tensor | None = None,
+    continuation: int = 0,
 ) -> JointFit:
     """Refit the baseline alone and jointly with each of ``effects`` on every fold of
     ``base`` (module docstring); ``outer`` and ``inner`` configure the two GAs, ``polish``
-    is the number of Levenberg–Marquardt iterations after them.
+    is the number of Levenberg–Marquardt iterations after them; with ``polish > 0``,
+    ``continuation`` is the number of values of each mechanical arm's size that a
+    continuation holds before the polish (:func:`continuation_fractions`; 0: none).
 
     With an effect already accepted, ``given`` (its fitted genes ``given_values [F, g]``
     start every arm's inner fits) is in every arm: the before arm is the baseline with it,
@@ -162,6 +175,8 @@ def joint_refit(
         "polish": polish,
         "polish_starts": POLISH_STARTS,
         "nesting": NESTING,
+        "continuation": list(continuation_fractions(continuation)),
+        "continuation_iterations": CONTINUATION_ITERATIONS if continuation else 0,
     }
     if given is not None:
         settings["given"] = [given.name, given_values.tolist()]
@@ -192,9 +207,19 @@ def joint_refit(
             "polish": 0,
             "polish_starts": "winners",  # (and "winners and other speeds": not raced)
             "nesting": "first round",
+            "continuation": [],
+            "continuation_iterations": 0,
             **state["settings"],
         }
-        if {**old, "polish_starts": POLISH_STARTS, "nesting": NESTING} != settings:
+        now = {**old, "polish_starts": POLISH_STARTS, "nesting": NESTING}
+        differ = {k for k in settings if now.get(k) != settings[k]}
+        if differ and differ <= {"continuation", "continuation_iterations"}:
+            raise ValueError(
+                f"{checkpoint}: a joint refit made with {len(now['continuation'])} values of "
+                f"the size continuation, not {continuation} as asked (--continuation "
+                f"{len(now['continuation'])} to reuse it)"
+            )
+        if now != settings:
             raise ValueError(
                 f"{checkpoint}: a checkpoint of a different joint refit (other effects, GA "
                 "settings, seed or baseline genes); remove it or use another --out"
@@ -261,7 +286,21 @@ def joint_refit(
     winners, u_eff = _nest_both_ways(problem, arms, winners, u_eff, t, targets, log)
     if polish > 0 and polished is None:
         starts = [[u for u, _ in winners], *other_speed_starts(base)]
-        polished = polish_from_starts(problem, arms, starts, u_eff, t, targets, polish, log)
+        later = ["another speed's fits"] * (len(starts) - 1)
+        start_eff = [None] * len(starts)
+        if continuation:
+            sizes = [None, *[_size_in(arm, given) for arm in arms[1:]]]
+            cont_u, cont_eff = size_continuation(
+                problem, arms, sizes, winners, u_eff, t, targets,
+                continuation_fractions(continuation), log=log,
+            )  # fmt: skip
+            starts.append(cont_u)
+            start_eff.append(cont_eff)
+            later.append("its size's continuation")
+        polished = polish_from_starts(
+            problem, arms, starts, u_eff, t, targets, polish, log, later=later,
+            start_eff=start_eff,
+        )  # fmt: skip
         _save(checkpoint, settings, searches, found, generation, polished)
     if polished is not None:
         winners = [(u, m) for u, m in zip(polished["u"], polished["mse"], strict=True)]
@@ -311,7 +350,7 @@ def finished_refit(base: Baseline, checkpoint: Path, log=print) -> tuple[JointFi
     chosen = [get_effect(n) for n in s["effects"]]
     jf = joint_refit(
         base, chosen, s["outer"], s["inner"], s["seed"], s["spread"], checkpoint, log,
-        s.get("polish", 0),
+        s.get("polish", 0), continuation=len(s.get("continuation", [])),
     )  # fmt: skip
     return jf, s
 
@@ -436,12 +475,16 @@ def polish_from_starts(
     hold_from: int | None = None,
     later="another speed's fits",
     race: int = RACE_ITERATIONS,
+    start_eff=None,
 ):
     """:func:`polish_arms` of every arm from each of ``starts`` (per start, per arm its
-    baseline unit genes ``[F, 7]``, or one ``[F, 7]`` for every arm; the effect genes start
-    at ``u_eff``, and those from ``hold_from`` on stay there), all in one batched polish; per arm
-    and fold the start that ends with the lower training MSE is kept (``"start"``: its
-    index, 0 the first; the log names the arms and folds where a ``later`` start won).
+    baseline unit genes ``[F, 7]``, or ``None`` where the arm is not started there; or one
+    ``[F, 7]`` for every arm; the effect genes start at ``u_eff``, or at a start's own
+    ``start_eff`` (per start ``None``, or per arm ``[F, g]`` or ``None``), and those from
+    ``hold_from`` on stay there), all in one batched polish; per arm and fold the start that
+    ends with the lower training MSE is kept (``"start"``: its index, 0 the first; the log
+    names the arms and folds where a later start won, ``later`` naming the later starts:
+    one name for all, or one per later start).
 
     The starts race: all are polished for the first ``race`` iterations, and only the one
     ahead of each arm and fold then for the rest, its polish going on where it stopped (its
@@ -451,25 +494,29 @@ def polish_from_starts(
     on the real data: the README)."""
     n_arms = len(arms)
     per_start = [s if isinstance(s, list) else [s] * n_arms for s in starts]
+    own_eff = [[None] * n_arms if e is None else e for e in (start_eff or [None] * len(starts))]
+    rows = [(j, a) for j, s in enumerate(per_start) for a in range(n_arms) if s[a] is not None]
     first = iterations if len(starts) == 1 else min(race, iterations)
     flat = polish_arms(
         problem,
-        list(arms) * len(starts),
-        [u for s in per_start for u in s],
-        list(u_eff) * len(starts),
+        [arms[a] for _, a in rows],
+        [per_start[j][a] for j, a in rows],
+        [u_eff[a] if own_eff[j][a] is None else own_eff[j][a] for j, a in rows],
         t,
         targets,
         first,
         log,
         hold_from,
     )
+    row_of = {r: i for i, r in enumerate(rows)}
 
-    def of_arm(key: str, a: int):  # arm a's result from every start, [S, F, ...]
-        rows = [flat[key][j * n_arms + a] for j in range(len(starts))]
-        return None if rows[0] is None else torch.stack(rows)  # None: the baseline's effect
+    def of_arm(key: str, a: int):  # arm a's result from each start it has, [S_a, F, ...]
+        got = [flat[key][row_of[(j, a)]] for j in range(len(starts)) if (j, a) in row_of]
+        return None if got[0] is None else torch.stack(got)  # None: the baseline's effect
 
     out = {"u": [], "u_eff": [], "mse": [], "start": [], "damping": [], "reason": []}
     for a in range(n_arms):
+        index = torch.tensor([j for j in range(len(starts)) if (j, a) in row_of])
         mse = of_arm("mse", a)
         mse = torch.where(torch.isfinite(mse), mse, math.inf)
         pick = mse.argmin(0)  # the first start on ties
@@ -478,8 +525,8 @@ def polish_from_starts(
             every = of_arm(key, a)
             out[key].append(None if every is None else every[pick, folds])
         out["mse"].append(mse[pick, folds])
-        out["start"].append(pick)
-        reasons = [flat["reason"][j * n_arms + a] for j in range(len(starts))]
+        out["start"].append(index[pick])
+        reasons = [flat["reason"][row_of[(int(j), a)]] for j in index]
         out["reason"].append([reasons[int(j)][k] for k, j in enumerate(pick)])
     if first < iterations:  # the leaders go on alone, each where its polish stopped
         rest = polish_arms(
@@ -487,11 +534,99 @@ def polish_from_starts(
             hold_from, resume=out,
         )  # fmt: skip
         out.update({key: rest[key] for key in ("u", "u_eff", "mse", "damping", "reason")})
-    moved = [(a, p.nonzero()[:, 0].tolist()) for a, p in enumerate(out["start"]) if p.any()]
-    for a, folds in moved:
+    names = [later] * (len(starts) - 1) if isinstance(later, str) else list(later)
+    for a, p in enumerate(out["start"]):
         name = arms[a].name if arms[a] is not None else "the baseline"
-        log(f"joint refit: {name} arm polished best from {later} on folds {folds}")
+        for j in p.unique().tolist():
+            if j:
+                folds = (p == j).nonzero()[:, 0].tolist()
+                log(f"joint refit: {name} arm polished best from {names[j - 1]} on folds {folds}")
     return out
+
+
+# A mechanical arm's continuation in its size (:func:`size_continuation`): this many
+# Levenberg–Marquardt iterations of the baseline genes at each held value, and the number
+# of values a diagnosis takes by default (:func:`continuation_fractions`: 0.316 and 1 of
+# the size's range; the session-33 profiles' lowest training error lay at β 30 or 100
+# wherever the search had stopped short).
+CONTINUATION_ITERATIONS = 4
+CONTINUATION_VALUES = 2
+
+
+def continuation_fractions(n: int) -> tuple[float, ...]:
+    """The ``n`` values of a size continuation as fractions of the size's range: half a
+    decade apart, rising to the upper bound (``(0.316, 1)`` for 2, ``(0.1, 0.316, 1)`` for
+    3; none for 0)."""
+    if n < 0:
+        raise ValueError(f"continuation: the number of values must be 0 or more; got {n}")
+    return tuple(10 ** (-(n - 1 - j) / 2) for j in range(n))
+
+
+def size_gene(effect: Effect) -> int | None:
+    """The index of a mechanical ``effect``'s size: its first gene whose null is its lower
+    bound (β, p0, k_r, c_h, r_tip); ``None`` for an output effect (its genes are fitted on
+    every simulated curve by the inner GA) or one without such a gene."""
+    if effect.kind != "mechanical":
+        return None
+    sizes = [i for i, g in enumerate(effect.genes) if g.null == g.lower and not g.log]
+    return sizes[0] if sizes else None
+
+
+def _size_in(arm: Effect, given: Effect | None) -> int | None:
+    """The index, among ``arm``'s genes, of the size of the candidate it adds to ``given``
+    (a composed arm's genes are the given effect's, then the candidate's)."""
+    if given is None:
+        return size_gene(arm)
+    candidate = get_effect(arm.name.split("+")[-1])
+    i = size_gene(candidate)
+    return None if i is None else len(given.genes) + i
+
+
+def size_continuation(
+    problem, arms, sizes, winners, u_eff, t, targets, fractions,
+    iterations: int = CONTINUATION_ITERATIONS, log=print,
+):  # fmt: skip
+    """Per arm, the end of a continuation in its size ``sizes[a]`` (a gene index, or
+    ``None``: not continued): the size held at each of ``fractions`` of its range in turn
+    (the arm's other effect genes where its winner has them), every fold's baseline genes
+    refitted to it by ``iterations`` of Levenberg–Marquardt from where the previous value's
+    refit ended (the first from the arm's winner, ``winners[a] = (u [F, 7], mse [F])``), all
+    arms in one batched polish per value. Returns per arm the baseline unit genes ``[F,
+    7]`` and effect unit genes ``[F, g]`` of the value that fitted each fold best (``None``
+    for an arm not continued): a further start of the polish, which frees every gene."""
+    quiet = lambda *_: None  # noqa: E731
+    cont = [a for a, i in enumerate(sizes) if i is not None]
+    best_u, best_eff = [None] * len(arms), [None] * len(arms)
+    if not cont:
+        return best_u, best_eff
+    n_folds = len(problem.folds)
+    u = [winners[a][0] for a in cont]
+    best = [torch.full((n_folds,), math.inf, dtype=torch.float64) for _ in cont]
+    for frac in fractions:
+        held = []
+        for a in cont:
+            arm, i = arms[a], sizes[a]
+            values = arm.decode(u_eff[a]).clone()
+            values[:, i] = arm.genes[i].lower + frac * (arm.genes[i].upper - arm.genes[i].lower)
+            held.append(arm.encode(values).clamp(0.0, 1.0))
+        at = polish_arms(problem, [arms[a] for a in cont], u, held, t, targets, iterations, quiet,
+                         hold_from=0)  # fmt: skip
+        u = at["u"]
+        for j, a in enumerate(cont):
+            mse = torch.where(torch.isfinite(at["mse"][j]), at["mse"][j], math.inf)
+            better = mse < best[j]
+            best[j] = torch.where(better, mse, best[j])
+            if best_u[a] is None:
+                best_u[a], best_eff[a] = u[j].clone(), held[j].clone()
+            best_u[a] = torch.where(better[:, None], u[j], best_u[a])
+            best_eff[a] = torch.where(better[:, None], held[j], best_eff[a])
+    for j, a in enumerate(cont):
+        gene = arms[a].genes[sizes[a]]
+        ratio = (best[j] / winners[a][1]).median()
+        log(f"joint refit: {arms[a].name}'s {gene.name} continued to "
+            + ", ".join(f"{gene.lower + f * (gene.upper - gene.lower):.3g}" for f in fractions)
+            + f"; training MSE there {ratio:.3g} × its GA winner's (median over folds)")  # fmt: skip
+    return best_u, best_eff
 
 
 def polish_arms(

@@ -83,6 +83,7 @@ def diagnose(
     device: str = "cpu",
     detect: bool = True,
     shape_gain_pct: float | None = None,
+    continuation: int = joint.CONTINUATION_VALUES,
     log=print,
 ) -> dict:
     """Diagnose the gap of ``data`` (a CSV in the data schema) into folder ``out``; return
@@ -107,7 +108,11 @@ def diagnose(
     ``shape_gain_pct``: criterion (a) read on the curve's shape as well, a speed showing an
     effect where its shape's held-out gain reaches that (%) with the left-out embryos
     bearing it out (:func:`torchcell.diagnose.gap.with_shape_gain`); ``None`` (default):
-    the shape is reported, not judged."""
+    the shape is reported, not judged.
+
+    ``continuation``: the values of each mechanical arm's size that the joint refit holds
+    in a continuation before its polish (:func:`torchcell.diagnose.joint.size_continuation`;
+    0: none)."""
     thresholds = gap.with_shape_gain(shape_gain_pct)
     if refit not in REFITS:
         raise ValueError(f"diagnose: refit must be one of {REFITS}; got {refit!r}")
@@ -147,7 +152,18 @@ def diagnose(
         )
         inner = ga.GAConfig(population=16, max_generations=max(1, generations // 2), tolerance=0.0)
         rounds = _joint_rounds(
-            base, chosen, outer, inner, cfg, polish, seed, out, log, clock, thresholds
+            base,
+            chosen,
+            outer,
+            inner,
+            cfg,
+            polish,
+            seed,
+            out,
+            log,
+            clock,
+            thresholds,
+            continuation,
         )
         ranking, jf = rounds[0]["ranking"], rounds[0]["fit"]
         later_rounds = [{"given": r["given"], "ranking": r["ranking"]} for r in rounds[1:]]
@@ -156,6 +172,7 @@ def diagnose(
                 "outer_population": joint_population,
                 "outer_generations": joint_generations,
                 "polish_iterations": polish,
+                "continuation": list(joint.continuation_fractions(continuation)),
                 "inner_population": inner.population,
                 "inner_generations": inner.max_generations,
                 "train_mse_loocv_fit_mN2": float(gap.training_mse(base).mean()),
@@ -255,6 +272,7 @@ def _joint_rounds(
     log,
     clock=None,
     thresholds=gap.THRESHOLDS,
+    continuation: int = 0,
 ) -> list[dict]:
     """Joint refits and verdicts of the candidates, then, while one is accepted, of the rest
     on top of it (each round's before is the model with the effects accepted so far,
@@ -283,6 +301,7 @@ def _joint_rounds(
             polish=polish,
             given=given,
             given_values=given_values,
+            continuation=continuation,
         )
         clock.lap(f"round{r}_refit")
         # For the bootstrap's baseline refits: the derivative of the before model's curve.
@@ -377,11 +396,21 @@ def _refit_lines(refit: dict) -> list[str]:
         "each from the fold's fit; for an output effect inner GAs of "
         f"{refit['inner_population']} × {refit['inner_generations']} over its genes; "
         f"then {refit.get('polish_iterations', 0)} Levenberg–Marquardt iterations over all "
-        "genes of every arm. "
+        "genes of every arm" + _continuation_words(refit.get("continuation", [])) + ". "
         f"Mean training MSE (mN²): LOOCV fit {refit['train_mse_loocv_fit_mN2']:.3g}; "
         f"after refit {mse}.",
         "",
     ]
+
+
+def _continuation_words(fractions) -> str:
+    if not fractions:
+        return ""
+    at = " and ".join(f"{f:.3g}" for f in fractions)
+    return (
+        ", each mechanical arm's also from the end of a continuation in its size (held at "
+        f"{at} of its range in turn, the baseline genes refitted to each)"
+    )
 
 
 def _ranking_table(ranking) -> list[str]:

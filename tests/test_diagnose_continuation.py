@@ -1,0 +1,135 @@
+"""The joint refit's continuation in a mechanical arm's size: where the arm's search stopped
+short of a large effect it reaches it; where there is none it changes nothing."""
+
+import numpy as np
+import pytest
+import torch
+from standin import PowerLaw, best_on_grid, folds_of
+
+from torchcell import ga
+from torchcell.diagnose import effects, joint
+
+TRUE_A, TRUE_P = 0.3, 1.5
+
+
+def _truth(beta):
+    return lambda d: TRUE_A * (d / 100.0) ** TRUE_P * (1 + beta / 100 * (d / 300.0) ** 2)
+
+
+def _quiet(*_):
+    pass
+
+
+def _blind(beta, n):
+    """The best power law on a grid: a blind fit that has absorbed what it can of β."""
+    folds = folds_of(_truth(beta), n)
+    return best_on_grid(
+        PowerLaw(folds), folds, np.linspace(0.1, 0.8, 141), np.linspace(1.0, 3.0, 201)
+    )
+
+
+def _refit(beta, continuation, n=3, log=_quiet, **kw):
+    """A stiffening arm refitted from a blind power-law fit (it has absorbed what it can of
+    the stiffening), by a GA too small to search β (one generation of four) and a short
+    polish."""
+    base = _blind(beta, n)
+    small = ga.GAConfig(population=4, max_generations=1, tolerance=0.0)
+    stiff = effects.get("stiffening")
+    return joint.joint_refit(
+        base, [stiff], small, small, seed=0, spread=0.1, polish=3, log=log,
+        continuation=continuation, **kw,
+    )  # fmt: skip
+
+
+def test_the_continuation_takes_an_arm_that_stopped_short_to_the_true_size():
+    lines = []
+    short = _refit(60.0, 0)
+    cont = _refit(60.0, 2, log=lines.append)
+    # Without it three iterations leave β short and a misfit; from the continuation's end
+    # (β held at 31.6, then 100, the power law refitted to each) they reach the truth.
+    assert (cont.mse["stiffening"] < 0.01 * short.mse["stiffening"]).all()
+    error = lambda jf: (jf.values["stiffening"][:, 0] - 60.0).abs()  # noqa: E731
+    assert (error(cont) < 0.1).all() and (error(cont) < error(short)).all()
+    assert torch.allclose(cont.after["stiffening"].params[:, 1], torch.tensor(TRUE_P).double(),
+                          rtol=1e-3)  # fmt: skip
+    assert any("stiffening's beta continued to 31.6, 100" in x for x in lines)
+    assert any("polished best from its size's continuation on folds [0, 1, 2]" in x for x in lines)
+    # The before arm is the baseline alone: the continuation does not touch it.
+    assert torch.equal(cont.mse[None], short.mse[None])
+
+
+def test_where_there_is_no_effect_the_continuation_changes_no_fit():
+    short, cont = _refit(0.0, 0), _refit(0.0, 2)
+    for arm in (None, "stiffening"):
+        assert torch.equal(cont.mse[arm], short.mse[arm])
+    assert torch.equal(cont.values["stiffening"], short.values["stiffening"])
+    assert (cont.values["stiffening"] == 0.0).all()
+
+
+def test_the_continuation_holds_the_size_of_each_mechanical_candidate_only():
+    assert joint.continuation_fractions(0) == ()
+    assert joint.continuation_fractions(2) == pytest.approx((10**-0.5, 1.0))
+    assert joint.continuation_fractions(3) == pytest.approx((0.1, 10**-0.5, 1.0))
+    with pytest.raises(ValueError, match="0 or more; got -1"):
+        joint.continuation_fractions(-1)
+    sizes = {n: joint.size_gene(effects.get(n)) for n in effects.implemented()}
+    assert sizes == {
+        "offset": None,
+        "sensor_filter": None,
+        "periodic_disturbance": None,
+        "stiffening": 0,
+        "prestress": 0,
+        "relaxation": 0,  # k_r; its time tau_r is not a size
+        "holder_compliance": 0,
+        "tip_contact": 0,
+    }
+    # In a later round an arm adds a candidate to the given effect: the candidate's size.
+    given = effects.get("stiffening")
+    both = effects.compose(given, effects.get("relaxation"))
+    assert joint._size_in(both, given) == 1
+    assert joint._size_in(effects.compose(effects.get("offset"), given), effects.get("offset")) == 2
+    assert joint._size_in(effects.compose(given, effects.get("offset")), given) is None
+
+
+def test_a_checkpoint_made_without_the_continuation_is_named_not_reused(tmp_path):
+    path = tmp_path / "joint.pt"
+    first = _refit(60.0, 0, n=2, checkpoint=path)
+    with pytest.raises(
+        ValueError, match=r"made with 0 values .* not 2 as asked \(--continuation 0"
+    ):
+        _refit(60.0, 2, n=2, checkpoint=path)
+    again = _refit(60.0, 0, n=2, checkpoint=path)
+    assert torch.equal(again.values["stiffening"], first.values["stiffening"])
+
+
+def test_a_finished_refit_with_the_continuation_is_read_back_as_it_was(tmp_path):
+    path = tmp_path / "joint.pt"
+    made = _refit(60.0, 2, n=2, checkpoint=path)
+    read, settings = joint.finished_refit(_blind(60.0, 2), path, log=_quiet)
+    assert settings["continuation"] == pytest.approx([10**-0.5, 1.0])
+    assert torch.equal(read.values["stiffening"], made.values["stiffening"])
+    assert torch.equal(read.mse["stiffening"], made.mse["stiffening"])
+
+
+def test_a_start_may_leave_arms_out_and_carry_its_own_effect_genes():
+    base = _blind(60.0, 2)
+    problem, folds = base.problem, base.problem.folds
+    stiff = effects.get("stiffening")
+    arms = [None, stiff]
+    u = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
+    t = joint.fit_times(base, arms)
+    targets = joint.fold_targets(folds)
+    null = torch.zeros(2, 1, dtype=torch.float64)
+    true = ga.encode(torch.tensor([[TRUE_A, TRUE_P]] * 2).double(), problem.lower, problem.upper)
+    alone = joint.polish_from_starts(problem, arms, [u], [None, null], t, targets, 4, _quiet)
+    lines = []
+    both = joint.polish_from_starts(
+        problem, arms, [u, [None, true]], [None, null], t, targets, 4, lines.append,
+        later=["β at 60"], start_eff=[None, [None, torch.full_like(null, 0.6)]],
+    )  # fmt: skip
+    # The baseline arm had one start in both: the same polish.
+    assert torch.allclose(both["u"][0], alone["u"][0]) and (both["start"][0] == 0).all()
+    # The stiffening arm's second start, the truth (β 60: 0.6 of its range), wins.
+    assert (both["start"][1] == 1).all()
+    assert (both["mse"][1] <= alone["mse"][1]).all()
+    assert any("stiffening arm polished best from β at 60 on folds [0, 1]" in x for x in lines)
