@@ -41,7 +41,7 @@ from torchcell.cli import (
     check_shape_gain,
     check_smooth_window,
 )
-from torchcell.diagnose import effects, gap
+from torchcell.diagnose import effects, gap, joint
 from torchcell.diagnose.report import REFITS, diagnose
 from torchcell.diagnose.residuals import LITTLE_ROOM_PCT, has_room
 from torchcell.diagnose.synthetic import (
@@ -263,7 +263,7 @@ def main(argv=None) -> int:
                 log=lambda *_: None,
             )
         report = json.loads((diag / "report.json").read_text())
-        _check_shape_gain(diag / "report.json", report, args.shape_gain)
+        _check_kept(diag / "report.json", report, args.shape_gain, args.continuation)
         fit_mse, truth_mse = _convergence(diag / "loocv", base, args.device)
         found = _diagnosed(report)
         row = next((r for r in report["ranking"] if r["effect"] == effect), None)
@@ -307,21 +307,34 @@ def main(argv=None) -> int:
         )
         print(f"[{k + 1}] {name}: injected {effect or 'none'} -> diagnosed {found}", flush=True)
     summary = _score(cases)
-    payload = {"cases": cases, **summary, "shape_gain_pct": args.shape_gain, "code": code}
+    payload = {
+        "cases": cases,
+        **summary,
+        "shape_gain_pct": args.shape_gain,
+        "continuation": list(joint.continuation_fractions(args.continuation)),
+        "code": code,
+    }
     (out / "validation.json").write_text(json.dumps(payload, indent=2))
-    (out / "validation.md").write_text(_markdown(cases, summary, args.shape_gain))
+    words = _markdown(cases, summary, args.shape_gain, payload["continuation"])
+    (out / "validation.md").write_text(words)
     print((out / "validation.md").read_text())
     return 0
 
 
-def _check_shape_gain(path: Path, report: dict, asked: float | None) -> None:
-    """A report kept from an earlier run must have been judged by the rule asked for."""
-    theirs = report.get("thresholds", {}).get("min_shape_reduction_pct")
-    if theirs != asked:
-        raise SystemExit(
-            f"error: {path} was judged with --shape-gain {theirs} (None: off), not {asked} as "
-            "asked: use another --out, or the same --shape-gain to resume"
-        )
+def _check_kept(path: Path, report: dict, shape_gain: float | None, continuation: int) -> None:
+    """A report kept from an earlier run must have been judged by the rule asked for
+    (``--shape-gain``) and refitted with the continuation asked for (``--continuation``;
+    reports from before it had none)."""
+    kept = {
+        "--shape-gain": report.get("thresholds", {}).get("min_shape_reduction_pct"),
+        "--continuation": len(report.get("refit", {}).get("continuation", [])),
+    }
+    for flag, asked in (("--shape-gain", shape_gain), ("--continuation", continuation)):
+        if kept[flag] != asked:
+            raise SystemExit(
+                f"error: {path} was made with {flag} {kept[flag]} (--shape-gain None: off), "
+                f"not {asked} as asked: use another --out, or the same {flag} to resume"
+            )
 
 
 def _score(cases) -> dict:
@@ -463,9 +476,10 @@ def _where(case) -> str:
     return _only_at(case.get("diagnosed_at_speeds"))
 
 
-def _markdown(cases, s, shape_gain=None) -> str:
+def _markdown(cases, s, shape_gain=None, continuation=None) -> str:
     columns = list(next(iter(s["confusion"].values())))
     rule = "off (reported only)" if shape_gain is None else f"at {shape_gain:g} %"
+    held = ", ".join(f"{f:.3g}" for f in continuation or []) or "none"
     lines = [
         "# Validation of the diagnosis on withheld-effect data",
         "",
@@ -474,6 +488,8 @@ def _markdown(cases, s, shape_gain=None) -> str:
         "Sample clock of the cohorts: "
         + ", ".join(sorted({c.get("sampling", "uniform") for c in cases})),
         f"Criterion (a) on the shape (--shape-gain): {rule}",
+        f"The joint refit's continuation in each mechanical arm's size (--continuation): {held}"
+        + (" of its range" if continuation else ""),
         "",
         "| injected \\ diagnosed | " + " | ".join(columns) + " |",
         "|---" * (len(columns) + 1) + "|",

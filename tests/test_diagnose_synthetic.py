@@ -173,6 +173,8 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
     assert "| – |" in words  # (older validations: the gap budget not kept)
     assert "Criterion (a) on the shape (--shape-gain): off (reported only)" in words
     assert "on the shape (--shape-gain): at 5 %" in v._markdown(cases, s, 5.0)
+    assert "size (--continuation): none" in words
+    assert "size (--continuation): 0.316, 1 of its range" in v._markdown(cases, s, None, [0.316, 1])
     assert "offset at 120 µm/s only -> diagnosed offset at 120 µm/s only" in words
     # A cohort with an effect at every speed beside the hidden one: scored apart, found
     # where both are accepted in turn, each at its own speeds.

@@ -262,13 +262,17 @@ def test_table_error_measures_a_finished_fits_tables_and_writes_where_the_error_
     assert not (tmp_path / "no").exists()  # nothing written for a failed start
 
 
-def test_a_resumed_validation_refuses_reports_judged_by_another_shape_rule(tmp_path):
+def test_a_resumed_validation_refuses_reports_judged_by_another_rule_or_refit(tmp_path):
     validate = _script("validate_diagnosis")
     path = tmp_path / "diag" / "null0" / "report.json"
-    off = {"thresholds": {"min_shape_reduction_pct": None}}
-    validate._check_shape_gain(path, off, None)  # the same rule: kept
-    validate._check_shape_gain(path, {"thresholds": {}}, None)  # older reports: off
-    with pytest.raises(SystemExit, match=r"null0/report.json was judged with --shape-gain None"):
-        validate._check_shape_gain(path, off, 5.0)
+    two = {"continuation": [0.316, 1.0]}
+    off = {"thresholds": {"min_shape_reduction_pct": None}, "refit": two}
+    validate._check_kept(path, off, None, 2)  # the same rule and refit: kept
+    validate._check_kept(path, {"thresholds": {}, "refit": {}}, None, 0)  # older reports
+    with pytest.raises(SystemExit, match=r"null0/report.json was made with --shape-gain None"):
+        validate._check_kept(path, off, 5.0, 2)
     with pytest.raises(SystemExit, match="not None as asked"):
-        validate._check_shape_gain(path, {"thresholds": {"min_shape_reduction_pct": 5.0}}, None)
+        shape = {"thresholds": {"min_shape_reduction_pct": 5.0}, "refit": two}
+        validate._check_kept(path, shape, None, 2)
+    with pytest.raises(SystemExit, match="--continuation 0 .*not 2 as asked.*same --continuation"):
+        validate._check_kept(path, {"thresholds": {}, "refit": {}}, None, 2)
