@@ -54,8 +54,24 @@ def test_the_continuation_takes_an_arm_that_stopped_short_to_the_true_size():
                           rtol=1e-3)  # fmt: skip
     assert any("stiffening's beta continued to 31.6, 100" in x for x in lines)
     assert any("polished best from its size's continuation on folds [0, 1, 2]" in x for x in lines)
+    assert cont.polished_from["stiffening"] == ["its size's continuation"] * 3
+    assert "its size's continuation" not in short.polished_from["stiffening"]
     # The before arm is the baseline alone: the continuation does not touch it.
     assert torch.equal(cont.mse[None], short.mse[None])
+    assert cont.polished_from[None] == short.polished_from[None]
+
+
+def test_the_report_says_which_arms_the_continuation_moved():
+    from torchcell.diagnose.report import _continued_words
+
+    cont = {"continuation": [0.316, 1.0]}
+    won = {"baseline": {"its GA winner": 3}, "stiffening": {"its size's continuation": 2,
+                                                               "its GA winner": 1}}  # fmt: skip
+    words = _continued_words({**cont, "polished_from": won})
+    assert words == " Polished best from its size's continuation: stiffening on 2 of 3 folds."
+    none = {"baseline": {"its GA winner": 3}, "stiffening": {"its GA winner": 3}}
+    assert "No arm's polish" in _continued_words({**cont, "polished_from": none})
+    assert _continued_words({"continuation": [], "polished_from": none}) == ""
 
 
 def test_where_there_is_no_effect_the_continuation_changes_no_fit():

@@ -62,7 +62,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -97,11 +97,17 @@ class JointFit:
     mse: dict[str | None, torch.Tensor]
     best: dict[str | None, list[list[float]]]  # per arm and fold, best MSE per generation
     effects: dict[str, Effect]  # the effect of each arm after the before arm, by name
+    # per arm and fold, the start its polish ended best from (:data:`START_NAMES`); empty
+    # without a polish
+    polished_from: dict[str | None, list[str]] = field(default_factory=dict)
 
 
 # What the polish starts from (kept in the checkpoint): every arm's GA winner and each
 # other speed's fits (:func:`other_speed_starts`).
 POLISH_STARTS = "winners and other speeds, raced"
+# The polish's starts by name, in their order (:func:`joint_refit`): an arm's GA winner,
+# each other speed's fits, and a mechanical arm's continuation in its size.
+START_NAMES = ("its GA winner", "another speed's fits", "its size's continuation")
 # How the arms nest (:func:`_nest_both_ways`), kept in the checkpoint: a later round's polish
 # starts from nested winners.
 NESTING = "both ways, before and after the polish, every round"
@@ -286,7 +292,6 @@ def joint_refit(
     winners, u_eff = _nest_both_ways(problem, arms, winners, u_eff, t, targets, log)
     if polish > 0 and polished is None:
         starts = [[u for u, _ in winners], *other_speed_starts(base)]
-        later = ["another speed's fits"] * (len(starts) - 1)
         start_eff = [None] * len(starts)
         if continuation:
             sizes = [None, *[_size_in(arm, given) for arm in arms[1:]]]
@@ -296,13 +301,18 @@ def joint_refit(
             )  # fmt: skip
             starts.append(cont_u)
             start_eff.append(cont_eff)
-            later.append("its size's continuation")
         polished = polish_from_starts(
-            problem, arms, starts, u_eff, t, targets, polish, log, later=later,
-            start_eff=start_eff,
+            problem, arms, starts, u_eff, t, targets, polish, log,
+            later=_start_names(len(starts), continuation)[1:], start_eff=start_eff,
         )  # fmt: skip
         _save(checkpoint, settings, searches, found, generation, polished)
+    polished_from = {}
     if polished is not None:
+        labels = _start_names(1 + len(other_speed_starts(base)), continuation)
+        polished_from = {
+            n: [labels[int(j)] for j in start]
+            for n, start in zip(names, polished["start"], strict=True)
+        }
         winners = [(u, m) for u, m in zip(polished["u"], polished["mse"], strict=True)]
         winners, u_eff = _nest_both_ways(
             problem, arms, winners, list(polished["u_eff"]), t, targets, log, "after the polish"
@@ -326,7 +336,16 @@ def joint_refit(
         mse={n: w[1] for n, w in zip(names, winners, strict=True)},
         best={n: s.best for n, s in zip(names, searches, strict=True)},
         effects={names[a]: arms[a] for a in range(1, len(arms))},
+        polished_from=polished_from,
     )
+
+
+def _start_names(n_starts: int, continuation: int) -> list[str]:
+    """The names of a polish's ``n_starts`` starts (:data:`START_NAMES`), the last a
+    continuation's where there is one."""
+    other = n_starts - 1 - (1 if continuation else 0)
+    names = [START_NAMES[0], *[START_NAMES[1]] * other]
+    return names + ([START_NAMES[2]] if continuation else [])
 
 
 def finished_refit(base: Baseline, checkpoint: Path, log=print) -> tuple[JointFit, dict]:

@@ -177,6 +177,11 @@ def diagnose(
                 "inner_generations": inner.max_generations,
                 "train_mse_loocv_fit_mN2": float(gap.training_mse(base).mean()),
                 "train_mse_mN2": {n or "baseline": float(m.mean()) for n, m in jf.mse.items()},
+                # per arm, on how many folds its polish ended best from each start
+                "polished_from": {
+                    n or "baseline": {x: starts.count(x) for x in dict.fromkeys(starts)}
+                    for n, starts in jf.polished_from.items()
+                },
             }
         )
     visibility = None
@@ -398,9 +403,24 @@ def _refit_lines(refit: dict) -> list[str]:
         f"then {refit.get('polish_iterations', 0)} Levenberg–Marquardt iterations over all "
         "genes of every arm" + _continuation_words(refit.get("continuation", [])) + ". "
         f"Mean training MSE (mN²): LOOCV fit {refit['train_mse_loocv_fit_mN2']:.3g}; "
-        f"after refit {mse}.",
+        f"after refit {mse}." + _continued_words(refit),
         "",
     ]
+
+
+def _continued_words(refit: dict) -> str:
+    """Which arms' polish ended best from their size's continuation, on how many folds
+    (nothing where there was no continuation)."""
+    polished_from = refit.get("polished_from", {})
+    if not refit.get("continuation") or not polished_from:
+        return ""
+    name = joint.START_NAMES[2]
+    won = {arm: c[name] for arm, c in polished_from.items() if c.get(name)}
+    if not won:
+        return " No arm's polish ended best from its size's continuation."
+    n = sum(next(iter(polished_from.values())).values())
+    ends = ", ".join(f"{arm} on {k} of {n} folds" for arm, k in won.items())
+    return f" Polished best from its size's continuation: {ends}."
 
 
 def _continuation_words(fractions) -> str:
