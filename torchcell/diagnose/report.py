@@ -152,19 +152,9 @@ def diagnose(
         )
         inner = ga.GAConfig(population=16, max_generations=max(1, generations // 2), tolerance=0.0)
         rounds = _joint_rounds(
-            base,
-            chosen,
-            outer,
-            inner,
-            cfg,
-            polish,
-            seed,
-            out,
-            log,
-            clock,
-            thresholds,
-            continuation,
-        )
+            base, chosen, outer, inner, cfg, polish, seed, out, log, clock, thresholds,
+            continuation=continuation,
+        )  # fmt: skip
         ranking, jf = rounds[0]["ranking"], rounds[0]["fit"]
         later_rounds = [{"given": r["given"], "ranking": r["ranking"]} for r in rounds[1:]]
         refit_summary.update(
