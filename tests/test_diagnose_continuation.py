@@ -61,6 +61,22 @@ def test_the_continuation_takes_an_arm_that_stopped_short_to_the_true_size():
     assert cont.polished_from[None] == short.polished_from[None]
 
 
+def test_with_two_speeds_the_polish_names_each_of_its_three_starts():
+    folds = folds_of(_truth(60.0), 2) + folds_of(_truth(60.0), 2, speed=120.0)
+    grid = np.linspace(0.1, 0.8, 141), np.linspace(1.0, 3.0, 201)
+    base = best_on_grid(PowerLaw(folds), folds, *grid)
+    small = ga.GAConfig(population=4, max_generations=1, tolerance=0.0)
+    jf = joint.joint_refit(base, [effects.get("stiffening")], small, small, seed=0, spread=0.1,
+                           polish=3, log=_quiet, continuation=2)  # fmt: skip
+    assert len(jf.polished_from["stiffening"]) == 4
+    assert set(jf.polished_from["stiffening"]) <= set(joint.START_NAMES)
+    assert "its size's continuation" in jf.polished_from["stiffening"]
+    assert set(jf.polished_from[None]) <= set(joint.START_NAMES[:2])  # not continued
+    assert joint._start_names(1, 2) == list(joint.START_NAMES)
+    assert joint._start_names(1, 0) == list(joint.START_NAMES[:2])
+    assert joint._start_names(0, 2) == [joint.START_NAMES[0], joint.START_NAMES[2]]
+
+
 def test_the_report_says_which_arms_the_continuation_moved():
     from torchcell.diagnose.report import _continued_words
 

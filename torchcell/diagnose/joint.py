@@ -290,8 +290,10 @@ def joint_refit(
     ]
     winners = [(u[:, :n_base], m) for u, m in winners]
     winners, u_eff = _nest_both_ways(problem, arms, winners, u_eff, t, targets, log)
+    others = other_speed_starts(base)
+    labels = _start_names(len(others), continuation)  # the polish's starts, in order
     if polish > 0 and polished is None:
-        starts = [[u for u, _ in winners], *other_speed_starts(base)]
+        starts = [[u for u, _ in winners], *others]
         start_eff = [None] * len(starts)
         if continuation:
             sizes = [None, *[_size_in(arm, given) for arm in arms[1:]]]
@@ -303,12 +305,11 @@ def joint_refit(
             start_eff.append(cont_eff)
         polished = polish_from_starts(
             problem, arms, starts, u_eff, t, targets, polish, log,
-            later=_start_names(len(starts), continuation)[1:], start_eff=start_eff,
+            later=labels[1:], start_eff=start_eff,
         )  # fmt: skip
         _save(checkpoint, settings, searches, found, generation, polished)
     polished_from = {}
     if polished is not None:
-        labels = _start_names(1 + len(other_speed_starts(base)), continuation)
         polished_from = {
             n: [labels[int(j)] for j in start]
             for n, start in zip(names, polished["start"], strict=True)
@@ -340,11 +341,10 @@ def joint_refit(
     )
 
 
-def _start_names(n_starts: int, continuation: int) -> list[str]:
-    """The names of a polish's ``n_starts`` starts (:data:`START_NAMES`), the last a
-    continuation's where there is one."""
-    other = n_starts - 1 - (1 if continuation else 0)
-    names = [START_NAMES[0], *[START_NAMES[1]] * other]
+def _start_names(n_other: int, continuation: int) -> list[str]:
+    """The names of a polish's starts (:data:`START_NAMES`): the GA winner, ``n_other``
+    other speeds' fits, and the continuation's where there is one."""
+    names = [START_NAMES[0], *[START_NAMES[1]] * n_other]
     return names + ([START_NAMES[2]] if continuation else [])
 
 
