@@ -2,6 +2,7 @@
 its lowest training error lies at the truth, and a search that stopped short is seen."""
 
 import dataclasses
+import re
 
 import numpy as np
 import pytest
@@ -58,7 +59,13 @@ def test_the_profiles_lowest_training_error_is_at_the_true_gene():
 
 def test_a_search_that_stopped_short_is_beaten_by_the_profile():
     short = _stopped_short(_joint())
-    p = prof.profile(short, "stiffening", "beta", [1.0, 60.0], 15, log=_quiet)
+    lines = []
+    p = prof.profile(short, "stiffening", "beta", [1.0, 60.0], 15, log=lines.append)
+    won = [x for x in lines if "polished best from" in x]
+    assert won and all(  # each start named alone
+        re.search(r"polished best from (the arm's genes|the previous value) on folds", x)
+        for x in won
+    )
     beats = p.beats_fit()
     assert beats[1].all()  # β 60 fits far better than the arm's own (β 5 on the blind fit)
     assert np.allclose(p.fit["value"], 5.0)

@@ -766,14 +766,15 @@ def carried_refit(
 
 def held_refit(
     jf: JointFit, name: str, held: torch.Tensor, iterations: int, log=print, free: int = 0,
-    starts=(), later: str = "its arm's baseline genes",
+    starts=(), later: str | list[str] = "its arm's baseline genes",
 ) -> tuple[Baseline, torch.Tensor, torch.Tensor]:  # fmt: skip
     """Every fold's baseline genes (and effect ``name``'s first ``free`` genes) refitted
     with its other genes held at ``held [F, g]``: Levenberg–Marquardt, ``iterations`` of
     it, from the fold's before arm, from its ``name`` arm and from each of ``starts``
     (further unit baseline genes ``[F, 7]``), the better end kept (the log names the folds
-    where a ``later`` start won). Returns the refitted
-    baseline, the effect's genes ``[F, g]`` it ended with and its training MSE ``[F]``."""
+    where a ``later`` start won: one name for all, or one per later start). Returns the
+    refitted baseline, the effect's genes ``[F, g]`` it ended with and its training MSE
+    ``[F]``."""
     before, arm = jf.before, jf.effects[name]
     problem = before.problem
     unit = [

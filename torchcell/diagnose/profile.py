@@ -214,8 +214,8 @@ def profile(
         held[:, i] = float(v)
         starts = [ga.encode(torch.as_tensor(p["genes"]), problem.lower, problem.upper)
                   .clamp(0.0, 1.0) for p in points[-1:]]  # fmt: skip
-        base, _, mse = held_refit(jf, name, held, iterations, log, starts=starts,
-                                  later="the arm's genes or the previous value")  # fmt: skip
+        later = ["the arm's genes", "the previous value"][: 1 + len(starts)]
+        base, _, mse = held_refit(jf, name, held, iterations, log, starts=starts, later=later)
         plain, shape = heldout(base, arm, held)
         points.append(
             {
