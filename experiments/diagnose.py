@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 from torchcell.cli import (
     add_continuation,
@@ -34,6 +33,7 @@ from torchcell.cli import (
     check_minimums,
     check_shape_gain,
     check_smooth_window,
+    progress,
 )
 from torchcell.diagnose import effects
 from torchcell.diagnose.report import REFITS, diagnose, in_turn, where_accepted
@@ -115,11 +115,7 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    start = time.perf_counter()
-
-    def log(*parts):  # progress lines, stamped with the minutes since the start
-        if not args.quiet:
-            print(f"[{(time.perf_counter() - start) / 60:5.1f} min]", *parts, flush=True)
+    log = progress(args.quiet)  # stamped with the minutes since the start
 
     try:
         payload = diagnose(

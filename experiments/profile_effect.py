@@ -20,9 +20,9 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 from pathlib import Path
 
+from torchcell.cli import progress
 from torchcell.diagnose import effects
 from torchcell.diagnose.profile import profile_diagnosis
 
@@ -71,11 +71,7 @@ def parse_args(argv=None):
 
 def main(argv=None) -> int:
     args = parse_args(argv)
-    start = time.perf_counter()
-
-    def log(*parts):
-        if not args.quiet:
-            print(f"[{(time.perf_counter() - start) / 60:5.1f} min]", *parts, flush=True)
+    log = progress(args.quiet)  # stamped with the minutes since the start
 
     try:
         profile_diagnosis(

@@ -40,6 +40,7 @@ from torchcell.cli import (
     check_minimums,
     check_shape_gain,
     check_smooth_window,
+    progress,
 )
 from torchcell.diagnose import effects, gap, joint
 from torchcell.diagnose.report import REFITS, diagnose
@@ -116,6 +117,11 @@ def parse_args(argv=None):
     add_continuation(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress lines (each cohort's verdict and validation.md are still printed)",
+    )
     args = p.parse_args(argv)
     args.strength_list = [s.strip() for s in args.strengths.split(",") if s.strip()]
     if not set(args.strength_list) <= set(STRENGTH_NAMES):
@@ -217,6 +223,7 @@ def _diagnosed(report: dict) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    say = progress(args.quiet)  # each diagnosis's progress, stamped with the minutes
     code = code_version()  # at the start: the code that runs it
     out = Path(args.out)
     (out / "data").mkdir(parents=True, exist_ok=True)
@@ -241,7 +248,7 @@ def main(argv=None) -> int:
             frame.to_csv(csv, index=False)
         diag = out / "diag" / name
         if not (diag / "report.json").exists():
-            print(f"[{k + 1}] diagnosing {csv} blind ...", flush=True)
+            say(f"[{k + 1}] diagnosing {csv} blind ...")
             diagnose(  # blind: it gets the CSV path and the fitting profile, nothing else
                 csv,
                 diag,
@@ -260,7 +267,7 @@ def main(argv=None) -> int:
                 detect=False,  # what the data can show: experiments/absorption.py
                 shape_gain_pct=args.shape_gain,
                 continuation=args.continuation,
-                log=lambda *_: None,
+                log=lambda *parts, k=k: say(f"[{k + 1}]", *parts),
             )
         report = json.loads((diag / "report.json").read_text())
         _check_kept(diag / "report.json", report, args.shape_gain, args.continuation)

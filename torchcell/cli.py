@@ -1,9 +1,11 @@
-"""Flag checks shared by the experiment scripts: a bad flag is named with what was expected."""
+"""Flag checks shared by the experiment scripts: a bad flag is named with what was expected;
+and their progress lines."""
 
 from __future__ import annotations
 
 import argparse
-from collections.abc import Iterable
+import time
+from collections.abc import Callable, Iterable
 
 from torchcell.mesh import parse_mesh_spec
 
@@ -77,3 +79,16 @@ def check_minimums(parser: argparse.ArgumentParser, checks: Iterable[tuple[str, 
     for flag, value, low in checks:
         if not value >= low:
             parser.error(f"{flag} must be >= {low}; got {value}")
+
+
+def progress(quiet: bool = False, start: float | None = None) -> Callable[..., None]:
+    """A ``log(*parts)`` that prints each progress line stamped with the minutes since
+    ``start`` (a :func:`time.perf_counter` reading; default: now), or nothing if
+    ``quiet``."""
+    start = time.perf_counter() if start is None else start
+
+    def log(*parts) -> None:
+        if not quiet:
+            print(f"[{(time.perf_counter() - start) / 60:5.1f} min]", *parts, flush=True)
+
+    return log
