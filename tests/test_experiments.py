@@ -281,12 +281,12 @@ def test_a_resumed_validation_refuses_reports_judged_by_another_rule_or_refit(tm
 def test_progress_lines_are_stamped_with_minutes_and_quiet_prints_none(capsys, monkeypatch):
     from torchcell import cli
 
-    now = iter([100.0, 190.0])
+    now = iter([100.0, 190.0, 0.0])
     monkeypatch.setattr(cli.time, "perf_counter", lambda: next(now))
     log = cli.progress()  # started at 100 s
     log("[2]", "joint refit:", "generation 1/4")  # 90 s later
     assert capsys.readouterr().out == "[  1.5 min] [2] joint refit: generation 1/4\n"
-    cli.progress(quiet=True, start=0.0)("anything")
+    cli.progress(quiet=True)("anything")
     assert capsys.readouterr().out == ""
     validate = _script("validate_diagnosis")
     assert validate.parse_args(["--quiet"]).quiet and not validate.parse_args([]).quiet

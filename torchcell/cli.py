@@ -81,11 +81,10 @@ def check_minimums(parser: argparse.ArgumentParser, checks: Iterable[tuple[str, 
             parser.error(f"{flag} must be >= {low}; got {value}")
 
 
-def progress(quiet: bool = False, start: float | None = None) -> Callable[..., None]:
-    """A ``log(*parts)`` that prints each progress line stamped with the minutes since
-    ``start`` (a :func:`time.perf_counter` reading; default: now), or nothing if
-    ``quiet``."""
-    start = time.perf_counter() if start is None else start
+def progress(quiet: bool = False) -> Callable[..., None]:
+    """A ``log(*parts)`` that prints each progress line stamped with the minutes since it
+    was made, or nothing if ``quiet``."""
+    start = time.perf_counter()
 
     def log(*parts) -> None:
         if not quiet:
