@@ -331,7 +331,7 @@ def main(argv=None) -> int:
 def _check_kept(path: Path, report: dict, shape_gain: float | None, continuation: int) -> None:
     """A report kept from an earlier run must have been judged by the rule asked for
     (``--shape-gain``) and refitted with the continuation asked for (``--continuation``;
-    reports from before it had none)."""
+    reports from before it had none), started where it starts now."""
     kept = {
         "--shape-gain": report.get("thresholds", {}).get("min_shape_reduction_pct"),
         "--continuation": len(report.get("refit", {}).get("continuation", [])),
@@ -342,6 +342,14 @@ def _check_kept(path: Path, report: dict, shape_gain: float | None, continuation
                 f"error: {path} was made with {flag} {kept[flag]} (--shape-gain None: off), "
                 f"not {asked} as asked: use another --out, or the same {flag} to resume"
             )
+    refit = report.get("refit", {})
+    starts = refit.get("continuation_starts", "its GA winner" if kept["--continuation"] else "none")
+    if continuation and starts != joint.CONTINUATION_STARTS:
+        raise SystemExit(
+            f"error: {path} was continued from {starts} alone, by older code (now from "
+            f"{joint.CONTINUATION_STARTS}): use another --out, or remove that report and "
+            "its joint_checkpoint_round*.pt files to polish its refit again"
+        )
 
 
 def _score(cases) -> dict:

@@ -75,6 +75,7 @@ def test_with_two_speeds_the_polish_names_each_of_its_three_starts():
     assert joint._start_names(1, 2) == list(joint.START_NAMES)
     assert joint._start_names(1, 0) == list(joint.START_NAMES[:2])
     assert joint._start_names(0, 2) == [joint.START_NAMES[0], joint.START_NAMES[2]]
+    assert joint._start_names(2, 2) == [joint.START_NAMES[j] for j in (0, 1, 1, 2, 3, 3)]
 
 
 def test_the_report_says_which_arms_the_continuation_moved():
@@ -85,6 +86,15 @@ def test_the_report_says_which_arms_the_continuation_moved():
                                                                "its GA winner": 1}}  # fmt: skip
     words = _continued_words({**cont, "polished_from": won})
     assert words == " Polished best from its size's continuation: stiffening on 2 of 3 folds."
+    other = "its size's continuation from another speed's fits"
+    won["prestress"] = {"its GA winner": 1, other: 2}
+    won["stiffening"][other] = 1
+    won["stiffening"]["its GA winner"] = 0
+    assert _continued_words({**cont, "polished_from": won}) == (
+        " Polished best from its size's continuation: stiffening on 3 of 3 folds (1 of them "
+        "from another speed's fits), prestress on 2 of 3 folds (2 of them from another speed's "
+        "fits)."
+    )
     none = {"baseline": {"its GA winner": 3}, "stiffening": {"its GA winner": 3}}
     assert "No arm's polish" in _continued_words({**cont, "polished_from": none})
     assert _continued_words({"continuation": [], "polished_from": none}) == ""
@@ -165,3 +175,71 @@ def test_a_start_may_leave_arms_out_and_carry_its_own_effect_genes():
     assert (both["start"][1] == 1).all()
     assert (both["mse"][1] <= alone["mse"][1]).all()
     assert any("stiffening arm polished best from β at 60 on folds [0, 1]" in x for x in lines)
+
+
+def _continue(others, starts_at, iterations=1, log=_quiet):
+    """:func:`joint.size_continuation` of a stiffening arm held at the true β (60: 0.6 of its
+    range) on two folds of the truth, from the unit baseline genes ``starts_at`` [F, 2]."""
+    base = _blind(60.0, 2)
+    problem = base.problem
+    arms = [None, effects.get("stiffening")]
+    t = joint.fit_times(base, arms)
+    targets = joint.fold_targets(problem.folds)
+    winner_mse = torch.ones(2, dtype=torch.float64)
+    winners = [(starts_at, winner_mse), (starts_at, winner_mse)]
+    null = torch.zeros(2, 1, dtype=torch.float64)
+    return joint.size_continuation(
+        problem, arms, [None, 0], winners, [None, null], t, targets, (0.6,), iterations,
+        log=log, others=others,
+    )  # fmt: skip
+
+
+def test_the_continuation_also_starts_from_each_other_speeds_fits_in_a_chain_of_its_own():
+    problem = _blind(60.0, 2).problem
+    unit = lambda a, p: ga.encode(  # noqa: E731
+        torch.tensor([[a, p]] * 2, dtype=torch.float64), problem.lower, problem.upper
+    )
+    far, true = unit(0.9, 2.9), unit(TRUE_A, TRUE_P)
+    lines = []
+    alone = _continue([], far)
+    both = _continue([true], far, log=lines.append)
+    assert len(alone) == 1 and len(both) == 2
+    # The winner's chain is the same with or without the other: the chains do not mix.
+    assert torch.equal(both[0][0][1], alone[0][0][1])
+    assert both[0][0][0] is None and both[1][0][0] is None  # the baseline arm: not continued
+    # Held at the true β, the chain from the truth's genes stays there; one iteration from
+    # far away does not reach it.
+    on_truth = problem.params(both[1][0][1])
+    assert torch.allclose(
+        on_truth, torch.tensor([[TRUE_A, TRUE_P]] * 2, dtype=torch.float64), rtol=1e-4
+    )
+    assert not torch.allclose(problem.params(both[0][0][1]), on_truth, rtol=1e-2)
+    assert torch.allclose(both[1][1][1], torch.full((2, 1), 0.6).double())  # the held β
+    assert any(
+        "continued to 60; training MSE there, as a multiple of its GA winner's (median over "
+        "folds): "
+        in x
+        and " from it, " in x
+        and x.endswith(" from another speed's fits")
+        for x in lines
+    )
+
+
+def test_a_refit_continued_from_its_ga_winner_alone_is_polished_again(tmp_path):
+    path = tmp_path / "joint.pt"
+    lines = []
+    made = _refit(60.0, 2, n=2, checkpoint=path)
+    state = torch.load(path, weights_only=False)
+    assert state["settings"]["continuation_starts"] == joint.CONTINUATION_STARTS
+    del state["settings"]["continuation_starts"]  # as older code wrote it
+    state["polished"]["mse"] = [m + 1.0 for m in state["polished"]["mse"]]  # not reused
+    torch.save(state, path)
+    with pytest.raises(ValueError, match="polished by older code; rerun its diagnosis first"):
+        joint.finished_refit(_blind(60.0, 2), path, log=_quiet)
+    again = _refit(60.0, 2, n=2, checkpoint=path, log=lines.append)
+    assert "joint refit: its polish started from other winners; polishing again" in lines
+    assert "joint refit: resumed at generation 1" in lines  # the GA is not run again
+    for arm in (None, "stiffening"):
+        assert torch.equal(again.mse[arm], made.mse[arm])
+    read, _ = joint.finished_refit(_blind(60.0, 2), path, log=_quiet)  # rewritten as now
+    assert torch.equal(read.values["stiffening"], made.values["stiffening"])

@@ -265,7 +265,9 @@ def test_table_error_measures_a_finished_fits_tables_and_writes_where_the_error_
 def test_a_resumed_validation_refuses_reports_judged_by_another_rule_or_refit(tmp_path):
     validate = _script("validate_diagnosis")
     path = tmp_path / "diag" / "null0" / "report.json"
-    two = {"continuation": [0.316, 1.0]}
+    from torchcell.diagnose.joint import CONTINUATION_STARTS
+
+    two = {"continuation": [0.316, 1.0], "continuation_starts": CONTINUATION_STARTS}
     off = {"thresholds": {"min_shape_reduction_pct": None}, "refit": two}
     validate._check_kept(path, off, None, 2)  # the same rule and refit: kept
     validate._check_kept(path, {"thresholds": {}, "refit": {}}, None, 0)  # older reports
@@ -276,6 +278,11 @@ def test_a_resumed_validation_refuses_reports_judged_by_another_rule_or_refit(tm
         validate._check_kept(path, shape, None, 2)
     with pytest.raises(SystemExit, match="--continuation 0 .*not 2 as asked.*same --continuation"):
         validate._check_kept(path, {"thresholds": {}, "refit": {}}, None, 2)
+    # Made before session 36: continued from the GA winner alone.
+    older = {**off, "refit": {"continuation": [0.316, 1.0]}}
+    with pytest.raises(SystemExit, match=r"null0/report.json was continued from its GA winner "
+                       r"alone, by older code .* joint_checkpoint_round\*.pt"):  # fmt: skip
+        validate._check_kept(path, older, None, 2)
 
 
 def test_progress_lines_are_stamped_with_minutes_and_quiet_prints_none(capsys, monkeypatch):

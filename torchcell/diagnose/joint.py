@@ -38,10 +38,13 @@ stiffening's β, the relaxation's k_r, ...) uniform over its bounds beside basel
 that may have absorbed the effect, so a large size starts badly and the GA and the polish
 stay near the absorbed fit (measured: the README's session-33 profiles, where the training
 curve asked for β 30–100 and the arm stopped at 1–18). With ``continuation`` values, every
-such arm is also polished from the end of a *continuation* in its size
+such arm is also polished from the ends of a *continuation* in its size
 (:func:`size_continuation`): the size held at each value in turn, rising to its upper
-bound, the baseline genes refitted to each from where the last one ended, the best point
-a further start of the race.
+bound, the baseline genes refitted to each from where the last one ended, starting once
+from the arm's GA winner and once from each other speed's fits; each chain's best point a
+further start of the race. (From the GA winner alone, as before session 36, it missed
+the other speed's basin: on a withheld-stiffening cohort, seed 50, the fits at β 30 that
+beat the arm's β 13 on every 100 µm/s fold came from there.)
 
 The arms nest both ways, before the polish and again after it: the before arm takes any
 effect arm's baseline genes (that arm's effect at the null) on a fold where they fit
@@ -106,8 +109,17 @@ class JointFit:
 # other speed's fits (:func:`other_speed_starts`).
 POLISH_STARTS = "winners and other speeds, raced"
 # The polish's starts by name, in their order (:func:`joint_refit`): an arm's GA winner,
-# each other speed's fits, and a mechanical arm's continuation in its size.
-START_NAMES = ("its GA winner", "another speed's fits", "its size's continuation")
+# each other speed's fits, and a mechanical arm's continuation in its size from its GA
+# winner, then from each other speed's fits.
+START_NAMES = (
+    "its GA winner",
+    "another speed's fits",
+    "its size's continuation",
+    "its size's continuation from another speed's fits",
+)
+# Where a continuation starts (kept in the checkpoint; before session 36 from the GA
+# winner alone: on seed 50 the better fits at a large β lay in the other speed's basin).
+CONTINUATION_STARTS = "its GA winner and each other speed's fits"
 # How the arms nest (:func:`_nest_both_ways`), kept in the checkpoint: a later round's polish
 # starts from nested winners.
 NESTING = "both ways, before and after the polish, every round"
@@ -183,6 +195,7 @@ def joint_refit(
         "nesting": NESTING,
         "continuation": list(continuation_fractions(continuation)),
         "continuation_iterations": CONTINUATION_ITERATIONS if continuation else 0,
+        "continuation_starts": CONTINUATION_STARTS if continuation else "none",
     }
     if given is not None:
         settings["given"] = [given.name, given_values.tolist()]
@@ -207,8 +220,8 @@ def joint_refit(
     polished = None
     if checkpoint is not None and checkpoint.exists():
         state = torch.load(checkpoint, weights_only=False)
-        # Older checkpoints: no polish, polished from the GA winners alone, or nested
-        # before the polish in the first round only.
+        # Older checkpoints: no polish, polished from the GA winners alone, nested
+        # before the polish in the first round only, or continued from the GA winner alone.
         old = {
             "polish": 0,
             "polish_starts": "winners",  # (and "winners and other speeds": not raced)
@@ -217,7 +230,13 @@ def joint_refit(
             "continuation_iterations": 0,
             **state["settings"],
         }
-        now = {**old, "polish_starts": POLISH_STARTS, "nesting": NESTING}
+        old.setdefault("continuation_starts", "its GA winner" if old["continuation"] else "none")
+        now = {
+            **old,
+            "polish_starts": POLISH_STARTS,
+            "nesting": NESTING,
+            "continuation_starts": settings["continuation_starts"],
+        }
         differ = {k for k in settings if now.get(k) != settings[k]}
         if differ and differ <= {"continuation", "continuation_iterations"}:
             raise ValueError(
@@ -233,8 +252,10 @@ def joint_refit(
         searches = [ga.Search.from_state_dict(st, outer, seed) for st in state["searches"]]
         found, generation = state["found"], state["generation"]
         # A later round's polish started from winners the old nesting had not nested.
-        stale = old["polish_starts"] != POLISH_STARTS or (
-            given is not None and old["nesting"] != NESTING
+        stale = (
+            old["polish_starts"] != POLISH_STARTS
+            or (given is not None and old["nesting"] != NESTING)
+            or old["continuation_starts"] != settings["continuation_starts"]
         )
         polished = None if stale else state.get("polished")
         if stale and state.get("polished") is not None:
@@ -297,12 +318,12 @@ def joint_refit(
         start_eff = [None] * len(starts)
         if continuation:
             sizes = [None, *[_size_in(arm, given) for arm in arms[1:]]]
-            cont_u, cont_eff = size_continuation(
+            for cont_u, cont_eff in size_continuation(
                 problem, arms, sizes, winners, u_eff, t, targets,
-                continuation_fractions(continuation), log=log,
-            )  # fmt: skip
-            starts.append(cont_u)
-            start_eff.append(cont_eff)
+                continuation_fractions(continuation), log=log, others=others,
+            ):  # fmt: skip
+                starts.append(cont_u)
+                start_eff.append(cont_eff)
         polished = polish_from_starts(
             problem, arms, starts, u_eff, t, targets, polish, log,
             later=labels[1:], start_eff=start_eff,
@@ -343,9 +364,10 @@ def joint_refit(
 
 def _start_names(n_other: int, continuation: int) -> list[str]:
     """The names of a polish's starts (:data:`START_NAMES`): the GA winner, ``n_other``
-    other speeds' fits, and the continuation's where there is one."""
+    other speeds' fits, and where there is a continuation its end from the GA winner and
+    from each of the ``n_other``."""
     names = [START_NAMES[0], *[START_NAMES[1]] * n_other]
-    return names + ([START_NAMES[2]] if continuation else [])
+    return names + ([START_NAMES[2], *[START_NAMES[3]] * n_other] if continuation else [])
 
 
 def finished_refit(base: Baseline, checkpoint: Path, log=print) -> tuple[JointFit, dict]:
@@ -364,7 +386,13 @@ def finished_refit(base: Baseline, checkpoint: Path, log=print) -> tuple[JointFi
     searches = [ga.Search.from_state_dict(st, s["outer"], s["seed"]) for st in state["searches"]]
     if not all(x.done for x in searches) or (s.get("polish", 0) and state.get("polished") is None):
         raise ValueError(f"{checkpoint}: its joint refit has not finished; rerun its diagnosis")
-    if s.get("polish", 0) and s.get("polish_starts") != POLISH_STARTS:
+    continued_from = s.get(
+        "continuation_starts", "its GA winner" if s.get("continuation") else "none"
+    )
+    if s.get("polish", 0) and (
+        s.get("polish_starts") != POLISH_STARTS
+        or continued_from not in ("none", CONTINUATION_STARTS)
+    ):
         raise ValueError(f"{checkpoint}: polished by older code; rerun its diagnosis first")
     chosen = [get_effect(n) for n in s["effects"]]
     jf = joint_refit(
@@ -603,24 +631,31 @@ def _size_in(arm: Effect, given: Effect | None) -> int | None:
 
 def size_continuation(
     problem, arms, sizes, winners, u_eff, t, targets, fractions,
-    iterations: int = CONTINUATION_ITERATIONS, log=print,
+    iterations: int = CONTINUATION_ITERATIONS, log=print, others=(),
 ):  # fmt: skip
-    """Per arm, the end of a continuation in its size ``sizes[a]`` (a gene index, or
+    """Per arm, the ends of a continuation in its size ``sizes[a]`` (a gene index, or
     ``None``: not continued): the size held at each of ``fractions`` of its range in turn
     (the arm's other effect genes where its winner has them), every fold's baseline genes
     refitted to it by ``iterations`` of Levenberg–Marquardt from where the previous value's
-    refit ended (the first from the arm's winner, ``winners[a] = (u [F, 7], mse [F])``), all
-    arms in one batched polish per value. Returns per arm the baseline unit genes ``[F,
-    7]`` and effect unit genes ``[F, g]`` of the value that fitted each fold best (``None``
-    for an arm not continued): a further start of the polish, which frees every gene."""
+    refit ended. The first value's refit starts from the arm's winner (``winners[a] = (u
+    [F, 7], mse [F])``) and, in a chain of its own, from each of ``others`` (unit baseline
+    genes ``[F, 7]``, the same for every arm: :func:`other_speed_starts`); all chains and
+    arms in one batched polish per value.
+
+    Returns per chain (the winner's first, then one per ``others``) and per arm the
+    baseline unit genes ``[F, 7]`` and effect unit genes ``[F, g]`` of the value that
+    fitted each fold best (``None`` for an arm not continued): further starts of the
+    polish, which frees every gene."""
     quiet = lambda *_: None  # noqa: E731
     cont = [a for a, i in enumerate(sizes) if i is not None]
-    best_u, best_eff = [None] * len(arms), [None] * len(arms)
+    chains = [[winners[a][0] for a in cont], *[[o] * len(cont) for o in others]]
+    ends = [([None] * len(arms), [None] * len(arms)) for _ in chains]
     if not cont:
-        return best_u, best_eff
+        return ends
     n_folds = len(problem.folds)
-    u = [winners[a][0] for a in cont]
-    best = [torch.full((n_folds,), math.inf, dtype=torch.float64) for _ in cont]
+    rows = [(c, j) for c in range(len(chains)) for j in range(len(cont))]  # chain-major
+    u = [chains[c][j] for c, j in rows]
+    best = [torch.full((n_folds,), math.inf, dtype=torch.float64) for _ in rows]
     for frac in fractions:
         held = []
         for a in cont:
@@ -628,24 +663,29 @@ def size_continuation(
             values = arm.decode(u_eff[a]).clone()
             values[:, i] = arm.genes[i].lower + frac * (arm.genes[i].upper - arm.genes[i].lower)
             held.append(arm.encode(values).clamp(0.0, 1.0))
-        at = polish_arms(problem, [arms[a] for a in cont], u, held, t, targets, iterations, quiet,
-                         hold_from=0)  # fmt: skip
+        held = [held[j] for _, j in rows]
+        at = polish_arms(problem, [arms[cont[j]] for _, j in rows], u, held, t, targets,
+                         iterations, quiet, hold_from=0)  # fmt: skip
         u = at["u"]
-        for j, a in enumerate(cont):
-            mse = torch.where(torch.isfinite(at["mse"][j]), at["mse"][j], math.inf)
-            better = mse < best[j]
-            best[j] = torch.where(better, mse, best[j])
+        for r, (c, j) in enumerate(rows):
+            best_u, best_eff = ends[c][0], ends[c][1]
+            a = cont[j]
+            mse = torch.where(torch.isfinite(at["mse"][r]), at["mse"][r], math.inf)
+            better = mse < best[r]
+            best[r] = torch.where(better, mse, best[r])
             if best_u[a] is None:
-                best_u[a], best_eff[a] = u[j].clone(), held[j].clone()
-            best_u[a] = torch.where(better[:, None], u[j], best_u[a])
-            best_eff[a] = torch.where(better[:, None], held[j], best_eff[a])
+                best_u[a], best_eff[a] = u[r].clone(), held[r].clone()
+            best_u[a] = torch.where(better[:, None], u[r], best_u[a])
+            best_eff[a] = torch.where(better[:, None], held[r], best_eff[a])
     for j, a in enumerate(cont):
         gene = arms[a].genes[sizes[a]]
-        ratio = (best[j] / winners[a][1]).median()
+        ratios = [(best[c * len(cont) + j] / winners[a][1]).median() for c in range(len(chains))]
+        froms = ["from it", *["from another speed's fits"] * len(others)]
         log(f"joint refit: {arms[a].name}'s {gene.name} continued to "
             + ", ".join(f"{gene.lower + f * (gene.upper - gene.lower):.3g}" for f in fractions)
-            + f"; training MSE there {ratio:.3g} × its GA winner's (median over folds)")  # fmt: skip
-    return best_u, best_eff
+            + "; training MSE there, as a multiple of its GA winner's (median over folds): "
+            + ", ".join(f"{x:.3g} {w}" for x, w in zip(ratios, froms, strict=True)))  # fmt: skip
+    return ends
 
 
 def polish_arms(

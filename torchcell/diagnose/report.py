@@ -163,6 +163,7 @@ def diagnose(
                 "outer_generations": joint_generations,
                 "polish_iterations": polish,
                 "continuation": list(joint.continuation_fractions(continuation)),
+                "continuation_starts": joint.CONTINUATION_STARTS if continuation else "none",
                 "inner_population": inner.population,
                 "inner_generations": inner.max_generations,
                 "train_mse_loocv_fit_mN2": float(gap.training_mse(base).mean()),
@@ -404,12 +405,20 @@ def _continued_words(refit: dict) -> str:
     polished_from = refit.get("polished_from", {})
     if not refit.get("continuation") or not polished_from:
         return ""
-    name = joint.START_NAMES[2]
-    won = {arm: c[name] for arm, c in polished_from.items() if c.get(name)}
+    own, other = joint.START_NAMES[2:4]
+    won = {
+        arm: (c.get(own, 0), c.get(other, 0))
+        for arm, c in polished_from.items()
+        if c.get(own) or c.get(other)
+    }
     if not won:
         return " No arm's polish ended best from its size's continuation."
     n = sum(next(iter(polished_from.values())).values())
-    ends = ", ".join(f"{arm} on {k} of {n} folds" for arm, k in won.items())
+    ends = ", ".join(
+        f"{arm} on {k + j} of {n} folds"
+        + (f" ({j} of them from another speed's fits)" if j else "")
+        for arm, (k, j) in won.items()
+    )
     return f" Polished best from its size's continuation: {ends}."
 
 
@@ -418,8 +427,9 @@ def _continuation_words(fractions) -> str:
         return ""
     at = " and ".join(f"{f:.3g}" for f in fractions)
     return (
-        ", each mechanical arm's also from the end of a continuation in its size (held at "
-        f"{at} of its range in turn, the baseline genes refitted to each)"
+        ", each mechanical arm's also from the ends of a continuation in its size (held at "
+        f"{at} of its range in turn, the baseline genes refitted to each, from its GA winner "
+        "and from each other speed's fits)"
     )
 
 
