@@ -69,7 +69,8 @@ def add_continuation(parser: argparse.ArgumentParser) -> None:
         metavar="N",
         help="the joint refit's continuation in each mechanical arm's size (β, p0, k_r, c_h, "
         "r_tip): N values half a decade apart, rising to the upper bound, each held while the "
-        "baseline genes are refitted, the best a further start of the polish (default "
+        "baseline genes are refitted, from the GA winner and from each other speed's fits, "
+        "each chain's best a further start of the polish (default "
         f"{CONTINUATION_VALUES}: 0.316 and 1 of the range; 0: none, as before session 34)",
     )
 

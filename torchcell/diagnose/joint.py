@@ -668,7 +668,7 @@ def size_continuation(
                          iterations, quiet, hold_from=0)  # fmt: skip
         u = at["u"]
         for r, (c, j) in enumerate(rows):
-            best_u, best_eff = ends[c][0], ends[c][1]
+            best_u, best_eff = ends[c]
             a = cont[j]
             mse = torch.where(torch.isfinite(at["mse"][r]), at["mse"][r], math.inf)
             better = mse < best[r]
