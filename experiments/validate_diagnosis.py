@@ -342,8 +342,7 @@ def _check_kept(path: Path, report: dict, shape_gain: float | None, continuation
                 f"error: {path} was made with {flag} {kept[flag]} (--shape-gain None: off), "
                 f"not {asked} as asked: use another --out, or the same {flag} to resume"
             )
-    refit = report.get("refit", {})
-    starts = refit.get("continuation_starts", "its GA winner" if kept["--continuation"] else "none")
+    starts = joint.continuation_starts_of(report.get("refit", {}))
     if continuation and starts != joint.CONTINUATION_STARTS:
         raise SystemExit(
             f"error: {path} was continued from {starts} alone, by older code (now from "

@@ -230,7 +230,7 @@ def joint_refit(
             "continuation_iterations": 0,
             **state["settings"],
         }
-        old.setdefault("continuation_starts", "its GA winner" if old["continuation"] else "none")
+        old["continuation_starts"] = continuation_starts_of(old)
         now = {
             **old,
             "polish_starts": POLISH_STARTS,
@@ -370,6 +370,14 @@ def _start_names(n_other: int, continuation: int) -> list[str]:
     return names + ([START_NAMES[2], *[START_NAMES[3]] * n_other] if continuation else [])
 
 
+def continuation_starts_of(settings: dict) -> str:
+    """Where the continuation of a checkpoint's ``settings`` (or a report's ``refit``)
+    started (:data:`CONTINUATION_STARTS`; older ones say nothing: from the GA winner alone,
+    or none without a continuation)."""
+    default = "its GA winner" if settings.get("continuation") else "none"
+    return settings.get("continuation_starts", default)
+
+
 def finished_refit(base: Baseline, checkpoint: Path, log=print) -> tuple[JointFit, dict]:
     """The first round's joint refit that ``checkpoint`` holds, finished, of the baseline
     fit ``base`` it was made from, read back with the settings it was made with (none of
@@ -386,12 +394,9 @@ def finished_refit(base: Baseline, checkpoint: Path, log=print) -> tuple[JointFi
     searches = [ga.Search.from_state_dict(st, s["outer"], s["seed"]) for st in state["searches"]]
     if not all(x.done for x in searches) or (s.get("polish", 0) and state.get("polished") is None):
         raise ValueError(f"{checkpoint}: its joint refit has not finished; rerun its diagnosis")
-    continued_from = s.get(
-        "continuation_starts", "its GA winner" if s.get("continuation") else "none"
-    )
     if s.get("polish", 0) and (
         s.get("polish_starts") != POLISH_STARTS
-        or continued_from not in ("none", CONTINUATION_STARTS)
+        or continuation_starts_of(s) not in ("none", CONTINUATION_STARTS)
     ):
         raise ValueError(f"{checkpoint}: polished by older code; rerun its diagnosis first")
     chosen = [get_effect(n) for n in s["effects"]]
