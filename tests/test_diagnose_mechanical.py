@@ -381,3 +381,48 @@ def test_the_rounds_refit_the_mechanical_candidates_on_top_of_an_accepted_mechan
     )
     assert [r["given"] for r in rounds] == [None, "stiffening"]
     assert list(rounds[1]["fit"].values) == [None, "stiffening+relaxation"]
+
+
+def test_every_mechanical_effect_in_one_batch_gives_each_its_own_curves_bitwise():
+    """The polish and the joint GA simulate all their mechanical arms in one batch
+    (effects.evaluate_together): each arm's curves must be the ones it gets alone, and arms
+    that read as far must share one simulation."""
+    from torchcell.diagnose.absorption import clean_targets
+    from torchcell.loocv import Problem
+
+    mesh = build_mesh(4, 8, dtype=torch.float64)
+    genes = make_params(m=1e-7, m_c=1e-7, k1=1.0, k2=0.5, b1=1e-3, b2=1e-2, kappa=1.0)
+    folds = clean_targets({100.0: genes, 120.0: genes}, mesh, None, None, seed=0, dt=1e-2)
+    problem = Problem(folds, mesh, dt=1e-2)
+    base = gap.predict(problem, torch.stack([genes.double()] * 2))
+    names = ["stiffening", "prestress", "relaxation", "holder_compliance", "tip_contact"]
+    arms = [effects.get(n) for n in names]
+    arms += [effects.compose(effects.get("offset"), arms[0]), effects.get("offset")]
+    t = gap.fit_times(base, arms)
+    simulators = joint._simulators(problem, [a if a.kind == "mechanical" else None for a in arms])
+    assert all(s is simulators[0] for s in simulators[:5])  # the five read as far
+    assert simulators[5] is not simulators[0] and simulators[6] is None  # d0 reads further
+    calls = []
+
+    def counted(params, fold, times, sim=simulators[0]):
+        calls.append(len(params))
+        return sim(params, fold, times)
+
+    gen = torch.Generator().manual_seed(0)
+    u = ga.encode(base.params, problem.lower, problem.upper).clamp(0.0, 1.0)
+    jobs = []
+    for a, arm in enumerate(arms):
+        values = arm.decode(torch.rand(4, len(arm.genes), generator=gen, dtype=torch.float64))
+        fold = torch.tensor([0, 1, 0, 1])
+        if arm.kind == "mechanical":
+            sim = counted if a < 5 else simulators[a]
+            curves = joint._curves(problem, u[fold], fold, t, sim)
+        else:
+            curves = [base.curve(int(k), torch.as_tensor(folds[k].grid)) for k in fold]
+        jobs.append((arm, curves, values))
+    together = effects.evaluate_together(jobs)
+    assert calls == [20]  # the five arms' 4 rows each, one simulation
+    for job, made in zip(jobs, together, strict=True):
+        alone = effects.evaluate(*job)
+        assert torch.isfinite(alone).all()
+        assert torch.equal(made, alone), job[0].name

@@ -474,12 +474,46 @@ def evaluate(effect: Effect, curves: list[Curve], values: torch.Tensor) -> torch
     sharing their query points' count). A mechanical effect's curves are simulated in one
     batch from each curve's baseline genes (or read from its :func:`tabulate` table); then
     the output transform, if any, acts on the rows of each curve at once."""
-    if effect.kind == "mechanical":
-        if effect.post is None and all(c.table is not None for c in curves):
-            return _read_tables(curves, effect.mechanics(values, [c.speed for c in curves]))
-        force = _mechanical_forces(effect, curves, values)  # [n, T]
-    else:
-        force = None
+    return evaluate_together([(effect, curves, values)])[0]
+
+
+def evaluate_together(jobs) -> list[torch.Tensor]:
+    """:func:`evaluate` of several ``(effect, curves, values)`` at once, one ``[n_j, Q]``
+    per job: the simulations of every mechanical job whose curves share one simulator and
+    times (``Curve.simulate`` and ``t_s``, the same objects) in one batch, however many
+    effects they are of. A wider batch costs less per row on a CPU (``logs/batch37.py``:
+    four batches of 180 rows took 1.6 times one of 720) and gives the same rows."""
+    out: list[torch.Tensor | None] = [None] * len(jobs)
+    force: list[torch.Tensor | None] = [None] * len(jobs)
+    together: dict[tuple[int, int], list[int]] = {}  # (simulator, times) -> its jobs
+    rows = {}  # job -> its simulator's genes and folds
+    for j, (effect, curves, values) in enumerate(jobs):
+        if effect.kind != "mechanical":
+            continue
+        if all(c.table is not None for c in curves):
+            if effect.post is None:
+                out[j] = _read_tables(curves, effect.mechanics(values, [c.speed for c in curves]))
+            else:
+                force[j] = _mechanical_forces(effect, curves, values)
+            continue
+        rows[j] = _simulator_rows(effect, curves, values)
+        together.setdefault((id(curves[0].simulate), id(curves[0].t_s)), []).append(j)
+    for js in together.values():
+        params, fold = zip(*(rows[j] for j in js), strict=True)
+        first = jobs[js[0]][1][0]
+        made = first.simulate(torch.cat(params), torch.cat(fold), first.t_s)
+        for j, part in zip(js, made.split([len(jobs[j][1]) for j in js]), strict=True):
+            force[j] = part
+    for j, (effect, curves, values) in enumerate(jobs):
+        if out[j] is None:
+            out[j] = _read_out(effect, curves, values, force[j])
+    return out
+
+
+def _read_out(effect: Effect, curves, values, force: torch.Tensor | None) -> torch.Tensor:
+    """``[n, Q]``: the curves (their simulated mechanical ``force [n, T]``, or ``None`` for
+    an output effect: the curves' own) read at their query points through ``effect``'s
+    output transform, if any, the rows of each curve at once."""
     if effect.post is None:
         if all(c.t_s is curves[0].t_s for c in curves):  # one interpolation for all rows
             x = torch.stack([c.query_t for c in curves])
@@ -506,21 +540,29 @@ def _rows_by_curve(curves: list[Curve]) -> list[list[int]]:
 def _mechanical_forces(effect: Effect, curves: list[Curve], values: torch.Tensor) -> torch.Tensor:
     """``[n, T]``: each row's curve simulated with its mechanical genes (module docstring),
     or read from its curve's table (:func:`tabulate`)."""
-    ext = effect.mechanics(values, [c.speed for c in curves])
     if all(c.table is not None for c in curves):
+        ext = effect.mechanics(values, [c.speed for c in curves])
         force = torch.empty(len(curves), len(curves[0].t_s), dtype=torch.float64)
         for rows in _rows_by_curve(curves):
             table = curves[rows[0]].table
             force[rows] = _mix_nodes(table[2], table, ext[rows])
         return force
+    params, fold = _simulator_rows(effect, curves, values)
+    return curves[0].simulate(params, fold, curves[0].t_s)
+
+
+def _simulator_rows(effect: Effect, curves: list[Curve], values: torch.Tensor):
+    """The simulator's genes ``[n, 13]`` (each curve's baseline genes, then ``effect``'s
+    mechanical columns at ``values [n, g]``) and folds ``[n]`` of a mechanical effect's
+    rows."""
     if any(c.simulate is None or c.genes is None for c in curves):
         raise ValueError(
             f"effect {effect.name!r} is mechanical: it needs curves that carry their baseline "
             "genes and a simulator (torchcell.diagnose.gap.Baseline.curve makes them)"
         )
+    ext = effect.mechanics(values, [c.speed for c in curves])
     params = torch.cat([torch.stack([c.genes.double() for c in curves]), ext], 1)
-    fold = torch.tensor([c.fold for c in curves])
-    return curves[0].simulate(params, fold, curves[0].t_s)
+    return params, torch.tensor([c.fold for c in curves])
 
 
 def mechanical_genes(effect: Effect) -> list[int]:

@@ -71,7 +71,13 @@ from pathlib import Path
 import torch
 
 from torchcell import ga
-from torchcell.diagnose.effects import Curve, Effect, compose, evaluate, with_null_rest
+from torchcell.diagnose.effects import (
+    Curve,
+    Effect,
+    compose,
+    evaluate_together,
+    with_null_rest,
+)
 from torchcell.diagnose.effects import get as get_effect
 from torchcell.diagnose.gap import (
     Baseline,
@@ -275,12 +281,17 @@ def joint_refit(
             u_all = torch.cat([rows[a] for a in plain])
             until = fit_ends(problem, [arms[a] for a in plain])
             force = simulate_folds(problem, problem.params(u_all), fold_all, t, until)
+        # The mechanical arms' individuals in one batch too.
+        mech = [a for a, arm in enumerate(arms) if _searches_effect(arm) and not searches[a].done]
+        mse = _evaluate_mechanical(
+            base, [arms[a] for a in mech], [rows[a] for a in mech], [pending[a][0] for a in mech],
+            targets, t, [found[a] for a in mech],
+        )  # fmt: skip
+        for a, f in zip(mech, mse, strict=True):
+            searches[a].generation(lambda u, fold, f=f: f)
         start_row = 0
         for a, (arm, (fo, _), u) in enumerate(zip(arms, pending, rows, strict=True)):
             if _searches_effect(arm):
-                if not searches[a].done:
-                    f = _evaluate_mechanical(base, arm, u, fo, targets[fo], t, found[a])
-                    searches[a].generation(lambda u, fold, f=f: f)
                 continue
             f_arm = None if force is None else force[start_row : start_row + len(u)]
             start_row += len(u)
@@ -734,12 +745,14 @@ def polish_arms(
     grids = [torch.as_tensor(f.grid, dtype=torch.float64) for f in folds]
     mechanical = torch.tensor([_searches_effect(a) for a in arms])
     until_plain = fit_ends(problem, [a for a in arms if not _searches_effect(a)])
+    simulators = _simulators(problem, [a if _searches_effect(a) else None for a in arms])
 
     def residual(x, row):
         fold = fold_of[row]
         out = torch.empty(len(x), targets.shape[1], dtype=torch.float64)
         mech = mechanical[arm_of[row]]
-        for a in arm_of[row][mech].unique().tolist():  # one simulation per mechanical arm
+        jobs, placed = [], []
+        for a in arm_of[row][mech].unique().tolist():
             rows = (arm_of[row] == a).nonzero()[:, 0]
             arm = arms[a]
             # Each distinct point once: a probe of a column the arm has no gene for (the
@@ -747,8 +760,11 @@ def polish_arms(
             used = torch.cat([x[rows, : n_base + len(arm.genes)], fold[rows, None].to(x)], 1)
             unique, inverse = torch.unique(used, dim=0, return_inverse=True)
             values = arm.decode(unique[:, n_base:-1])
-            curves = _curves(problem, unique[:, :n_base], unique[:, -1].long(), t, arm)
-            made = evaluate(arm, curves, values)
+            curves = _curves(problem, unique[:, :n_base], unique[:, -1].long(), t, simulators[a])
+            jobs.append((arm, curves, values))
+            placed.append((rows, inverse))
+        # Every mechanical arm (each start of it too) in one simulation.
+        for (rows, inverse), made in zip(placed, evaluate_together(jobs), strict=True):
             out[rows] = made[inverse] - targets[fold[rows]]
         plain = (~mech).nonzero()[:, 0]
         if len(plain) == 0:
@@ -851,13 +867,29 @@ def _simulated_curves(folds, force: torch.Tensor, fold: torch.Tensor, t) -> list
     ]
 
 
-def _curves(problem, u: torch.Tensor, fold: torch.Tensor, t, arm) -> list[Curve]:
+def _simulators(problem, arms) -> list:
+    """Per mechanical arm of ``arms`` (``None`` for the others) the simulator of its curves:
+    :func:`simulate_folds`, each fold as far as the arm reads it (:func:`fit_ends`). Arms
+    that read as far share one, so that :func:`evaluate_together` simulates them in one
+    batch."""
+    shared: dict[tuple, functools.partial] = {}
+    out = []
+    for arm in arms:
+        if arm is None:
+            out.append(None)
+            continue
+        until = fit_ends(problem, [arm])
+        key = tuple(until.tolist())
+        out.append(shared.setdefault(key, functools.partial(simulate_folds, problem, until=until)))
+    return out
+
+
+def _curves(problem, u: torch.Tensor, fold: torch.Tensor, t, simulator) -> list[Curve]:
     """Curves of baseline unit genes ``u [n, 7]`` on the folds ``fold [n]``, at times ``t``,
-    read at their training grids, not yet simulated: for mechanical effect ``arm``'s
-    :func:`~torchcell.diagnose.effects.evaluate`, which simulates them with its genes (each
-    fold as far as ``arm`` reads it, :func:`fit_ends`)."""
+    read at their training grids, not yet simulated: for a mechanical effect's
+    :func:`~torchcell.diagnose.effects.evaluate`, which simulates them with its genes by
+    ``simulator`` (:func:`_simulators`)."""
     params = problem.params(u)
-    sim = functools.partial(simulate_folds, problem, until=fit_ends(problem, [arm]))
     return [
         Curve(
             problem.folds[k].speed,
@@ -866,22 +898,30 @@ def _curves(problem, u: torch.Tensor, fold: torch.Tensor, t, arm) -> list[Curve]
             torch.as_tensor(problem.folds[k].grid, dtype=torch.float64),
             genes=params[i],
             fold=k,
-            simulate=sim,
+            simulate=simulator,
         )
         for i, k in enumerate(fold.tolist())
     ]
 
 
-def _evaluate_mechanical(base, arm, u, fold, targets, t, found) -> torch.Tensor:
-    """Training MSE ``[n]`` of the individuals ``u [n, 7 + g]`` of a mechanical arm (its
-    baseline and effect genes together; one batch), inf where the simulation failed."""
+def _evaluate_mechanical(base, arms, u, fold, targets, t, found) -> list[torch.Tensor]:
+    """Per mechanical arm of ``arms``, the training MSE ``[n]`` of its individuals ``u[a]
+    [n, 7 + g]`` (baseline and effect genes together) on the folds ``fold[a] [n]``, inf
+    where the simulation failed; every arm in one batch. Records each individual's effect
+    genes in the arm's ``found[a]``."""
     n_base = base.params.shape[1]
-    curves = _curves(base.problem, u[:, :n_base], fold, t, arm)
-    force = evaluate(arm, curves, arm.decode(u[:, n_base:]))
-    mse = ((force - targets) ** 2).mean(1)
-    for i in range(len(u)):
-        found[(int(fold[i]), _key(u[i]))] = u[i, n_base:]
-    return torch.where(torch.isfinite(mse), mse, math.inf)
+    simulators = _simulators(base.problem, arms)
+    jobs = [
+        (arm, _curves(base.problem, x[:, :n_base], fo, t, sim), arm.decode(x[:, n_base:]))
+        for arm, x, fo, sim in zip(arms, u, fold, simulators, strict=True)
+    ]
+    out = []
+    for force, x, fo, seen in zip(evaluate_together(jobs), u, fold, found, strict=True):
+        mse = ((force - targets[fo]) ** 2).mean(1)
+        for i in range(len(x)):
+            seen[(int(fo[i]), _key(x[i]))] = x[i, n_base:]
+        out.append(torch.where(torch.isfinite(mse), mse, math.inf))
+    return out
 
 
 def _incumbents(search: ga.Search, found: dict, arm) -> torch.Tensor | None:
