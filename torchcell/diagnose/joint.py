@@ -201,7 +201,7 @@ def joint_refit(
         "nesting": NESTING,
         "continuation": list(continuation_fractions(continuation)),
         "continuation_iterations": CONTINUATION_ITERATIONS if continuation else 0,
-        "continuation_starts": CONTINUATION_STARTS if continuation else "none",
+        "continuation_starts": continuation_starts(continuation),
     }
     if given is not None:
         settings["given"] = [given.name, given_values.tolist()]
@@ -379,6 +379,12 @@ def _start_names(n_other: int, continuation: int) -> list[str]:
     from each of the ``n_other``."""
     names = [START_NAMES[0], *[START_NAMES[1]] * n_other]
     return names + ([START_NAMES[2], *[START_NAMES[3]] * n_other] if continuation else [])
+
+
+def continuation_starts(continuation: int) -> str:
+    """Where a refit with ``continuation`` values of its size continuation starts it
+    (:data:`CONTINUATION_STARTS`; ``"none"`` without one)."""
+    return CONTINUATION_STARTS if continuation else "none"
 
 
 def continuation_starts_of(settings: dict) -> str:

@@ -163,7 +163,7 @@ def diagnose(
                 "outer_generations": joint_generations,
                 "polish_iterations": polish,
                 "continuation": list(joint.continuation_fractions(continuation)),
-                "continuation_starts": joint.CONTINUATION_STARTS if continuation else "none",
+                "continuation_starts": joint.continuation_starts(continuation),
                 "inner_population": inner.population,
                 "inner_generations": inner.max_generations,
                 "train_mse_loocv_fit_mN2": float(gap.training_mse(base).mean()),
