@@ -481,8 +481,9 @@ def evaluate_together(jobs) -> list[torch.Tensor]:
     """:func:`evaluate` of several ``(effect, curves, values)`` at once, one ``[n_j, Q]``
     per job: the simulations of every mechanical job whose curves share one simulator and
     times (``Curve.simulate`` and ``t_s``, the same objects) in one batch, however many
-    effects they are of. A wider batch costs less per row on a CPU (``logs/batch37.py``:
-    four batches of 180 rows took 1.6 times one of 720) and gives the same rows."""
+    effects they are of. A wider batch costs less per row (``experiments/benchmark.py``'s
+    throughput: with the mechanical extensions, 19.6 curves/s at batch 20, 70.4 at 200 and
+    95.1 at 1000) and gives the same rows, bit for bit."""
     out: list[torch.Tensor | None] = [None] * len(jobs)
     force: list[torch.Tensor | None] = [None] * len(jobs)
     together: dict[tuple[int, int], list[int]] = {}  # (simulator, times) -> its jobs
