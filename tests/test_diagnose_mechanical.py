@@ -399,7 +399,7 @@ def test_every_mechanical_effect_in_one_batch_gives_each_its_own_curves_bitwise(
     arms = [effects.get(n) for n in names]
     arms += [effects.compose(effects.get("offset"), arms[0]), effects.get("offset")]
     t = gap.fit_times(base, arms)
-    simulators = joint._simulators(problem, [a if a.kind == "mechanical" else None for a in arms])
+    simulators = joint._simulators(problem, arms)
     assert all(s is simulators[0] for s in simulators[:5])  # the five read as far
     assert simulators[5] is not simulators[0] and simulators[6] is None  # d0 reads further
     calls = []

@@ -751,7 +751,7 @@ def polish_arms(
     grids = [torch.as_tensor(f.grid, dtype=torch.float64) for f in folds]
     mechanical = torch.tensor([_searches_effect(a) for a in arms])
     until_plain = fit_ends(problem, [a for a in arms if not _searches_effect(a)])
-    simulators = _simulators(problem, [a if _searches_effect(a) else None for a in arms])
+    simulators = _simulators(problem, arms)
 
     def residual(x, row):
         fold = fold_of[row]
@@ -874,14 +874,14 @@ def _simulated_curves(folds, force: torch.Tensor, fold: torch.Tensor, t) -> list
 
 
 def _simulators(problem, arms) -> list:
-    """Per mechanical arm of ``arms`` (``None`` for the others) the simulator of its curves:
-    :func:`simulate_folds`, each fold as far as the arm reads it (:func:`fit_ends`). Arms
-    that read as far share one, so that :func:`evaluate_together` simulates them in one
-    batch."""
+    """Per arm of ``arms`` the simulator of its curves where it is a mechanical effect
+    (``None`` for the others): :func:`simulate_folds`, each fold as far as the arm reads it
+    (:func:`fit_ends`). Arms that read as far share one, so that :func:`evaluate_together`
+    simulates them in one batch."""
     shared: dict[tuple, functools.partial] = {}
     out = []
     for arm in arms:
-        if arm is None:
+        if not _searches_effect(arm):
             out.append(None)
             continue
         until = fit_ends(problem, [arm])
