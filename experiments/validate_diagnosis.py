@@ -20,13 +20,20 @@ true effect genes, and how converged each blind fit is (its training MSE against
 the generating genes).
 Resumable: a dataset whose report exists is not diagnosed again (it must have been judged
 with the same --shape-gain), and a finished blind baseline fit (DIR/diag/NAME/loocv) is
-reused.
+reused. Every rate comes with its count and an exact (Clopper–Pearson) 95 % interval.
+
+    python experiments/validate_diagnosis.py --pool logs/validate_a logs/validate_b --out logs/pooled
+
+scores finished validations together (their cases as they are, each marked with its
+directory; they must have been judged by the same rule and continuation) and makes no
+cohort.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -117,6 +124,13 @@ def parse_args(argv=None):
     add_continuation(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--device", default="cpu")
+    p.add_argument(
+        "--pool",
+        nargs="+",
+        metavar="DIR",
+        help="score these finished validations (each a --out holding validation.json) "
+        "together, into --out, instead of making cohorts",
+    )
     p.add_argument(
         "--quiet",
         action="store_true",
@@ -223,6 +237,8 @@ def _diagnosed(report: dict) -> str:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    if args.pool:
+        return pool([Path(d) for d in args.pool], Path(args.out))
     say = progress(args.quiet)  # each diagnosis's progress, stamped with the minutes
     code = code_version()  # at the start: the code that runs it
     out = Path(args.out)
@@ -328,6 +344,107 @@ def main(argv=None) -> int:
     return 0
 
 
+# What a pooled validation must share: the rule that judged its cases and the refit's
+# continuation (the rates of different rules do not add up to one rate).
+POOLED_ALIKE = {"shape_gain_pct": "--shape-gain", "continuation": "--continuation"}
+
+
+def pool(dirs: list[Path], out: Path) -> int:
+    """Score the finished validations in ``dirs`` together into ``out`` (module docstring)."""
+    runs = [(d, _read_validation(d)) for d in dirs]
+    for key, flag in POOLED_ALIKE.items():
+        seen = {}
+        for d, payload in runs:
+            seen.setdefault(json.dumps(payload.get(key)), []).append(str(d))
+        if len(seen) > 1:
+            raise SystemExit(
+                f"error: --pool: the validations were judged with different {flag} ("
+                + "; ".join(f"{v} in {', '.join(ds)}" for v, ds in seen.items())
+                + "): pool those judged alike"
+            )
+    target = out / "validation.json"
+    if out.resolve() in {d.resolve() for d in dirs}:
+        raise SystemExit(f"error: --out {out} is one of the pooled validations: pool elsewhere")
+    if target.exists() and not _is_pool(target):
+        raise SystemExit(f"error: {target} holds a validation's own results: pool elsewhere")
+    cases = [{**c, "run": str(d)} for d, payload in runs for c in payload["cases"]]
+    summary = _score(cases)
+    first = runs[0][1]
+    payload = {
+        "pooled_from": [
+            {"dir": str(d), "cases": len(p["cases"]), "code": p.get("code")} for d, p in runs
+        ],
+        "cases": cases,
+        **summary,
+        **{key: first.get(key) for key in POOLED_ALIKE},
+        "code": code_version(),
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    target.write_text(json.dumps(payload, indent=2))
+    words = _markdown(cases, summary, first.get("shape_gain_pct"), first.get("continuation"))
+    runs_md = []
+    for r in payload["pooled_from"]:
+        code = r["code"] or {}
+        runs_md.append(
+            f"- {r['dir']}: {r['cases']} case{'s' * (r['cases'] != 1)}, code "
+            + code.get("commit", "?")[:7]
+            + (" (dirty)" if code.get("dirty") else "")
+        )
+    title, rest = words.split("\n", 1)
+    words = "\n".join([title, "", f"Pooled from {len(runs)} validations:", *runs_md, rest])
+    (out / "validation.md").write_text(words)
+    print(words)
+    return 0
+
+
+def _is_pool(path: Path) -> bool:
+    """Whether ``path`` is a pooled validation's results (which a new pool may replace)."""
+    try:
+        return "pooled_from" in json.loads(path.read_text())
+    except (json.JSONDecodeError, TypeError):
+        return False
+
+
+def _read_validation(d: Path) -> dict:
+    """A finished validation's ``validation.json`` in ``d``, or an error naming the file."""
+    path = d / "validation.json"
+    if not path.is_file():
+        raise SystemExit(f"error: --pool {d}: no {path} (pool the --out of a finished validation)")
+    try:
+        payload = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"error: {path}: not JSON ({e})") from None
+    if not isinstance(payload, dict) or not isinstance(payload.get("cases"), list):
+        raise SystemExit(f"error: {path}: expected a validation's results, with a list of cases")
+    return payload
+
+
+def binomial_interval(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """The exact (Clopper–Pearson) interval of a rate seen ``k`` times in ``n``: the rates
+    under which seeing ``k`` or more, or ``k`` or fewer, has probability (1 − level) / 2."""
+    if not (n >= 1 and 0 <= k <= n):
+        raise ValueError(f"binomial_interval: expected 0 <= k <= n and n >= 1; got {k} of {n}")
+    tail = (1 - level) / 2
+
+    def at_most(j: int, p: float) -> float:  # P(X <= j) at rate p, 0 < p < 1, in logs
+        log = lambda i: (  # noqa: E731
+            math.lgamma(n + 1) - math.lgamma(i + 1) - math.lgamma(n - i + 1)
+            + i * math.log(p) + (n - i) * math.log1p(-p)
+        )  # fmt: skip
+        return min(1.0, sum(math.exp(log(i)) for i in range(j + 1)))
+
+    def solve(falls) -> float:  # the p in [0, 1] where a falling function crosses zero
+        lo, hi = 1e-300, 1 - 1e-16  # (the ends themselves are settled by the caller)
+        for _ in range(60):
+            mid = (lo + hi) / 2
+            lo, hi = (mid, hi) if falls(mid) > 0 else (lo, mid)
+        return (lo + hi) / 2
+
+    lower = 0.0 if k == 0 else solve(lambda p: at_most(k - 1, p) - (1 - tail))
+    upper = 1.0 if k == n else solve(lambda p: at_most(k, p) - tail)
+    return lower, upper
+
+
 def _check_kept(path: Path, report: dict, shape_gain: float | None, continuation: int) -> None:
     """A report kept from an earlier run must have been judged by the rule asked for
     (``--shape-gain``) and refitted with the continuation asked for (``--continuation``;
@@ -360,11 +477,12 @@ def _score(cases) -> dict:
     cases = [c for c in cases if not c.get("beside")]  # scored apart, below
     for c in cases:
         matrix[c["injected"]][c["diagnosed"] if c["diagnosed"] in columns else "none"] += 1
-    acc, at_some = {}, {}
+    acc, at_some, counts = {}, {}, {}
     for strength in STRENGTH_NAMES:
         sel = _every_speed(cases, strength, labels)
         if sel:
-            acc[strength] = sum(c["diagnosed"] == c["injected"] for c in sel) / len(sel)
+            counts[strength] = _tally(c["diagnosed"] == c["injected"] for c in sel)
+            acc[strength] = counts[strength]["found"] / len(sel)
             # of those hits, how many only at some speeds (the effect is at every speed)
             at_some[strength] = sum(
                 c["diagnosed"] == c["injected"] and bool(c.get("diagnosed_at_speeds")) for c in sel
@@ -375,6 +493,11 @@ def _score(cases) -> dict:
     return {
         "confusion": matrix,
         "top1_accuracy": acc,
+        # the same as counts, with their exact 95 % intervals; then the nulls' and the
+        # out-of-catalogue cohorts' (None: no such cohort)
+        "top1_counts": counts,
+        "false_positives_nulls": _tally(c["diagnosed"] != "none" for c in nulls),
+        "forced_attributions_out_of_catalogue": _tally(c["diagnosed"] in labels for c in ooc),
         "top1_hits_at_some_speeds_only": at_some,
         # the same cohorts split by whether their data left an effect room to gain held out
         "top1_by_room": _by_room(cases, labels),
@@ -410,6 +533,23 @@ def _score(cases) -> dict:
         if ooc
         else None,
     }
+
+
+def _tally(hits) -> dict | None:
+    """``{"found": k, "of": n, "interval_95": [lo, hi]}`` of booleans ``hits`` (None if none)."""
+    hits = list(hits)
+    if not hits:
+        return None
+    k = sum(map(bool, hits))
+    return {"found": k, "of": len(hits), "interval_95": list(binomial_interval(k, len(hits)))}
+
+
+def _rate_text(tally: dict | None) -> str:
+    """``18 of 27 (67 %; 95 % interval 46–83 %)``, or ``none made``."""
+    if tally is None:
+        return "none made"
+    k, n, (lo, hi) = tally["found"], tally["of"], tally["interval_95"]
+    return f"{k} of {n} ({100 * k / n:.0f} %; 95 % interval {100 * lo:.0f}–{100 * hi:.0f} %)"
 
 
 def _every_speed(cases, strength, labels) -> list:
@@ -453,6 +593,11 @@ def _found_both(case) -> bool:
         return False
     got = turn[case["injected"]]
     return (sorted(got) if got else None) == want
+
+
+def _name(case) -> str:
+    """The case's dataset, with the validation it came from where pooled."""
+    return case["dataset"] + (f" ({case['run']})" if case.get("run") else "")
 
 
 def _budget(case) -> str:
@@ -512,8 +657,9 @@ def _markdown(cases, s, shape_gain=None, continuation=None) -> str:
         lines.append(f"| {r} | " + " | ".join(str(counts[c]) for c in columns) + " |")
     lines += [
         "",
-        f"Top-1 accuracy (cohorts whose every speed carries the effect): {s['top1_accuracy']}"
-        f" (of the hits, diagnosed at some speeds only: {s['top1_hits_at_some_speeds_only']})",
+        "Top-1 accuracy (cohorts whose every speed carries the effect; exact intervals): "
+        + ("; ".join(f"{k}: {_rate_text(t)}" for k, t in s["top1_counts"].items()) or "none made")
+        + f" (of the hits, diagnosed at some speeds only: {s['top1_hits_at_some_speeds_only']})",
         f"The same, by whether the gap budget left room (≥ {LITTLE_ROOM_PCT:g} % at some speed): "
         f"{_room_text(s['top1_by_room'])}",
         "Cohorts whose effect only some speeds carry, found at exactly those speeds: "
@@ -521,8 +667,9 @@ def _markdown(cases, s, shape_gain=None, continuation=None) -> str:
         f"{s['found_scope_undetermined']})",
         "Cohorts with a second effect at every speed, both found, each at its speeds: "
         f"{s['found_with_beside']}",
-        f"False positives on nulls: {s['false_positive_rate_nulls']}",
-        f"Forced attributions on the out-of-catalogue effect: {s['forced_attribution_rate_out_of_catalogue']}",
+        f"False positives on nulls: {_rate_text(s['false_positives_nulls'])}",
+        "Forced attributions on the out-of-catalogue effect: "
+        + _rate_text(s["forced_attributions_out_of_catalogue"]),
     ]
     at_some = [c for c in cases if c.get("diagnosed_at_speeds") and not c.get("injected_speeds")]
     if at_some:
@@ -530,7 +677,7 @@ def _markdown(cases, s, shape_gain=None, continuation=None) -> str:
             "",
             "Diagnosed at some speeds only (counted above by the effect's name):",
             "",
-            *[f"- {c['dataset']}: {c['diagnosed']}{_where(c)}" for c in at_some],
+            *[f"- {_name(c)}: {c['diagnosed']}{_where(c)}" for c in at_some],
         ]
     lines += [
         "",
@@ -545,7 +692,7 @@ def _markdown(cases, s, shape_gain=None, continuation=None) -> str:
             else (f"{arms['baseline']:.3g} / –" if "baseline" in arms else "–")
         )
         lines.append(
-            f"| {c['dataset']} | {c['true']} | {c['recovered']} | "
+            f"| {_name(c)} | {c['true']} | {c['recovered']} | "
             f"{c['train_mse_blind_fit_mN2']:.3g} / {c['train_mse_generating_genes_mN2']:.3g} | "
             f"{refit} | {_budget(c)} |"
         )
@@ -553,7 +700,7 @@ def _markdown(cases, s, shape_gain=None, continuation=None) -> str:
     if beside:
         lines += ["", "Cohorts with a second effect at every speed (not in the matrix above):", ""]
         lines += [
-            f"- {c['dataset']}: {c['injected']}{_only_at(c.get('injected_speeds'))}, "
+            f"- {_name(c)}: {c['injected']}{_only_at(c.get('injected_speeds'))}, "
             f"{c['beside']} at every speed -> accepted in turn: {_in_turn(c)}"
             for c in beside
         ]
@@ -561,7 +708,7 @@ def _markdown(cases, s, shape_gain=None, continuation=None) -> str:
     if partial:
         lines += ["", "Cohorts whose effect only some speeds carry (not in the top-1 above):", ""]
         lines += [
-            f"- {c['dataset']}: {c['injected']}{_only_at(c['injected_speeds'])}"
+            f"- {_name(c)}: {c['injected']}{_only_at(c['injected_speeds'])}"
             + f" -> diagnosed {c['diagnosed']}"
             + _where(c)
             + ("; named speed-specific" if c["speed_specific"] else "")

@@ -1,6 +1,7 @@
 """The experiment scripts' flags: bad values are refused with the flag named."""
 
 import importlib.util
+import json
 from pathlib import Path
 
 import pytest
@@ -297,3 +298,83 @@ def test_progress_lines_are_stamped_with_minutes_and_quiet_prints_none(capsys, m
     assert capsys.readouterr().out == ""
     validate = _script("validate_diagnosis")
     assert validate.parse_args(["--quiet"]).quiet and not validate.parse_args([]).quiet
+
+
+def test_binomial_interval_is_the_exact_clopper_pearson_one():
+    from scipy.stats import beta
+
+    interval = _script("validate_diagnosis").binomial_interval
+    for k, n in [(18, 27), (3, 10), (1, 2), (500, 1000)]:
+        lo, hi = interval(k, n)
+        assert lo == pytest.approx(beta.ppf(0.025, k, n - k + 1), abs=1e-9)
+        assert hi == pytest.approx(beta.ppf(0.975, k + 1, n - k), abs=1e-9)
+    # Nothing seen in n: the rate whose n misses have probability 2.5 % bounds it; all seen,
+    # the same from below.
+    assert interval(0, 30) == (0.0, pytest.approx(1 - 0.025 ** (1 / 30), abs=1e-12))
+    assert interval(6, 6) == (pytest.approx(0.025 ** (1 / 6), abs=1e-12), 1.0)
+    assert interval(5, 10, level=0.5)[1] - interval(5, 10, level=0.5)[0] < (
+        interval(5, 10)[1] - interval(5, 10)[0]
+    )
+    for k, n in [(3, 2), (-1, 4), (0, 0)]:
+        with pytest.raises(ValueError, match=f"got {k} of {n}"):
+            interval(k, n)
+
+
+def _validation(tmp_path, name, cases, shape_gain=None):
+    """A finished validation's directory holding ``cases`` (the fields its report reads)."""
+    d = tmp_path / name
+    d.mkdir()
+    full = [
+        {"dataset": f"{c[0]}_clear", "injected": c[0], "strength": None if c[0] == "none"
+         else "clear", "diagnosed": c[1], "true": None, "recovered": None,
+         "speed_specific": False, "smooth_window": 5, "train_mse_blind_fit_mN2": 1.0,
+         "train_mse_generating_genes_mN2": 1.0}
+        for c in cases
+    ]  # fmt: skip
+    payload = {"cases": full, "shape_gain_pct": shape_gain, "continuation": [0.316, 1.0],
+               "code": {"commit": "abcdef0123", "dirty": False}}  # fmt: skip
+    (d / "validation.json").write_text(json.dumps(payload))
+    return d
+
+
+def test_pooled_validations_add_their_cases_and_refuse_mixed_rules_or_overwriting(tmp_path, capsys):
+    validate = _script("validate_diagnosis")
+    a = _validation(tmp_path, "a", [("stiffening", "stiffening"), ("none", "none")])
+    b = _validation(tmp_path, "b", [("stiffening", "none"), ("none", "offset")])
+    out = tmp_path / "pooled"
+    assert validate.main(["--pool", str(a), str(b), "--out", str(out)]) == 0
+    pooled = json.loads((out / "validation.json").read_text())
+    assert [c["run"] for c in pooled["cases"]] == [str(a), str(a), str(b), str(b)]
+    assert pooled["confusion"]["stiffening"]["stiffening"] == 1
+    assert pooled["confusion"]["stiffening"]["none"] == 1
+    top1 = pooled["top1_counts"]["clear"]
+    assert (top1["found"], top1["of"]) == (1, 2) and pooled["top1_accuracy"]["clear"] == 0.5
+    assert top1["interval_95"] == pytest.approx(list(validate.binomial_interval(1, 2)))
+    assert (
+        pooled["false_positives_nulls"]["found"] == 1 and pooled["false_positive_rate_nulls"] == 0.5
+    )
+    assert pooled["forced_attributions_out_of_catalogue"] is None
+    assert [r["dir"] for r in pooled["pooled_from"]] == [str(a), str(b)]
+    words = (out / "validation.md").read_text()
+    assert "Pooled from 2 validations:" in words and f"- {a}: 2 cases, code abcdef0" in words
+    assert "clear: 1 of 2 (50 %; 95 % interval 1–99 %)" in words
+    assert f"| stiffening_clear ({b}) |" in words  # each case named with where it came from
+    # Pooled again into the same place: its own earlier pool is replaced.
+    assert validate.main(["--pool", str(a), "--out", str(out)]) == 0
+    assert len(json.loads((out / "validation.json").read_text())["cases"]) == 2
+    capsys.readouterr()
+    shaped = _validation(tmp_path, "c", [("none", "none")], shape_gain=5.0)
+    refusals = [
+        ([str(a), str(shaped)], out, r"different --shape-gain \(null in .*a; 5.0 in .*c\)"),
+        ([str(a), str(tmp_path / "gone")], out, r"--pool .*gone: no .*gone/validation.json"),
+        ([str(a), str(b)], a, r"--out .*a is one of the pooled validations"),
+        ([str(b)], shaped, r"c/validation.json holds a validation's own results"),
+    ]
+    kept = (shaped / "validation.json").read_text()
+    for dirs, where, message in refusals:
+        with pytest.raises(SystemExit, match=message):
+            validate.main(["--pool", *dirs, "--out", str(where)])
+    assert (shaped / "validation.json").read_text() == kept  # nothing overwritten
+    (b / "validation.json").write_text("{not json")
+    with pytest.raises(SystemExit, match=r"b/validation.json: not JSON"):
+        validate.main(["--pool", str(b), "--out", str(tmp_path / "x")])
