@@ -466,6 +466,17 @@ def _check_kept(path: Path, report: dict, shape_gain: float | None, continuation
             f"{joint.CONTINUATION_STARTS}): use another --out, or remove that report and "
             "its joint_checkpoint_round*.pt files to polish its refit again"
         )
+    carried = report.get("refit", {}).get("carried_refit_starts")
+    if (
+        continuation
+        and report.get("refit", {}).get("mode", "joint") == "joint"
+        and (carried != joint.carried_refit_starts(continuation))
+    ):
+        raise SystemExit(
+            f"error: {path}'s carried refits started from {carried or 'two starts'}, by older "
+            f"code (now from {joint.carried_refit_starts(continuation)}): use another --out, "
+            "or remove that report (report.json, report.md) to judge its refit again"
+        )
 
 
 def _score(cases) -> dict:

@@ -7,7 +7,7 @@ import torch
 from standin import PowerLaw, best_on_grid, folds_of
 
 from torchcell import ga
-from torchcell.diagnose import effects, joint
+from torchcell.diagnose import effects, gap, joint
 
 TRUE_A, TRUE_P = 0.3, 1.5
 
@@ -243,3 +243,37 @@ def test_a_refit_continued_from_its_ga_winner_alone_is_polished_again(tmp_path):
         assert torch.equal(again.mse[arm], made.mse[arm])
     read, _ = joint.finished_refit(_blind(60.0, 2), path, log=_quiet)  # rewritten as now
     assert torch.equal(read.values["stiffening"], made.values["stiffening"])
+
+
+def _absorbed_joint_fit(beta, n=2):
+    """A joint fit whose stiffening arm stopped where the blind fit absorbed ``beta``: its
+    baseline genes the blind fit's, its β at 0."""
+    base = _blind(beta, n)
+    stiff = effects.get("stiffening")
+    return joint.JointFit(
+        before=base, after={"stiffening": base}, values={"stiffening": stiff.null(n)},
+        mse={None: gap.training_mse(base), "stiffening": gap.training_mse(base)},
+        best={}, effects={"stiffening": stiff},
+    )  # fmt: skip
+
+
+def test_the_carried_refit_reaches_a_large_carried_size_through_its_continuation():
+    jf = _absorbed_joint_fit(60.0)
+    held = torch.full((2, 1), 60.0, dtype=torch.float64)  # the other speed's β, the truth's
+    lines = []
+    jump, _ = joint.carried_refit(jf, "stiffening", held, 1, log=_quiet)
+    traced, values = joint.carried_refit(
+        jf, "stiffening", held, 1, log=lines.append, continuation=(0.316, 1.0)
+    )
+    assert torch.equal(values, held)  # the carried genes stay held
+    # One iteration from the absorbed fit under β 60 stays far off; the trace to it (β
+    # 19 then 60, four iterations each) ends at the truth, so that start is kept.
+    truth = torch.tensor([[TRUE_A, TRUE_P]] * 2, dtype=torch.float64)
+    assert torch.allclose(traced.params, truth, rtol=1e-3)
+    assert not torch.allclose(jump.params, truth, rtol=1e-2)
+    assert any(f"polished best from {joint.CARRIED_TRACE} on folds [0, 1]" in x for x in lines)
+    # Without the continuation the refit is the two-start one, as before.
+    none, _ = joint.carried_refit(jf, "stiffening", held, 1, log=_quiet, continuation=())
+    assert torch.equal(none.params, jump.params)
+    assert joint.carried_refit_starts(2).endswith(joint.CARRIED_TRACE)
+    assert joint.CARRIED_TRACE not in joint.carried_refit_starts(0)

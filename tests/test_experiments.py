@@ -266,9 +266,13 @@ def test_table_error_measures_a_finished_fits_tables_and_writes_where_the_error_
 def test_a_resumed_validation_refuses_reports_judged_by_another_rule_or_refit(tmp_path):
     validate = _script("validate_diagnosis")
     path = tmp_path / "diag" / "null0" / "report.json"
-    from torchcell.diagnose.joint import CONTINUATION_STARTS
+    from torchcell.diagnose.joint import CONTINUATION_STARTS, carried_refit_starts
 
-    two = {"continuation": [0.316, 1.0], "continuation_starts": CONTINUATION_STARTS}
+    two = {
+        "continuation": [0.316, 1.0],
+        "continuation_starts": CONTINUATION_STARTS,
+        "carried_refit_starts": carried_refit_starts(2),
+    }
     off = {"thresholds": {"min_shape_reduction_pct": None}, "refit": two}
     validate._check_kept(path, off, None, 2)  # the same rule and refit: kept
     validate._check_kept(path, {"thresholds": {}, "refit": {}}, None, 0)  # older reports
@@ -284,6 +288,13 @@ def test_a_resumed_validation_refuses_reports_judged_by_another_rule_or_refit(tm
     with pytest.raises(SystemExit, match=r"null0/report.json was continued from its GA winner "
                        r"alone, by older code .* joint_checkpoint_round\*.pt"):  # fmt: skip
         validate._check_kept(path, older, None, 2)
+    # Made before session 38: its carried refits from two starts, without the trace.
+    untraced = {**off, "refit": {k: v for k, v in two.items() if k != "carried_refit_starts"}}
+    with pytest.raises(SystemExit, match=r"null0/report.json's carried refits started from two "
+                       r"starts, by older code .*remove that report"):  # fmt: skip
+        validate._check_kept(path, untraced, None, 2)
+    profile = {**untraced, "refit": {**untraced["refit"], "mode": "profile"}}
+    validate._check_kept(path, profile, None, 2)  # a profile fit has no carried refit
 
 
 def test_progress_lines_are_stamped_with_minutes_and_quiet_prints_none(capsys, monkeypatch):

@@ -818,17 +818,62 @@ def polish_arms(
 
 
 def carried_refit(
-    jf: JointFit, name: str, held: torch.Tensor, iterations: int, log=print, free: int = 0
-) -> tuple[Baseline, torch.Tensor]:
+    jf: JointFit, name: str, held: torch.Tensor, iterations: int, log=print, free: int = 0,
+    continuation: tuple[float, ...] = (),
+) -> tuple[Baseline, torch.Tensor]:  # fmt: skip
     """Every fold's baseline genes refitted with effect ``name``'s genes held at ``held
     [F, g]`` (:func:`torchcell.diagnose.gap.carried_genes`: those of the other speeds that
     show the effect), its first ``free`` genes refitted with them (a given effect's, in a
     later round: part of the model the candidate is added to): :func:`held_refit`.
     Returns the refitted baseline and the effect's genes ``[F, g]`` it ended with. Asks
     whether a speed can take the effect at the strength the others found
-    (:func:`gap.with_carried`)."""
-    refit, values, _ = held_refit(jf, name, held, iterations, log, free)
+    (:func:`gap.with_carried`).
+
+    With ``continuation`` (fractions, :func:`continuation_fractions`) a mechanical effect's
+    refit has a third start, the end of a trace to ``held`` (:func:`_traced_to`): a fold
+    whose own fit absorbed the effect at a small size does not reach a fit at the carried
+    size in one jump (seed 54, session 38: the 120 µm/s folds lost 35 % held out under the
+    100 µm/s β of 100, which their embryos carry too), as the arm's own search did not
+    without its size continuation."""
+    starts, later = (), "its arm's baseline genes"
+    if continuation and jf.effects[name].kind == "mechanical":
+        starts = (_traced_to(jf, name, held, continuation, free),)
+        later = [later, CARRIED_TRACE]
+    refit, values, _ = held_refit(jf, name, held, iterations, log, free, starts, later)
     return refit, values
+
+
+# The carried refit's third start (:func:`carried_refit`), by name.
+CARRIED_TRACE = "its continuation to the carried genes"
+
+
+def carried_refit_starts(continuation: int) -> str:
+    """Where a refit with ``continuation`` values starts a mechanical effect's carried
+    refit (kept in the report; before session 38 from the first two alone)."""
+    two = "its before arm and its effect arm"
+    return f"{two}, and {CARRIED_TRACE}" if continuation else two
+
+
+def _traced_to(jf: JointFit, name: str, held: torch.Tensor, fractions, free: int) -> torch.Tensor:
+    """Per fold the unit baseline genes ``[F, 7]`` at the end of a trace from effect arm
+    ``name``'s fit to its effect genes ``held [F, g]``: the effect genes (from the
+    ``free``-th on) moved each of ``fractions`` of the way in turn (in the genes' unit
+    coordinates), the baseline genes (and the first ``free`` effect genes) refitted by
+    :data:`CONTINUATION_ITERATIONS` of Levenberg–Marquardt at each from where the last
+    ended; one batched polish per step, as :func:`size_continuation`'s."""
+    arm, problem = jf.effects[name], jf.before.problem
+    u = ga.encode(jf.after[name].params, problem.lower, problem.upper).clamp(0.0, 1.0)
+    own = arm.encode(jf.values[name]).clamp(0.0, 1.0)
+    to = arm.encode(held).clamp(0.0, 1.0)
+    t, targets = fit_times(jf.before, [arm]), fold_targets(problem.folds)
+    quiet = lambda *_: None  # noqa: E731
+    for frac in fractions:
+        step = own.clone()
+        step[:, free:] = own[:, free:] + frac * (to[:, free:] - own[:, free:])
+        at = polish_arms(problem, [arm], [u], [step], t, targets, CONTINUATION_ITERATIONS,
+                         quiet, hold_from=free)  # fmt: skip
+        u, own = at["u"][0], torch.cat([at["u_eff"][0][:, :free], step[:, free:]], 1)
+    return u
 
 
 def held_refit(

@@ -164,6 +164,8 @@ def diagnose(
                 "polish_iterations": polish,
                 "continuation": list(joint.continuation_fractions(continuation)),
                 "continuation_starts": joint.continuation_starts(continuation),
+                # the starts of criterion (a)'s carried refit of a mechanical effect
+                "carried_refit_starts": joint.carried_refit_starts(continuation),
                 "inner_population": inner.population,
                 "inner_generations": inner.max_generations,
                 "train_mse_loocv_fit_mN2": float(gap.training_mse(base).mean()),
@@ -321,7 +323,8 @@ def _joint_rounds(
                     values_before=values_before,
                 )  # fmt: skip
             )
-        fits = [_carried(jf, fit, given, polish, log, thresholds) for fit in fits]
+        traced = joint.continuation_fractions(continuation)
+        fits = [_carried(jf, fit, given, polish, log, thresholds, traced) for fit in fits]
         ranking = gap.judge(fits, base.problem.folds, {**effects.REGISTRY, **arms}, thresholds)
         clock.lap(f"round{r}_verdicts")
         rounds.append({"given": given.name if given else None, "fit": jf, "ranking": ranking})
@@ -354,13 +357,14 @@ def _joint_rounds(
     return rounds
 
 
-def _carried(jf, fit, given, iterations: int, log, thresholds=gap.THRESHOLDS):
+def _carried(jf, fit, given, iterations: int, log, thresholds=gap.THRESHOLDS, traced=()):
     """``fit`` with its carried refit (:func:`torchcell.diagnose.gap.with_carried`) where
     some speed shows the effect and there is another to carry it to: every fold's baseline genes refitted under the effect
     genes of the other speeds that show it, for criterion (a)'s transfer (every speed
     shows it) or consistency refit (some do); as it is otherwise. The refit runs
     ``iterations`` of Levenberg–Marquardt (the polish's; with 0 it only picks the better of
-    its two starts). In a later round the given effect's genes are refitted with the
+    its starts; ``traced``: the continuation's fractions, for a mechanical effect's third
+    start, :func:`torchcell.diagnose.joint.carried_refit`). In a later round the given effect's genes are refitted with the
     baseline genes (the model the candidate is added to), the candidate's held. A later
     round starts from each fold's own joint-refit genes, not from this refit's (its GA and
     polish refit them anyway). The speeds that show it are those of
@@ -377,7 +381,7 @@ def _carried(jf, fit, given, iterations: int, log, thresholds=gap.THRESHOLDS):
         f"baseline genes at {to} µm/s under its genes from the other speeds ...")  # fmt: skip
     held = gap.carried_genes(arm, jf.values[fit.effect], speeds, shown, given)
     free = 0 if given is None else len(given.genes)  # the model it is added to: refitted
-    refit, held = joint.carried_refit(jf, fit.effect, held, iterations, log, free)
+    refit, held = joint.carried_refit(jf, fit.effect, held, iterations, log, free, traced)
     return gap.with_carried(fit, arm, refit, held)
 
 
