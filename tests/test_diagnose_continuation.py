@@ -277,3 +277,21 @@ def test_the_carried_refit_reaches_a_large_carried_size_through_its_continuation
     assert torch.equal(none.params, jump.params)
     assert joint.carried_refit_starts(2).endswith(joint.CARRIED_TRACE)
     assert joint.CARRIED_TRACE not in joint.carried_refit_starts(0)
+
+
+def test_the_carried_refits_continuation_holds_each_fraction_of_the_way_from_the_arms_fit(
+    monkeypatch,
+):
+    jf = _absorbed_joint_fit(60.0)
+    held = torch.full((2, 1), 60.0, dtype=torch.float64)
+    seen, polish = [], joint.polish_arms
+
+    def recorded(problem, arms, u_base, u_eff, *args, **kw):
+        seen.append(u_eff[0].clone())
+        return polish(problem, arms, u_base, u_eff, *args, **kw)
+
+    monkeypatch.setattr(joint, "polish_arms", recorded)
+    joint._traced_to(jf, "stiffening", held, (0.1, 0.316, 1.0), free=0)
+    # β from the arm's 0 to the carried 60 (unit 0.6 of its range): 6, 19, then 60.
+    steps = [float(u[0, 0]) for u in seen]
+    assert steps == pytest.approx([0.06, 0.1896, 0.6])

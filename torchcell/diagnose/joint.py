@@ -829,8 +829,8 @@ def carried_refit(
     whether a speed can take the effect at the strength the others found
     (:func:`gap.with_carried`).
 
-    With ``continuation`` (fractions, :func:`continuation_fractions`) a mechanical effect's
-    refit has a third start, the end of a trace to ``held`` (:func:`_traced_to`): a fold
+    With ``continuation`` (fractions, :func:`continuation_fractions`) a mechanical arm's
+    refit (a composed arm with a mechanical part too) has a third start, the end of a trace to ``held`` (:func:`_traced_to`): a fold
     whose own fit absorbed the effect at a small size does not reach a fit at the carried
     size in one jump (seed 54, session 38: the 120 µm/s folds lost 35 % held out under the
     100 µm/s β of 100, which their embryos carry too), as the arm's own search did not
@@ -863,16 +863,16 @@ def _traced_to(jf: JointFit, name: str, held: torch.Tensor, fractions, free: int
     ended; one batched polish per step, as :func:`size_continuation`'s."""
     arm, problem = jf.effects[name], jf.before.problem
     u = ga.encode(jf.after[name].params, problem.lower, problem.upper).clamp(0.0, 1.0)
-    own = arm.encode(jf.values[name]).clamp(0.0, 1.0)
+    origin = arm.encode(jf.values[name]).clamp(0.0, 1.0)
     to = arm.encode(held).clamp(0.0, 1.0)
     t, targets = fit_times(jf.before, [arm]), fold_targets(problem.folds)
     quiet = lambda *_: None  # noqa: E731
+    step = origin.clone()
     for frac in fractions:
-        step = own.clone()
-        step[:, free:] = own[:, free:] + frac * (to[:, free:] - own[:, free:])
+        step[:, free:] = origin[:, free:] + frac * (to[:, free:] - origin[:, free:])
         at = polish_arms(problem, [arm], [u], [step], t, targets, CONTINUATION_ITERATIONS,
                          quiet, hold_from=free)  # fmt: skip
-        u, own = at["u"][0], torch.cat([at["u_eff"][0][:, :free], step[:, free:]], 1)
+        u, step = at["u"][0], torch.cat([at["u_eff"][0][:, :free], step[:, free:]], 1)
     return u
 
 
