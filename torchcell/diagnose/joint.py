@@ -862,10 +862,9 @@ def _traced_to(jf: JointFit, name: str, held: torch.Tensor, fractions, free: int
     :data:`CONTINUATION_ITERATIONS` of Levenberg–Marquardt at each from where the last
     ended; one batched polish per step, as :func:`size_continuation`'s."""
     arm, problem = jf.effects[name], jf.before.problem
-    u = ga.encode(jf.after[name].params, problem.lower, problem.upper).clamp(0.0, 1.0)
+    _, u, t, targets = _refit_inputs(jf, name)
     origin = arm.encode(jf.values[name]).clamp(0.0, 1.0)
     to = arm.encode(held).clamp(0.0, 1.0)
-    t, targets = fit_times(jf.before, [arm]), fold_targets(problem.folds)
     quiet = lambda *_: None  # noqa: E731
     step = origin.clone()
     for frac in fractions:
@@ -889,20 +888,29 @@ def held_refit(
     ``[F]``."""
     before, arm = jf.before, jf.effects[name]
     problem = before.problem
-    unit = [
-        ga.encode(b.params, problem.lower, problem.upper).clamp(0.0, 1.0)
-        for b in (before, jf.after[name])
-    ]
-    t = fit_times(before, [arm])
-    targets = fold_targets(problem.folds)
+    u_before, u_arm, t, targets = _refit_inputs(jf, name)
     polished = polish_from_starts(
-        problem, [arm], [[u] for u in [*unit, *starts]], [arm.encode(held).clamp(0.0, 1.0)], t,
-        targets, iterations, log, hold_from=free, later=later,
+        problem, [arm], [[u] for u in [u_before, u_arm, *starts]],
+        [arm.encode(held).clamp(0.0, 1.0)], t, targets, iterations, log, hold_from=free,
+        later=later,
     )  # fmt: skip
     params = problem.params(polished["u"][0])
     force = simulate_folds(problem, params, torch.arange(len(problem.folds)), before.t_s)
     values = torch.cat([arm.decode(polished["u_eff"][0])[:, :free], held[:, free:]], 1)
     return Baseline(problem, params, before.t_s, force), values, polished["mse"][0]
+
+
+def _refit_inputs(jf: JointFit, name: str):
+    """What a refit of effect arm ``name``'s folds with its genes held starts from and fits
+    to (:func:`held_refit`, :func:`_traced_to`): the unit baseline genes ``[F, 7]`` of the
+    fold's before arm and of its ``name`` arm, the times its curves are simulated at, and
+    the folds' training targets ``[F, S]``."""
+    problem = jf.before.problem
+    u_before, u_arm = (
+        ga.encode(b.params, problem.lower, problem.upper).clamp(0.0, 1.0)
+        for b in (jf.before, jf.after[name])
+    )
+    return u_before, u_arm, fit_times(jf.before, [jf.effects[name]]), fold_targets(problem.folds)
 
 
 def _key(u: torch.Tensor) -> bytes:
