@@ -832,9 +832,9 @@ def carried_refit(
     With ``continuation`` (fractions, :func:`continuation_fractions`) a mechanical arm's
     refit (a composed arm with a mechanical part too) has a third start, the end of a trace
     to ``held`` (:func:`_traced_to`): a fold whose own fit absorbed the effect at a small
-    size does not reach a fit at the carried size in one jump (seed 54, session 38: the 120 µm/s folds lost 35 % held out under the
-    100 µm/s β of 100, which their embryos carry too), as the arm's own search did not
-    without its size continuation."""
+    size does not reach a fit at the carried size in one jump (seed 54, session 38: the
+    120 µm/s folds lost 35 % held out under the 100 µm/s β of 100, which their embryos
+    carry too), as the arm's own search did not without its size continuation."""
     starts, later = (), "its arm's baseline genes"
     if continuation and jf.effects[name].kind == "mechanical":
         starts = (_traced_to(jf, name, held, continuation, free),)
