@@ -251,9 +251,8 @@ def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected(
     # A carried prediction whose simulation failed is rejected for that, not as a loss.
     _, folded = _two_speed_offset_fit(test_transfer=np.array([0.06] * 11 + [np.nan]))
     folded = gap.judge([folded], folds, effects.REGISTRY)[0]
-    assert (
-        folded["verdict"] == "rejected" and "a simulation failed: it collapsed" in folded["failed"]
-    )
+    assert folded["verdict"] == "rejected"
+    assert "a simulation failed at 120 µm/s on embryo 5 of 6: it collapsed" in folded["failed"]
 
 
 def test_the_signature_is_not_asked_at_a_speed_the_effect_improves_only_weakly():
@@ -347,9 +346,9 @@ def test_where_every_speed_shows_it_a_joint_refit_carries_its_genes_on_refitted_
     assert gap.judge([slight], folds, effects.REGISTRY)[0]["verdict"] == "rejected"
     folded = dataclasses.replace(raw_fails, test_carried=np.array([0.07] * 11 + [np.nan]))
     folded = gap.judge([folded], folds, effects.REGISTRY)[0]
-    assert (
-        folded["verdict"] == "rejected" and "a simulation failed: it collapsed" in folded["failed"]
-    )
+    assert folded["verdict"] == "rejected"
+    assert "a simulation failed at 120 µm/s on embryo 5 of 6: it collapsed" in folded["failed"]
+    assert np.isnan(folded["per_speed"]["120"]["carried_rmse_after_per_embryo_mN"][5])
 
 
 def test_with_three_speeds_the_showing_ones_must_take_each_others_genes():
@@ -681,8 +680,10 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     # A refit whose simulation failed under those genes (a prestress that folds the mesh)
     # is rejected for that, not reported as a loss.
     folded = judged([0.1] * 5 + [np.nan])
+    assert folded["verdict"] == "rejected"
+    assert "a simulation failed at 120 µm/s on embryo 5 of 6: it collapsed" in folded["failed"]
     assert (
-        folded["verdict"] == "rejected" and "a simulation failed: it collapsed" in folded["failed"]
+        "failed at 120 µm/s on embryos 3, 4, 5 of 6:" in judged([0.1] * 3 + [np.nan] * 3)["failed"]
     )
     # A held-out prediction that failed at 120 µm/s does not make it a speed that "does not
     # show" the effect: it is rejected.

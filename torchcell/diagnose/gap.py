@@ -818,7 +818,8 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
     floor = thresholds["min_transfer_pct"]
     if not refitted:  # a profile fit that every speed shows: the raw transfer
         return _reach_floor(
-            [v["transfer_reduction_pct"] for v in per_speed.values()],
+            list(per_speed.items()),
+            "transfer",
             floor,
             "(a) with the other speed's effect genes the prediction failed at some speed",
             f"(a) with the other speed's effect genes the held-out gain falls below {floor:g} % "
@@ -828,17 +829,17 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
     # speed that does not show the effect may lose a little, or more where its embryos do
     # not bear the loss out; one that shows it may lose nothing.
     loss, alpha = thresholds["max_consistency_loss_pct"], thresholds["heldout_alpha"]
-    carried = [v for v in per_speed.values() if "carried_reduction_pct" in v]
+    carried = [(s, v) for s, v in per_speed.items() if "carried_reduction_pct" in v]
     borne_out = [
-        v
-        for v in carried
+        (s, v)
+        for s, v in carried
         if not v["shows_effect"]
         and not (v["carried_loss_p_value"] > alpha and 2.0 ** -len(v["embryos"]) <= alpha)
     ]  # (NaN where a prediction failed: kept, and named as failed; too few embryos for the
     # test to reach alpha: every loss over the limit refutes)
     checks = [
         (
-            [v["carried_reduction_pct"] for v in borne_out],
+            borne_out,
             -loss,
             "(a) shown at some speeds only, and at another the prediction with their effect "
             "genes failed",
@@ -847,15 +848,15 @@ def _criterion_a(per_speed: dict, refitted: bool, thresholds) -> tuple[bool, str
             f"embryos bear out (paired sign-flip p ≤ {alpha:g})",
         ),
         (
-            [v["carried_reduction_pct"] for v in carried if v["shows_effect"]],
+            [(s, v) for s, v in carried if v["shows_effect"]],
             floor,
             "(a) with another showing speed's effect genes the prediction failed at some speed",
             "(a) with another showing speed's effect genes, its baseline genes refitted under "
             f"them, the held-out gain falls below {floor:g} % at some speed",
         ),
     ]
-    for gains, at_least, failed, fell in checks:
-        passed, why = _reach_floor(gains, at_least, failed, fell)
+    for rows, at_least, failed, fell in checks:
+        passed, why = _reach_floor(rows, "carried", at_least, failed, fell)
         if not passed:
             return passed, why
     return True, ""
@@ -924,13 +925,30 @@ def _criterion_e(genes, at_bound: dict[str, str]) -> tuple[bool, str]:
     return True, ""
 
 
-def _reach_floor(gains: list[float], floor: float, failed: str, fell: str) -> tuple[bool, str]:
-    """``(passed, why not)`` of the held-out gains (%) with carried effect genes, each of
-    which must reach ``floor``: ``failed`` where a prediction failed (NaN), ``fell``
+def _reach_floor(rows, kind: str, floor: float, failed: str, fell: str) -> tuple[bool, str]:
+    """``(passed, why not)`` of the held-out gains (%) with carried effect genes at the
+    speeds of ``rows`` (``(speed, per-speed entry)`` pairs; ``kind`` names the entry's
+    gain, ``"transfer"`` or ``"carried"``), each of which must reach ``floor``:
+    ``failed`` where a prediction failed (NaN), with the embryos it failed on, ``fell``
     where a gain falls short."""
-    if not all(math.isfinite(g) for g in gains):
-        return False, f"{failed} (a simulation failed: it collapsed, exploded or went non-finite)"
-    return all(g >= floor for g in gains), fell
+    lost = [(s, v) for s, v in rows if not math.isfinite(v[f"{kind}_reduction_pct"])]
+    if lost:
+        where = "; ".join(_failed_embryos(s, v, kind) for s, v in lost)
+        return False, (
+            f"{failed} (a simulation failed {where}: it collapsed, exploded or went non-finite)"
+        )
+    return all(v[f"{kind}_reduction_pct"] >= floor for _, v in rows), fell
+
+
+def _failed_embryos(speed: str, entry: dict, kind: str) -> str:
+    """Where a ``kind`` prediction failed at one speed: ``"at 100 µm/s on embryos 3, 7 of
+    10"``."""
+    per_embryo = entry[f"{kind}_rmse_after_per_embryo_mN"]
+    lost = [e for e, r in zip(entry["embryos"], per_embryo, strict=True) if not math.isfinite(r)]
+    if not lost:  # (the mean is NaN, but no embryo's: none to name)
+        return f"at {speed} µm/s"
+    noun = "embryo" if len(lost) == 1 else "embryos"
+    return f"at {speed} µm/s on {noun} {', '.join(map(str, lost))} of {len(per_embryo)}"
 
 
 def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[dict]:
@@ -962,6 +980,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 "heldout_rmse_after_per_embryo_mN": fit.test_rmse_after[idx].tolist(),
                 "shows_effect": s in shown,
                 "transfer_rmse_after_mN": float(fit.test_transfer[idx].mean()),
+                "transfer_rmse_after_per_embryo_mN": fit.test_transfer[idx].tolist(),
                 "transfer_reduction_pct": float(100 * (b - fit.test_transfer[idx].mean()) / b),
                 "signature_before_mN": sig_b,
                 "signature_after_mN": sig_a,
@@ -984,6 +1003,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
             if s in receiving:
                 c = fit.test_carried[idx]
                 per_speed[f"{s:g}"]["carried_rmse_after_mN"] = float(c.mean())
+                per_speed[f"{s:g}"]["carried_rmse_after_per_embryo_mN"] = c.tolist()
                 per_speed[f"{s:g}"]["carried_reduction_pct"] = float(100 * (b - c.mean()) / b)
                 # One-sided: the embryos bear out a loss under the carried genes.
                 loss_p = paired_gain_p(c, fit.test_rmse_before[idx])
