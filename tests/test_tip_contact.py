@@ -59,8 +59,8 @@ def test_a_prestressed_cell_closes_over_the_point_load_whatever_the_step_and_the
     # p0 at its upper bound (2e-3 MPa) on a membrane as soft as k1's lower bound: the
     # pretension dominates, and the rings next to the point-loaded pole close over it and
     # cross the axis (seed 60's carried prestress, session 41). The depth is the state's,
-    # not the step's: halving dt moves it by under a sample. The pipette's body (r_tip 15
-    # µm, the thesis's 30 µm tip) keeps the rings off the axis, and the curve goes on.
+    # not the step's: halving dt moves it by one 5 µm sample at most. The pipette's body
+    # (r_tip 15 µm, the thesis's 30 µm tip) keeps the rings off the axis; the curve goes on.
     soft = make_params(m=1e-10, m_c=6e-9, k1=1e-3, k2=3.3, b1=0.0066, b2=0.042, kappa=1.75)
     row = extend(soft[None]).clone()
     row[:, P0] = 2e-3
