@@ -50,8 +50,8 @@ from torchcell.cli import (
     progress,
 )
 from torchcell.diagnose import effects, gap, joint
-from torchcell.diagnose.report import REFITS, diagnose
-from torchcell.diagnose.residuals import LITTLE_ROOM_PCT, has_room
+from torchcell.diagnose.report import REFITS, before_model_heldout, diagnose
+from torchcell.diagnose.residuals import LITTLE_ROOM_PCT, has_room, with_before_model
 from torchcell.diagnose.synthetic import (
     COHORTS_ADDED_LATER,
     OUT_OF_CATALOGUE,
@@ -324,6 +324,9 @@ def main(argv=None) -> int:
                 "gap_budget_max_reduction_pct": {
                     s: b["max_reduction_pct"] for s, b in report["gap_budget"].items()
                 },
+                # what the before model (the refitted baseline every candidate is compared
+                # with) leaves of it: the most a candidate could gain held out
+                "gap_budget_before_model_pct": _before_model_room(report),
                 # the code that diagnosed it (a resumed validation keeps earlier reports)
                 "code": report.get("code"),
             }
@@ -512,6 +515,9 @@ def _score(cases) -> dict:
         "top1_hits_at_some_speeds_only": at_some,
         # the same cohorts split by whether their data left an effect room to gain held out
         "top1_by_room": _by_room(cases, labels),
+        "top1_by_room_after_refit": _by_room(
+            cases, labels, "gap_budget_before_model_pct", _room_after_refit
+        ),
         # cohorts whose effect only some speeds carry: found, at exactly those speeds
         "found_at_their_speeds": (
             sum(
@@ -573,18 +579,38 @@ def _every_speed(cases, strength, labels) -> list:
     ]
 
 
-def _by_room(cases, labels) -> dict:
-    """Per strength, the top-1's hits and cohorts among those whose gap budget leaves an
-    effect room at some speed (``room``) and those where it leaves little at every speed
-    (``little_room``; :func:`torchcell.diagnose.residuals.has_room`). Cohorts from older
-    validations, without a budget, are left out."""
+def _before_model_room(report: dict) -> dict[str, float]:
+    """Per speed the share of the held-out RMSE the report's before model leaves for a
+    candidate (:func:`torchcell.diagnose.residuals.with_before_model`), derived from its
+    ranking where the report predates the field; ``{}`` without a ranking."""
+    budget = report["gap_budget"]
+    if not all("before_model_max_reduction_pct" in b for b in budget.values()):
+        budget = with_before_model(budget, before_model_heldout(report.get("ranking")))
+    return {
+        s: b["before_model_max_reduction_pct"]
+        for s, b in budget.items()
+        if "before_model_max_reduction_pct" in b
+    }
+
+
+def _room_after_refit(pct: float) -> bool:
+    """Whether the before model leaves criterion (a)'s floor of room at a speed."""
+    return pct >= gap.THRESHOLDS["min_reduction_pct"]
+
+
+def _by_room(cases, labels, key="gap_budget_max_reduction_pct", room_at=has_room) -> dict:
+    """Per strength, the top-1's hits and cohorts among those whose gap budget (``key``, per
+    speed) leaves an effect room at some speed (``room``; ``room_at``) and those where it
+    leaves little at every speed (``little_room``): by default the leave-one-out fit's budget
+    (:func:`torchcell.diagnose.residuals.has_room`). Cohorts from older validations, without
+    that budget, are left out."""
     out = {}
     for strength in STRENGTH_NAMES:
         for c in _every_speed(cases, strength, labels):
-            budget = c.get("gap_budget_max_reduction_pct")
-            if budget is None:
+            budget = c.get(key)
+            if not budget:
                 continue
-            room = any(has_room(v) for v in budget.values())
+            room = any(room_at(v) for v in budget.values())
             tally = out.setdefault(strength, {}).setdefault(
                 "room" if room else "little_room", {"found": 0, "of": 0}
             )
@@ -612,9 +638,16 @@ def _name(case) -> str:
 
 
 def _budget(case) -> str:
-    """The gap budget's share per speed (older validations: not kept)."""
+    """The gap budget's share per speed, with what the before model leaves of it (older
+    validations: not kept)."""
     budget = case.get("gap_budget_max_reduction_pct")
-    return "–" if budget is None else ", ".join(f"{s}: {v:.1f} %" for s, v in budget.items())
+    if budget is None:
+        return "–"
+    left = case.get("gap_budget_before_model_pct") or {}
+    return ", ".join(
+        f"{s}: {v:.1f} %" + (f" ({left[s]:.1f} % after the refit)" if s in left else "")
+        for s, v in budget.items()
+    )
 
 
 def _room_text(by_room: dict) -> str:
@@ -673,6 +706,9 @@ def _markdown(cases, s, shape_gain=None, continuation=None) -> str:
         + f" (of the hits, diagnosed at some speeds only: {s['top1_hits_at_some_speeds_only']})",
         f"The same, by whether the gap budget left room (≥ {LITTLE_ROOM_PCT:g} % at some speed): "
         f"{_room_text(s['top1_by_room'])}",
+        "The same, by whether the before model (the baseline refitted for the candidates) left "
+        f"criterion (a)'s floor of room (≥ {gap.THRESHOLDS['min_reduction_pct']:g} % at some "
+        f"speed): {_room_text(s['top1_by_room_after_refit'])}",
         "Cohorts whose effect only some speeds carry, found at exactly those speeds: "
         f"{s['found_at_their_speeds']} (found, where it acts undetermined: "
         f"{s['found_scope_undetermined']})",
@@ -692,7 +728,7 @@ def _markdown(cases, s, shape_gain=None, continuation=None) -> str:
         ]
     lines += [
         "",
-        "| dataset | true | recovered (median over folds) | training MSE (mN²): blind fit / generating genes | joint refits' training MSE (mN²): baseline / with the injected effect | gap budget per speed: most of the held-out RMSE a perfect model of the training mean removes |",
+        "| dataset | true | recovered (median over folds) | training MSE (mN²): blind fit / generating genes | joint refits' training MSE (mN²): baseline / with the injected effect | gap budget per speed: most of the held-out RMSE a perfect model of the training mean removes (what the refitted baseline leaves of it) |",
         "|---|---|---|---|---|---|",
     ]
     for c in cases:

@@ -48,6 +48,12 @@ def test_a_joint_diagnosis_writes_its_report_and_a_rerun_resumes_it(cohort, tmp_
         assert v["shape_rmse_before_mN"] <= v["heldout_rmse_before_mN"] + 1e-12
         assert v["shape_rmse_after_mN"] <= v["heldout_rmse_after_mN"] + 1e-12
     assert "**reported, not judged**" in (out / "report.md").read_text()
+    for s, b in saved["gap_budget"].items():  # the room the before model leaves, per speed
+        before = row["per_speed"][s]["heldout_rmse_before_mN"]
+        assert b["before_model_heldout_rmse_mN"] == before
+        assert b["before_model_max_reduction_pct"] == pytest.approx(
+            100 * (before - b["baseline_rmse_mN"]) / before
+        )
     for line in report._room_lines(saved["gap_budget"], saved["top_effect"]):
         assert line in (out / "report.md").read_text()  # the budget in words, as it was saved
     # Three embryos per speed: the paired test's smallest p is 1/8, and the report says so.
@@ -143,3 +149,36 @@ def test_the_report_says_where_the_scatter_leaves_an_effect_little_room():
     at = {"100": {"max_reduction_pct": report.LITTLE_ROOM_PCT}}
     assert report._room_lines(at, top="offset") == []
     assert "Little room" not in " ".join(report._room_lines(at, top=None))
+
+
+def test_the_report_says_where_the_refitted_baseline_took_the_room():
+    # Seed 67's clear relaxation (session 43): 4.9 % at 100 µm/s for the leave-one-out fit,
+    # 0.9 % left once the baseline is refitted for the candidates, under (a)'s 1 % floor.
+    budget = {
+        "100": {"max_reduction_pct": 4.9, "before_model_max_reduction_pct": 0.9},
+        "120": {"max_reduction_pct": 0.4, "before_model_max_reduction_pct": 0.1},
+    }
+    words = " ".join(report._room_lines(budget, top=None))
+    assert "**Room the refitted baseline took at 100 µm/s**" in words
+    assert "remove 4.9 % at 100 µm/s (0.9 % after the refit)" in words
+    assert "**Little room at 120 µm/s**" in words and "Room that no candidate took" not in words
+    # Left at the floor or over it, the room is the candidates' to take: none took it.
+    budget["100"]["before_model_max_reduction_pct"] = 1.0
+    words = " ".join(report._room_lines(budget, top=None))
+    assert "refitted baseline took" not in words
+    assert "**Room that no candidate took at 100 µm/s**" in words
+    # The floor is the report's: at a 2 % floor the same 1 % is taken.
+    assert "refitted baseline took" in " ".join(report._room_lines(budget, None, floor=2.0))
+    assert "| 100 | 0.0683 | 0.0649 | 0.0130 | 4.9 % | 0.0655 | 0.9 % |" == report._budget_row(
+        "100",
+        {
+            "heldout_rmse_mN": 0.06826,
+            "baseline_rmse_mN": 0.06494,
+            "model_to_training_mean_rmse_mN": 0.01298,
+            "max_reduction_pct": 4.86,
+            "before_model_heldout_rmse_mN": 0.06552,
+            "before_model_max_reduction_pct": 0.89,
+        },
+    )
+    assert report._budget_row("100", {**budget["120"], "heldout_rmse_mN": 0.1,
+        "baseline_rmse_mN": 0.1, "model_to_training_mean_rmse_mN": 0.01}).endswith("| – | – |")  # fmt: skip

@@ -116,13 +116,19 @@ def test_an_effect_beside_the_hidden_one_is_added_at_every_speed_before_it():
         _make("offset", offset[1], beside=offset)
 
 
-def test_validation_scoring_counts_hits_false_positives_and_forced_attributions():
+def _validate_module():
+    """experiments/validate_diagnosis.py, loaded as a module."""
     spec = importlib.util.spec_from_file_location(
         "validate_diagnosis",
         Path(__file__).resolve().parents[1] / "experiments" / "validate_diagnosis.py",
     )
     v = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(v)
+    return v
+
+
+def test_validation_scoring_counts_hits_false_positives_and_forced_attributions():
+    v = _validate_module()
     cases = [
         {"injected": "none", "strength": None, "diagnosed": "none"},
         {"injected": "none", "strength": None, "diagnosed": "offset"},
@@ -163,11 +169,21 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
     cases[0]["gap_budget_max_reduction_pct"] = {"100": 1.57, "120": 0.49}  # a null: not split
     cases[2]["gap_budget_max_reduction_pct"] = {"100": 6.0, "120": 1.0}  # found, with room
     cases[3]["gap_budget_max_reduction_pct"] = {"100": 1.6, "120": 0.5}  # missed, little room
+    # What the refitted baseline left: the found one 2.0 %, the missed one 0.4 % at most.
+    cases[2]["gap_budget_before_model_pct"] = {"100": 2.0, "120": 0.2}
+    cases[3]["gap_budget_before_model_pct"] = {"100": 0.4, "120": -0.1}
     s = v._score(cases)
     room = {"room": {"found": 1, "of": 1}, "little_room": {"found": 0, "of": 1}}
     assert s["top1_by_room"] == {"strong": room}
+    assert s["top1_by_room_after_refit"] == {"strong": room}
+    cases[3]["gap_budget_before_model_pct"] = {"100": 1.0, "120": -0.1}  # at the floor: room
+    after = v._score(cases)["top1_by_room_after_refit"]
+    assert after == {"strong": {"room": {"found": 1, "of": 2}}}
+    cases[3]["gap_budget_before_model_pct"] = {"100": 0.4, "120": -0.1}
     words = v._markdown(cases, s)
     assert "left room (≥ 4 % at some speed): strong: 1 of 1 with room, 0 of 1 with little" in words
+    assert "floor of room (≥ 1 % at some speed): strong: 1 of 1 with room, 0 of 1" in words
+    assert "| 100: 6.0 % (2.0 % after the refit), 120: 1.0 % (0.2 % after the refit) |" in words
     assert "- offset: offset at 120 µm/s only" in words  # the all-speeds cohort, at 120 only
     assert "| 100: 1.6 %, 120: 0.5 % |" in words  # how much any effect could gain at all
     assert "| – |" in words  # (older validations: the gap budget not kept)
@@ -209,6 +225,20 @@ def _kept_by_the_moving_average(times_ms: np.ndarray, freq_hz: float) -> float:
         np.linalg.lstsq(basis, y[5:-5], rcond=None)[0] for y in (x, moving_average(x, 5))
     )
     return float(np.hypot(*after) / np.hypot(*before))
+
+
+def test_the_room_the_refitted_baseline_leaves_is_read_from_a_report_of_any_age():
+    v = _validate_module()
+    old = {  # a report from before the field: derived from its ranking's before model
+        "gap_budget": {"100": {"max_reduction_pct": 4.86, "baseline_rmse_mN": 0.0649}},
+        "ranking": [{"per_speed": {"100": {"heldout_rmse_before_mN": 0.0655}}}],
+    }
+    assert v._before_model_room(old) == {"100": pytest.approx(100 * 0.0006 / 0.0655)}
+    new = {
+        "gap_budget": {"100": {**old["gap_budget"]["100"], "before_model_max_reduction_pct": 0.5}}
+    }
+    assert v._before_model_room(new) == {"100": 0.5}  # kept as the report has it
+    assert v._before_model_room({"gap_budget": old["gap_budget"], "ranking": []}) == {}
 
 
 def test_the_recorded_clock_is_the_real_records_and_the_uniform_one_is_unchanged():

@@ -225,7 +225,7 @@ def diagnose(
         "detectability": visibility,
         "refit": refit_summary,
         "thresholds": thresholds,
-        "gap_budget": gap_budget(results["folds"]),
+        "gap_budget": gap_budget(results["folds"], before_model_heldout(ranking)),
         "residuals": report.as_dict(),
         "raw_ripple": [s.as_dict() for s in raw_ripple],
         "validation_on_withheld_effect_data": "see experiments/validate_diagnosis.py",
@@ -590,20 +590,37 @@ def _visible_cell(row: dict) -> str:
     return "at " + effects.speeds_text(at) + " µm/s" if at else "yes"
 
 
-def _room_lines(budget: dict, top) -> list[str]:
+def before_model_heldout(ranking) -> dict[str, float]:
+    """Per speed the held-out RMSE (mN) of the before model, the refitted baseline every
+    candidate in ``ranking`` (a round-1 ranking) is compared with; ``{}`` for no ranking."""
+    if not ranking:
+        return {}
+    return {s: v["heldout_rmse_before_mN"] for s, v in ranking[0]["per_speed"].items()}
+
+
+def _room_lines(budget: dict, top, floor: float = gap.THRESHOLDS["min_reduction_pct"]) -> list[str]:
     """The gap budget in words: the speeds whose scatter leaves an effect little room to gain
-    held out (:data:`~torchcell.diagnose.residuals.LITTLE_ROOM_PCT`), and, where no
+    held out (:data:`~torchcell.diagnose.residuals.LITTLE_ROOM_PCT`); the speeds whose room
+    the refitted baseline took, leaving less than criterion (a)'s ``floor`` (%) for any
+    candidate (:func:`~torchcell.diagnose.residuals.with_before_model`); and, where no
     candidate is accepted, the room that none took."""
+
+    def left(s):
+        return budget[s].get("before_model_max_reduction_pct")
 
     def share(speeds):
         parts = []
         for s in speeds:
             v = budget[s]["max_reduction_pct"]
-            parts.append(f"{v:.1f} % at {s} µm/s" if v > 0 else f"nothing at {s} µm/s ({v:.1f} %)")
+            part = f"{v:.1f} % at {s} µm/s" if v > 0 else f"nothing at {s} µm/s ({v:.1f} %)"
+            if left(s) is not None:
+                part += f" ({left(s):.1f} % after the refit)"
+            parts.append(part)
         return ", ".join(parts)
 
-    room = [s for s, b in budget.items() if has_room(b["max_reduction_pct"])]
-    little = [s for s in budget if s not in room]
+    little = [s for s, b in budget.items() if not has_room(b["max_reduction_pct"])]
+    taken = [s for s in budget if s not in little and left(s) is not None and left(s) < floor]
+    room = [s for s in budget if s not in little and s not in taken]
     out = []
     if little:
         out.append(
@@ -613,6 +630,14 @@ def _room_lines(budget: dict, top) -> list[str]:
             "an effect they all carry can hide in it: so small a gain needs more embryos for "
             "the paired test to show it, not another candidate."
         )
+    if taken:
+        out.append(
+            f"**Room the refitted baseline took at {', '.join(taken)} µm/s**: of the "
+            f"leave-one-out fit's held-out RMSE, a perfect model of the training mean would "
+            f"remove {share(taken)}: the baseline refitted for the candidates, which each is "
+            f"compared with, comes within that of the training mean by itself, under "
+            f"criterion (a)'s {floor:g} % floor, so no candidate could show a gain there."
+        )
     if room and not top:
         out.append(
             f"**Room that no candidate took at {', '.join(room)} µm/s**: of the held-out RMSE, "
@@ -621,6 +646,18 @@ def _room_lines(budget: dict, top) -> list[str]:
             "the catalogue, or one that these criteria could not show."
         )
     return [*out, ""] if out else []
+
+
+def _budget_row(speed: str, b: dict) -> str:
+    """One speed's row of the gap budget's table (``–`` where the before model is not kept)."""
+    before = b.get("before_model_heldout_rmse_mN")
+    after = "| – | – |" if before is None else (
+        f"| {before:.4f} | {b['before_model_max_reduction_pct']:.1f} % |"
+    )  # fmt: skip
+    return (
+        f"| {speed} | {b['heldout_rmse_mN']:.4f} | {b['baseline_rmse_mN']:.4f} | "
+        f"{b['model_to_training_mean_rmse_mN']:.4f} | {b['max_reduction_pct']:.1f} % {after}"
+    )
 
 
 def _undetermined_lines(ranking) -> list[str]:
@@ -761,12 +798,12 @@ def _markdown(payload, report, raw_ripple) -> str:
         "is the data-only baseline; the rest is embryo-to-embryo variability, which no extension with one",
         "parameter set per fold can remove.",
         "",
-        "| speed | held-out RMSE (mN) | baseline (mN) | model to training mean (mN) | most any such extension can remove |",
-        "|---|---|---|---|---|",
-        *[
-            f"| {s} | {b['heldout_rmse_mN']:.4f} | {b['baseline_rmse_mN']:.4f} | {b['model_to_training_mean_rmse_mN']:.4f} | {b['max_reduction_pct']:.1f} % |"
-            for s, b in payload["gap_budget"].items()
-        ],
+        "The before model's columns: the baseline as refitted for the candidates, which each is",
+        "compared with; what it leaves of the budget is the most a candidate can gain.",
+        "",
+        "| speed | held-out RMSE (mN) | baseline (mN) | model to training mean (mN) | most any such extension can remove | the before model's held-out RMSE (mN) | most left after its refit |",
+        "|---|---|---|---|---|---|---|",
+        *[_budget_row(s, b) for s, b in payload["gap_budget"].items()],
         "",
         f"## Which effect ({payload['refit']['mode']} refits; see torchcell/diagnose/gap.py for the criteria)",
         "",
@@ -785,7 +822,7 @@ def _markdown(payload, report, raw_ripple) -> str:
         else "**No candidate is accepted**: none explains the held-out gap.",
         "",
     ]
-    lines += _room_lines(payload["gap_budget"], top)
+    lines += _room_lines(payload["gap_budget"], top, payload["thresholds"]["min_reduction_pct"])
     lines += _undetermined_lines(payload["ranking"])
     for k, rnd in enumerate(payload["later_rounds"], start=2):
         at = " (NAME@SPEEDS: that effect at those speeds only)" if "@" in rnd["given"] else ""

@@ -266,14 +266,16 @@ def _ended_early(group: Sequence[EmbryoResidual]) -> str:
 LITTLE_ROOM_PCT = 4.0
 
 
-def gap_budget(rows: Sequence[dict]) -> dict:
+def gap_budget(rows: Sequence[dict], before: dict[str, float] | None = None) -> dict:
     """How much of the held-out error a better model of the *mean* curve could remove.
 
     Per speed, from a leave-one-out run's fold rows: the model's held-out RMSE, the
     data-only baseline's (the training mean curve itself: what a perfect model of the mean
     would score), and the model's distance to its training mean (√ training MSE). Any
     extension that keeps one parameter set per fold can at best bring the held-out RMSE
-    down to about the baseline's; the rest is embryo-to-embryo variability.
+    down to about the baseline's; the rest is embryo-to-embryo variability. ``before``
+    (per speed, mN): the held-out RMSE of the model the candidates are compared with, where
+    it is not the leave-one-out fit itself (:func:`with_before_model`).
     """
     out = {}
     for speed in sorted({float(r["speed_um_s"]) for r in rows}):
@@ -287,6 +289,23 @@ def gap_budget(rows: Sequence[dict]) -> dict:
             "model_to_training_mean_rmse_mN": to_mean,
             "max_reduction_pct": 100 * (model - base) / model,
         }
+    return out if before is None else with_before_model(out, before)
+
+
+def with_before_model(budget: dict, before: dict[str, float]) -> dict:
+    """``budget`` (:func:`gap_budget`'s) with the room left by the *before model*: the
+    baseline as the diagnosis refitted it, which every candidate's held-out gain is measured
+    against. Its refit (the joint GA and polish) can take much of the leave-one-out fit's
+    budget by itself (session 43, seed 67's clear relaxation: 4.9 % at 100 µm/s, 0.9 % left
+    after the refit), and what it leaves is the most a candidate could gain. Per speed in
+    ``before`` (mN): ``before_model_heldout_rmse_mN`` and ``before_model_max_reduction_pct``."""
+    out = {}
+    for s, b in budget.items():
+        out[s] = dict(b)
+        if s in before:
+            rmse = float(before[s])
+            out[s]["before_model_heldout_rmse_mN"] = rmse
+            out[s]["before_model_max_reduction_pct"] = 100 * (rmse - b["baseline_rmse_mN"]) / rmse
     return out
 
 
