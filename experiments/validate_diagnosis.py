@@ -325,7 +325,7 @@ def main(argv=None) -> int:
                     s: b["max_reduction_pct"] for s, b in report["gap_budget"].items()
                 },
                 # what the before model (the refitted baseline every candidate is compared
-                # with) leaves of it: the most a candidate could gain held out
+                # with) leaves of it: about the most a candidate could gain held out
                 "gap_budget_before_model_pct": _before_model_room(report),
                 # the code that diagnosed it (a resumed validation keeps earlier reports)
                 "code": report.get("code"),

@@ -297,8 +297,11 @@ def with_before_model(budget: dict, before: dict[str, float]) -> dict:
     baseline as the diagnosis refitted it, which every candidate's held-out gain is measured
     against. Its refit (the joint GA and polish) can take much of the leave-one-out fit's
     budget by itself (session 43, seed 67's clear relaxation: 4.9 % at 100 µm/s, 0.9 % left
-    after the refit), and what it leaves is the most a candidate could gain. Per speed in
-    ``before`` (mN): ``before_model_heldout_rmse_mN`` and ``before_model_max_reduction_pct``."""
+    after the refit), and what it leaves is about the most a candidate could gain: not a
+    bound, since a candidate can predict a left-out embryo better than the training mean
+    does (session 45, seed 72's null1: prestress gained 1.08 % at 120 µm/s where 0.66 % was
+    left). Per speed in ``before`` (mN): ``before_model_heldout_rmse_mN`` and
+    ``before_model_max_reduction_pct``."""
     out = {}
     for s, b in budget.items():
         out[s] = dict(b)
