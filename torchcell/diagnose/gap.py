@@ -195,6 +195,9 @@ SEPARATING_EXPERIMENT = {
     "softens the curve, while stiffening is in the cell's own strain",
     frozenset({"prestress", "offset"}): "resolve the first 20 µm of contact: a prestress "
     "raises the initial slope, a touch-point offset shifts the curve's start",
+    frozenset({"stiffening", "offset"}): "image the touch point from the side to fix the "
+    "contact: an offset moves the whole curve along the deformation axis, strain-stiffening "
+    "steepens it more the deeper the indentation",
 }
 
 
