@@ -117,6 +117,7 @@ def test_held_out_residuals_refit_nothing_and_name_a_missing_fold():
 
 def test_the_gap_budget_is_what_a_perfect_model_of_the_mean_would_gain():
     from torchcell.diagnose import gap_budget
+    from torchcell.diagnose.residuals import with_before_model
 
     rows = [
         {
@@ -138,8 +139,11 @@ def test_the_gap_budget_is_what_a_perfect_model_of_the_mean_would_gain():
     assert "before_model_max_reduction_pct" not in b
     # A refitted before model at 0.095 mN leaves (0.095 - 0.09) / 0.095 of it to a candidate;
     # a speed the before model does not name keeps the leave-one-out fit's budget alone.
-    assert "before_model_max_reduction_pct" not in gap_budget(rows, {"120": 0.2})["100"]
-    b = gap_budget(rows, {"100": 0.095, "120": 0.2})
+    assert (
+        "before_model_max_reduction_pct"
+        not in with_before_model(gap_budget(rows), {"120": 0.2})["100"]
+    )
+    b = with_before_model(gap_budget(rows), {"100": 0.095, "120": 0.2})
     assert set(b) == {"100"} and b["100"]["before_model_heldout_rmse_mN"] == 0.095
     assert b["100"]["before_model_max_reduction_pct"] == pytest.approx(100 * 0.005 / 0.095)
     assert b["100"]["max_reduction_pct"] == pytest.approx(100 * (0.11 - 0.09) / 0.11)

@@ -17,6 +17,7 @@ from torchcell.diagnose.residuals import (
     gap_budget,
     has_room,
     held_out_residuals,
+    with_before_model,
 )
 from torchcell.diagnose.synthetic import generating_genes
 from torchcell.provenance import code_version
@@ -225,7 +226,9 @@ def diagnose(
         "detectability": visibility,
         "refit": refit_summary,
         "thresholds": thresholds,
-        "gap_budget": gap_budget(results["folds"], before_model_heldout(ranking)),
+        "gap_budget": with_before_model(
+            gap_budget(results["folds"]), before_model_heldout(ranking)
+        ),
         "residuals": report.as_dict(),
         "raw_ripple": [s.as_dict() for s in raw_ripple],
         "validation_on_withheld_effect_data": "see experiments/validate_diagnosis.py",

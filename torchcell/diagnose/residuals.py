@@ -266,16 +266,15 @@ def _ended_early(group: Sequence[EmbryoResidual]) -> str:
 LITTLE_ROOM_PCT = 4.0
 
 
-def gap_budget(rows: Sequence[dict], before: dict[str, float] | None = None) -> dict:
+def gap_budget(rows: Sequence[dict]) -> dict:
     """How much of the held-out error a better model of the *mean* curve could remove.
 
     Per speed, from a leave-one-out run's fold rows: the model's held-out RMSE, the
     data-only baseline's (the training mean curve itself: what a perfect model of the mean
     would score), and the model's distance to its training mean (√ training MSE). Any
     extension that keeps one parameter set per fold can at best bring the held-out RMSE
-    down to about the baseline's; the rest is embryo-to-embryo variability. ``before``
-    (per speed, mN): the held-out RMSE of the model the candidates are compared with, where
-    it is not the leave-one-out fit itself (:func:`with_before_model`).
+    down to about the baseline's; the rest is embryo-to-embryo variability. What the model
+    the candidates are compared with leaves of it: :func:`with_before_model`.
     """
     out = {}
     for speed in sorted({float(r["speed_um_s"]) for r in rows}):
@@ -289,7 +288,7 @@ def gap_budget(rows: Sequence[dict], before: dict[str, float] | None = None) -> 
             "model_to_training_mean_rmse_mN": to_mean,
             "max_reduction_pct": 100 * (model - base) / model,
         }
-    return out if before is None else with_before_model(out, before)
+    return out
 
 
 def with_before_model(budget: dict, before: dict[str, float]) -> dict:
