@@ -311,6 +311,11 @@ def main(argv=None) -> int:
                 # every speed, some speeds, or undetermined (older reports: not given)
                 "diagnosed_scope": report.get("top_effect_scope"),
                 "speed_specific": bool(row and row.get("speed_specific")),
+                # the candidates whose rejection rests on a failed simulation: rejected by (a)
+                # alone, which they pass over the embryos whose simulations held
+                "rests_on_failed_simulation": [
+                    r["effect"] for r in report["ranking"] if gap.rests_on_failed_simulation(r)
+                ],
                 "smooth_window": report.get("smooth_window", 5),  # older reports: the default
                 "sampling": args.sampling,
                 "recovered": recovered,
@@ -511,6 +516,13 @@ def _score(cases) -> dict:
         # out-of-catalogue cohorts' (None: no such cohort)
         "top1_counts": counts,
         "false_positives_nulls": _tally(c["diagnosed"] != "none" for c in nulls),
+        # the nulls diagnosed none whose none rests on a failed simulation (pooled cases
+        # from before the field: left out)
+        "nulls_none_resting_on_failed_simulation": _tally(
+            c["diagnosed"] == "none" and bool(c["rests_on_failed_simulation"])
+            for c in nulls
+            if "rests_on_failed_simulation" in c
+        ),
         "forced_attributions_out_of_catalogue": _tally(c["diagnosed"] in labels for c in ooc),
         "top1_hits_at_some_speeds_only": at_some,
         # the same cohorts split by whether their data left an effect room to gain held out
@@ -632,6 +644,19 @@ def _found_both(case) -> bool:
     return (sorted(got) if got else None) == want
 
 
+def _failed_simulation_names(cases) -> str:
+    """`` (null1: prestress)`` for the nulls of :func:`_score`'s
+    ``nulls_none_resting_on_failed_simulation``, else ``""``."""
+    named = [
+        f"{_name(c)}: {', '.join(c['rests_on_failed_simulation'])}"
+        for c in cases
+        if c["injected"] == "none"
+        and c["diagnosed"] == "none"
+        and c.get("rests_on_failed_simulation")
+    ]
+    return f" ({'; '.join(named)})" if named else ""
+
+
 def _name(case) -> str:
     """The case's dataset, with the validation it came from where pooled."""
     return case["dataset"] + (f" ({case['run']})" if case.get("run") else "")
@@ -715,6 +740,10 @@ def _markdown(cases, s, shape_gain=None, continuation=None) -> str:
         "Cohorts with a second effect at every speed, both found, each at its speeds: "
         f"{s['found_with_beside']}",
         f"False positives on nulls: {_rate_text(s['false_positives_nulls'])}",
+        "Nulls diagnosed none only because a candidate's simulation failed (rejected by (a) "
+        "alone, which it passes over the embryos whose simulations held): "
+        + _rate_text(s["nulls_none_resting_on_failed_simulation"])
+        + _failed_simulation_names(cases),
         "Forced attributions on the out-of-catalogue effect: "
         + _rate_text(s["forced_attributions_out_of_catalogue"]),
     ]

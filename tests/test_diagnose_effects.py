@@ -568,16 +568,21 @@ def test_an_edge_names_a_bound_that_is_not_the_null():
     assert with_edges == {"f": ["lower", "upper"], "tau_r": ["lower", "upper"]}
 
 
-def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
-    # A gain at 100 µm/s only; the 120 µm/s folds neither gain (their residuals stay) nor
-    # carry its genes, and their bootstrap finds nothing.
-    folds, shown_at_100 = _two_speed_offset_fit(
+def _offset_shown_at_100_only(**changes):
+    """:func:`_two_speed_offset_fit` with a gain at 100 µm/s only: the 120 µm/s folds
+    neither gain (their residuals stay) nor carry its genes raw, and their bootstrap finds
+    nothing; with ``changes`` made to the fit."""
+    folds, fit = _two_speed_offset_fit(
         test_rmse_after=np.array([0.05] * 6 + [0.1] * 6),
         test_transfer=np.full(12, 0.2),
         p_value=np.array([0.025] * 6 + [0.5] * 6),
     )
-    residuals = shown_at_100.residual_after[:6] + shown_at_100.residual_before[6:]
-    shown_at_100 = dataclasses.replace(shown_at_100, residual_after=residuals)
+    residuals = fit.residual_after[:6] + fit.residual_before[6:]
+    return folds, dataclasses.replace(fit, residual_after=residuals, **changes)
+
+
+def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
+    folds, shown_at_100 = _offset_shown_at_100_only()
 
     def judged(carried):
         held = None if carried is None else np.array([np.nan] * 6 + carried)
@@ -692,6 +697,36 @@ def test_an_effect_shown_at_one_speed_only_must_fit_the_other_with_its_genes():
     failed = dataclasses.replace(shown_at_100, test_rmse_after=after, test_carried=np.full(12, 0.1))
     failed = gap.judge([failed], folds, effects.REGISTRY)[0]
     assert failed["verdict"] == "rejected" and "prediction failed" in failed["failed"]
+
+
+def test_a_rejection_that_rests_on_a_failed_simulation_is_flagged_and_stands():
+    def judged(carried_120, **changes):
+        carried = np.array([np.nan] * 6 + carried_120)
+        folds, fit = _offset_shown_at_100_only(test_carried=carried, **changes)
+        return gap.judge([fit], folds, effects.REGISTRY)[0]
+
+    # The 120 µm/s folds take its genes at a 0.5 % loss, but the last embryo's cell failed
+    # there: rejected for that, and flagged, as the five that held would take it.
+    folded = judged([0.1005] * 5 + [np.nan])
+    assert folded["verdict"] == "rejected" and folded["failed_criteria"] == ["a"]
+    assert "a simulation failed at 120 µm/s on embryo 5 of 6" in folded["failed"]
+    assert folded["rests_on_failed_simulation"]
+    (words,) = [x for x in report._failed_simulation_lines([folded]) if x]
+    assert words.startswith("**offset's rejection rests on a failed simulation**: shown at")
+    assert "read it as undecided rather than refuted" in words
+    assert report._undecided([folded]) == (
+        " (but the rejection of offset rests on a failed simulation, above)"
+    )
+    # The five that held refute it (a 3 % loss on each, p 1/32): not the failure's doing.
+    refuted = judged([0.103] * 5 + [np.nan])
+    assert refuted["verdict"] == "rejected" and not refuted["rests_on_failed_simulation"]
+    # It also fails (b) where it is shown: the failure alone does not decide it.
+    weak = judged([0.1005] * 5 + [np.nan], p_value=np.full(12, 0.5))
+    assert weak["failed_criteria"] == ["a", "b"] and not weak["rests_on_failed_simulation"]
+    # Nothing failed: nothing rests on a failure, accepted or not.
+    assert not judged([0.1005] * 6)["rests_on_failed_simulation"]
+    assert report._failed_simulation_lines([refuted, weak]) == []
+    assert report._undecided([refuted, weak]) == ""
 
 
 def test_an_ambiguous_pair_shown_at_one_speed_and_taken_at_the_other_has_its_scope_open():

@@ -163,6 +163,11 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
     assert s["found_scope_undetermined"] == 0
     cases[-1]["diagnosed_scope"] = "undetermined"  # found at every speed, as the data allow
     assert v._score(cases)["found_scope_undetermined"] == 1
+    assert s["nulls_none_resting_on_failed_simulation"] is None  # (older cases: not kept)
+    cases[0]["rests_on_failed_simulation"] = ["prestress"]  # none, by a failed simulation only
+    cases[1]["rests_on_failed_simulation"] = ["prestress"]  # a false positive already
+    held = v._score(cases)["nulls_none_resting_on_failed_simulation"]
+    assert (held["found"], held["of"]) == (1, 2)
     for c in cases:
         c.update(dataset=c["injected"], true=None, recovered=None, speed_specific=False)
         c.update(smooth_window=5, train_mse_blind_fit_mN2=1.0, train_mse_generating_genes_mN2=1.0)
@@ -186,6 +191,7 @@ def test_validation_scoring_counts_hits_false_positives_and_forced_attributions(
     assert "| 100: 6.0 % (2.0 % after the refit), 120: 1.0 % (0.2 % after the refit) |" in words
     assert "- offset: offset at 120 µm/s only" in words  # the all-speeds cohort, at 120 only
     assert "| 100: 1.6 %, 120: 0.5 % |" in words  # how much any effect could gain at all
+    assert "simulations held): 1 of 2 (50 %; 95 % interval 1–99 %) (none: prestress)" in words
     assert "| – |" in words  # (older validations: the gap budget not kept)
     assert "Criterion (a) on the shape (--shape-gain): off (reported only)" in words
     assert "on the shape (--shape-gain): at 5 %" in v._markdown(cases, s, 5.0)

@@ -134,7 +134,11 @@ acceptance), or ``"undetermined"`` for an effect of the setup shown at some spee
 neither shown nor refuted at the others, which one model for every speed and one for the
 showing speeds fit alike (the seed-17 one-speed offset cohort; words only, set before the
 cohorts that use it; given for ambiguous rows too since session 25, after the seed-26
-cohort's ambiguous pair, each shown at 120 µm/s only, was left without one). :func:`judge`
+cohort's ambiguous pair, each shown at 120 µm/s only, was left without one).  A rejection by
+(a) alone that turns on a failed simulation (a carried prediction that failed on some
+embryo, and (a) passed over the others) is flagged, ``rests_on_failed_simulation``
+(:func:`rests_on_failed_simulation`; added in session 46 after seed 72's null1), and not
+changed. :func:`judge`
 is one round; the report re-judges what remains on top of the accepted effect (one accepted at some speeds only acting at those speeds only,
 :func:`torchcell.diagnose.effects.at_speeds`; :func:`torchcell.diagnose.report._joint_rounds`).
 """
@@ -943,6 +947,41 @@ def _reach_floor(rows, kind: str, floor: float, failed: str, fell: str) -> tuple
     return all(v[f"{kind}_reduction_pct"] >= floor for _, v in rows), fell
 
 
+def rests_on_failed_simulation(row: dict, thresholds=THRESHOLDS) -> bool:
+    """Whether a judged ``row``'s rejection rests on a failed simulation: it fails
+    criterion (a) alone, and (a) passes over the left-out embryos whose predictions with
+    carried effect genes (or, after a profile fit, transferred ones) simulated. There the
+    rule counts a candidate that cannot simulate an embryo as refuted by it (seed 72's
+    null1, session 45: prestress shown at 120 µm/s and passing (b) and (c), its carried
+    cell folding under the point load on one embryo of ten at 100 µm/s), so its verdict
+    turns on that embryo alone; reported beside the verdict, which it does not change."""
+    if row["failed_criteria"] != ["a"]:
+        return False
+    refitted = any("carried_reduction_pct" in v for v in row["per_speed"].values())
+    held = {s: _without_failed(v) for s, v in row["per_speed"].items()}
+    return _criterion_a(held, refitted, thresholds)[0]
+
+
+def _without_failed(entry: dict) -> dict:
+    """A per-speed entry of :func:`judge` with its carried and transferred gains (and the
+    carried loss's paired p) taken over the left-out embryos whose simulations held."""
+    out = dict(entry)
+    before = np.asarray(entry["heldout_rmse_before_per_embryo_mN"])
+    for kind in ("carried", "transfer"):
+        if f"{kind}_rmse_after_per_embryo_mN" not in entry:
+            continue
+        after = np.asarray(entry[f"{kind}_rmse_after_per_embryo_mN"], dtype=float)
+        keep = np.isfinite(after)
+        if keep.all() or not keep.any():
+            continue
+        b, a = before[keep], after[keep]
+        out[f"{kind}_reduction_pct"] = float(100 * (b.mean() - a.mean()) / b.mean())
+        if kind == "carried":
+            out["carried_loss_p_value"] = paired_gain_p(a, b)
+            out["embryos"] = [e for e, k in zip(entry["embryos"], keep, strict=True) if k]
+    return out
+
+
 def _failed_embryos(speed: str, entry: dict, kind: str) -> str:
     """Where a ``kind`` prediction failed at one speed: ``"at 100 µm/s on embryos 3, 7 of
     10"``."""
@@ -1087,6 +1126,7 @@ def judge(fits: list[EffectFit], folds, effects, thresholds=THRESHOLDS) -> list[
                 else None,
             }
         )
+        rows[-1]["rests_on_failed_simulation"] = rests_on_failed_simulation(rows[-1], thresholds)
         if effects[fit.effect].signature == "spectral":
             rows[-1]["amplitude_before_smoothing_mN"] = _unsmoothed_amplitude(fit, genes, folds, at)
     rows.sort(key=lambda r: -r["reduction_pct"])

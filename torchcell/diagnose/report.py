@@ -701,6 +701,33 @@ def _edge_lines(ranking) -> list[str]:
     return ["", *out] if out else []
 
 
+def _failed_simulation_lines(ranking) -> list[str]:
+    """Words for an effect whose rejection rests on a failed simulation
+    (``gap.rests_on_failed_simulation``; older reports: not given)."""
+    out = []
+    for r in ranking:
+        if not r.get("rests_on_failed_simulation") or r["verdict"] != "rejected":
+            continue
+        out += [
+            f"**{r['effect']}'s rejection rests on a failed simulation**: {r['failed'][4:]}. "
+            "Over the left-out embryos whose simulations held it passes (a), and it passes "
+            "(b), (c) and (e). The rule counts a cell that cannot be simulated as refuted by "
+            "that embryo, so this verdict turns on it: read it as undecided rather than "
+            "refuted.",
+            "",
+        ]
+    return ["", *out] if out else []
+
+
+def _undecided(ranking) -> str:
+    """`` (but prestress's rejection rests on a failed simulation, above)`` where some
+    rejection does (:func:`_failed_simulation_lines`), else ``""``."""
+    names = [r["effect"] for r in ranking if r.get("rests_on_failed_simulation")]
+    if not names:
+        return ""
+    return f" (but the rejection of {', '.join(names)} rests on a failed simulation, above)"
+
+
 def where_accepted(speeds) -> str:
     """`` (at SPEEDS µm/s only)`` for an acceptance at some speeds only, else ``""``."""
     return f" (at {effects.speeds_text(speeds)} µm/s only)" if speeds else ""
@@ -818,12 +845,15 @@ def _markdown(payload, report, raw_ripple) -> str:
     lines += _too_few_lines(payload["ranking"], payload["thresholds"])
     lines += _speed_specific_lines(payload["ranking"], payload["thresholds"])
     lines += _edge_lines(payload["ranking"])
+    lines += _failed_simulation_lines(payload["ranking"])
     top = payload["top_effect"]
     lines += [
         "",
         f"**Top effect: {top}{where_accepted(payload['top_effect_at_speeds'])}.**"
         if top
-        else "**No candidate is accepted**: none explains the held-out gap.",
+        else "**No candidate is accepted**: none explains the held-out gap"
+        + _undecided(payload["ranking"])
+        + ".",
         "",
     ]
     lines += _room_lines(payload["gap_budget"], top, payload["thresholds"]["min_reduction_pct"])
@@ -839,6 +869,7 @@ def _markdown(payload, report, raw_ripple) -> str:
             *_ranking_table(rnd["ranking"]),
             *_shape_lines(rnd["ranking"], payload["thresholds"]),
             *_edge_lines(rnd["ranking"]),
+            *_failed_simulation_lines(rnd["ranking"]),
             *_undetermined_lines(rnd["ranking"]),
             "",
         ]
