@@ -314,7 +314,11 @@ def main(argv=None) -> int:
                 # the candidates whose rejection rests on a failed simulation: rejected by (a)
                 # alone, which they pass over the embryos whose simulations held
                 "rests_on_failed_simulation": [
-                    r["effect"] for r in report["ranking"] if gap.rests_on_failed_simulation(r)
+                    r["effect"]
+                    for r in report["ranking"]
+                    if gap.rests_on_failed_simulation(
+                        r, {**gap.THRESHOLDS, **report.get("thresholds", {})}
+                    )
                 ],
                 "smooth_window": report.get("smooth_window", 5),  # older reports: the default
                 "sampling": args.sampling,

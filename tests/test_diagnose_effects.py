@@ -253,6 +253,7 @@ def test_an_effect_whose_genes_do_not_carry_over_to_the_other_speed_is_rejected(
     folded = gap.judge([folded], folds, effects.REGISTRY)[0]
     assert folded["verdict"] == "rejected"
     assert "a simulation failed at 120 µm/s on embryo 5 of 6: it collapsed" in folded["failed"]
+    assert folded["rests_on_failed_simulation"]  # the other five carry its genes over
 
 
 def test_the_signature_is_not_asked_at_a_speed_the_effect_improves_only_weakly():
@@ -727,6 +728,15 @@ def test_a_rejection_that_rests_on_a_failed_simulation_is_flagged_and_stands():
     assert not judged([0.1005] * 6)["rests_on_failed_simulation"]
     assert report._failed_simulation_lines([refuted, weak]) == []
     assert report._undecided([refuted, weak]) == ""
+    assert report._undecided([folded, {**folded, "effect": "prestress"}]) == (
+        " (but the rejections of offset and prestress rest on failed simulations, above)"
+    )
+    # Cut to the embryos that held, the entry agrees with itself.
+    entry = gap._without_failed(folded["per_speed"]["120"])
+    assert entry["embryos"] == [0, 1, 2, 3, 4]
+    assert len(entry["heldout_rmse_before_per_embryo_mN"]) == 5
+    assert entry["carried_reduction_pct"] == pytest.approx(-0.5)
+    assert entry["carried_loss_p_value"] == pytest.approx(1 / 32)
 
 
 def test_an_ambiguous_pair_shown_at_one_speed_and_taken_at_the_other_has_its_scope_open():

@@ -954,31 +954,41 @@ def rests_on_failed_simulation(row: dict, thresholds=THRESHOLDS) -> bool:
     rule counts a candidate that cannot simulate an embryo as refuted by it (seed 72's
     null1, session 45: prestress shown at 120 µm/s and passing (b) and (c), its carried
     cell folding under the point load on one embryo of ten at 100 µm/s), so its verdict
-    turns on that embryo alone; reported beside the verdict, which it does not change."""
-    if row["failed_criteria"] != ["a"]:
+    turns on that embryo alone; reported beside the verdict, which it does not change.
+    Rows of reports from before ``failed_criteria`` was kept: False."""
+    if row.get("failed_criteria") != ["a"]:
         return False
+    # Carried figures exist only where a joint refit's genes went to another speed: as
+    # judge's ``refitted`` wherever (a) can fail on a carried or transferred prediction.
     refitted = any("carried_reduction_pct" in v for v in row["per_speed"].values())
     held = {s: _without_failed(v) for s, v in row["per_speed"].items()}
     return _criterion_a(held, refitted, thresholds)[0]
 
 
 def _without_failed(entry: dict) -> dict:
-    """A per-speed entry of :func:`judge` with its carried and transferred gains (and the
-    carried loss's paired p) taken over the left-out embryos whose simulations held."""
-    out = dict(entry)
-    before = np.asarray(entry["heldout_rmse_before_per_embryo_mN"])
-    for kind in ("carried", "transfer"):
-        if f"{kind}_rmse_after_per_embryo_mN" not in entry:
-            continue
-        after = np.asarray(entry[f"{kind}_rmse_after_per_embryo_mN"], dtype=float)
-        keep = np.isfinite(after)
-        if keep.all() or not keep.any():
-            continue
-        b, a = before[keep], after[keep]
-        out[f"{kind}_reduction_pct"] = float(100 * (b.mean() - a.mean()) / b.mean())
-        if kind == "carried":
-            out["carried_loss_p_value"] = paired_gain_p(a, b)
-            out["embryos"] = [e for e, k in zip(entry["embryos"], keep, strict=True) if k]
+    """A per-speed entry of :func:`judge` cut to the left-out embryos whose carried and
+    transferred predictions all simulated: ``embryos`` and every per-embryo list, and the
+    carried and transferred gains (with the carried loss's paired p) taken over them; the
+    held-out gain and its p, which decided where the effect is shown, as judged. The entry
+    itself where every simulation held, or none did."""
+    kinds = [k for k in ("carried", "transfer") if f"{k}_rmse_after_per_embryo_mN" in entry]
+    after = {k: np.asarray(entry[f"{k}_rmse_after_per_embryo_mN"], dtype=float) for k in kinds}
+    keep = np.logical_and.reduce([np.isfinite(a) for a in after.values()])
+    if keep.all() or not keep.any():
+        return entry
+    out = {
+        key: [x for x, k in zip(value, keep, strict=True) if k]
+        if key == "embryos" or key.endswith("_per_embryo_mN")
+        else value
+        for key, value in entry.items()
+    }
+    before = np.asarray(entry["heldout_rmse_before_per_embryo_mN"])[keep]
+    for kind, a in after.items():
+        a = a[keep]
+        out[f"{kind}_rmse_after_mN"] = float(a.mean())
+        out[f"{kind}_reduction_pct"] = float(100 * (before.mean() - a.mean()) / before.mean())
+    if "carried" in after:
+        out["carried_loss_p_value"] = paired_gain_p(after["carried"][keep], before)
     return out
 
 

@@ -720,12 +720,21 @@ def _failed_simulation_lines(ranking) -> list[str]:
 
 
 def _undecided(ranking) -> str:
-    """`` (but prestress's rejection rests on a failed simulation, above)`` where some
-    rejection does (:func:`_failed_simulation_lines`), else ``""``."""
-    names = [r["effect"] for r in ranking if r.get("rests_on_failed_simulation")]
+    """`` (but the rejection of prestress rests on a failed simulation, above)`` where
+    some rejection does (:func:`_failed_simulation_lines`), else ``""``."""
+    names = [
+        r["effect"]
+        for r in ranking
+        if r.get("rests_on_failed_simulation") and r["verdict"] == "rejected"
+    ]
     if not names:
         return ""
-    return f" (but the rejection of {', '.join(names)} rests on a failed simulation, above)"
+    if len(names) == 1:
+        return f" (but the rejection of {names[0]} rests on a failed simulation, above)"
+    return (
+        f" (but the rejections of {', '.join(names[:-1])} and {names[-1]} rest on failed "
+        "simulations, above)"
+    )
 
 
 def where_accepted(speeds) -> str:
