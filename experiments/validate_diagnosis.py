@@ -523,9 +523,7 @@ def _score(cases) -> dict:
         # the nulls diagnosed none whose none rests on a failed simulation (pooled cases
         # from before the field: left out)
         "nulls_none_resting_on_failed_simulation": _tally(
-            c["diagnosed"] == "none" and bool(c["rests_on_failed_simulation"])
-            for c in nulls
-            if "rests_on_failed_simulation" in c
+            _none_resting_on_failure(c) for c in nulls if "rests_on_failed_simulation" in c
         ),
         "forced_attributions_out_of_catalogue": _tally(c["diagnosed"] in labels for c in ooc),
         "top1_hits_at_some_speeds_only": at_some,
@@ -648,15 +646,23 @@ def _found_both(case) -> bool:
     return (sorted(got) if got else None) == want
 
 
+def _none_resting_on_failure(case) -> bool:
+    """Whether a null was diagnosed none only because some candidate's simulation failed
+    (its ``rests_on_failed_simulation`` names one)."""
+    return (
+        case["injected"] == "none"
+        and case["diagnosed"] == "none"
+        and bool(case.get("rests_on_failed_simulation"))
+    )
+
+
 def _failed_simulation_names(cases) -> str:
-    """`` (null1: prestress)`` for the nulls of :func:`_score`'s
-    ``nulls_none_resting_on_failed_simulation``, else ``""``."""
+    """`` (null1: prestress)`` for the nulls of :func:`_none_resting_on_failure`, else
+    ``""``."""
     named = [
         f"{_name(c)}: {', '.join(c['rests_on_failed_simulation'])}"
         for c in cases
-        if c["injected"] == "none"
-        and c["diagnosed"] == "none"
-        and c.get("rests_on_failed_simulation")
+        if _none_resting_on_failure(c)
     ]
     return f" ({'; '.join(named)})" if named else ""
 

@@ -134,7 +134,7 @@ acceptance), or ``"undetermined"`` for an effect of the setup shown at some spee
 neither shown nor refuted at the others, which one model for every speed and one for the
 showing speeds fit alike (the seed-17 one-speed offset cohort; words only, set before the
 cohorts that use it; given for ambiguous rows too since session 25, after the seed-26
-cohort's ambiguous pair, each shown at 120 µm/s only, was left without one).  A rejection by
+cohort's ambiguous pair, each shown at 120 µm/s only, was left without one). A rejection by
 (a) alone that turns on a failed simulation (a carried prediction that failed on some
 embryo, and (a) passed over the others) is flagged, ``rests_on_failed_simulation``
 (:func:`rests_on_failed_simulation`; added in session 46 after seed 72's null1), and not
@@ -983,12 +983,12 @@ def _without_failed(entry: dict) -> dict:
         for key, value in entry.items()
     }
     before = np.asarray(entry["heldout_rmse_before_per_embryo_mN"])[keep]
-    for kind, a in after.items():
-        a = a[keep]
+    held = {k: a[keep] for k, a in after.items()}
+    for kind, a in held.items():
         out[f"{kind}_rmse_after_mN"] = float(a.mean())
         out[f"{kind}_reduction_pct"] = float(100 * (before.mean() - a.mean()) / before.mean())
-    if "carried" in after:
-        out["carried_loss_p_value"] = paired_gain_p(after["carried"][keep], before)
+    if "carried" in held:
+        out["carried_loss_p_value"] = paired_gain_p(held["carried"], before)
     return out
 
 

@@ -701,13 +701,18 @@ def _edge_lines(ranking) -> list[str]:
     return ["", *out] if out else []
 
 
-def _failed_simulation_lines(ranking) -> list[str]:
-    """Words for an effect whose rejection rests on a failed simulation
+def _resting_on_failure(ranking) -> list[dict]:
+    """The rejected rows whose rejection rests on a failed simulation
     (``gap.rests_on_failed_simulation``; older reports: not given)."""
+    return [
+        r for r in ranking if r.get("rests_on_failed_simulation") and r["verdict"] == "rejected"
+    ]
+
+
+def _failed_simulation_lines(ranking) -> list[str]:
+    """Words for each row of :func:`_resting_on_failure`."""
     out = []
-    for r in ranking:
-        if not r.get("rests_on_failed_simulation") or r["verdict"] != "rejected":
-            continue
+    for r in _resting_on_failure(ranking):
         out += [
             f"**{r['effect']}'s rejection rests on a failed simulation**: {r['failed'][4:]}. "
             "Over the left-out embryos whose simulations held it passes (a), and it passes "
@@ -722,11 +727,7 @@ def _failed_simulation_lines(ranking) -> list[str]:
 def _undecided(ranking) -> str:
     """`` (but the rejection of prestress rests on a failed simulation, above)`` where
     some rejection does (:func:`_failed_simulation_lines`), else ``""``."""
-    names = [
-        r["effect"]
-        for r in ranking
-        if r.get("rests_on_failed_simulation") and r["verdict"] == "rejected"
-    ]
+    names = [r["effect"] for r in _resting_on_failure(ranking)]
     if not names:
         return ""
     if len(names) == 1:
